@@ -1,0 +1,1 @@
+"""SurfR training: the PyTorch network, training-data synthesis and the training loop."""

@@ -1,0 +1,206 @@
+"""The SurfR network (paper §3, §4.2), readable in one file.
+
+Shapes use B (clouds in a batch), P (points per cloud), Q (queries per cloud), K (neighbours) and
+s (a scale). All coordinates are in the model frame of ``service.features``. Cell coordinates come
+from ``service.features`` too, so serving assembles exactly the features the network was trained on.
+
+The forward pass is split in two halves that the ONNX export wraps one to one:
+``SurfR.encode`` (once per cloud: per-point and per-cell features at each scale) and
+``SurfR.decode`` (per query: lazy feature sampling, cross-scale attention, SDF head).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from service.features import DEFAULT_K, SCALES, cell_index, cell_local, flat_cell_id
+
+
+@dataclass
+class SurfRConfig:
+    scales: tuple[int, ...] = SCALES
+    k: int = DEFAULT_K
+    point_dim: int = 64            # F1: per-point feature size
+    cell_dim: int = 128            # F2: per-cell feature size
+    feature_transform: bool = False # per-cell PointNet feature T-Net after the local encoder
+    ffn_dim: int = 512             # cross-scale attention feed-forward width
+    head_dims: tuple[int, ...] = (512, 256, 128, 64)  # 4 hidden layers + output = 5 layers
+
+    @property
+    def query_dim(self) -> int:
+        """198 = T_s(q) (3) + cell feature + InterpNN feature + mean relative position (3)."""
+        return 3 + self.cell_dim + self.point_dim + 3
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def mlp(dims: list[int], final_activation: bool = True) -> nn.Sequential:
+    """Linear layers with BatchNorm+ReLU after each hidden layer (and the last, if asked)."""
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(dims) - 2 or final_activation:
+            layers += [nn.BatchNorm1d(b), nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+def cell_max(features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
+    """Channel-wise max of non-negative ``features`` [N, C] per cell id [N]; empty cells give 0.
+
+    ``include_self`` on zeros is exact after a ReLU and exports to one ScatterElements node.
+    """
+    out = features.new_zeros(num_cells, features.shape[1])
+    return out.scatter_reduce(0, cell[:, None].expand_as(features), features, "amax",
+                              include_self=True)
+
+
+class FeatureTransform(nn.Module):
+    """PointNet's feature T-Net, per cell: pool the cell's point features, predict a C×C matrix
+    (identity + learned residual, initialised at identity) and apply it to each point's feature."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+        self.point_mlp = mlp([dim, 128])
+        self.cell_mlp = mlp([128, 128])
+        self.out = nn.Linear(128, dim * dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
+        pooled = cell_max(self.point_mlp(features), cell, num_cells)
+        matrix = self.out(self.cell_mlp(pooled)).view(num_cells, self.dim, self.dim)
+        residual = torch.bmm(features[:, None, :], matrix[cell]).squeeze(1)
+        return features + residual
+
+
+class ScaleEncoder(nn.Module):
+    """e^l_s then e^c_s at one scale: per-point features [N, F1] and per-cell features [cells, F2]."""
+
+    def __init__(self, cfg: SurfRConfig):
+        super().__init__()
+        self.local = mlp([3, cfg.point_dim, cfg.point_dim])
+        self.transform = FeatureTransform(cfg.point_dim) if cfg.feature_transform else None
+        self.cell = mlp([cfg.point_dim, cfg.cell_dim, cfg.cell_dim, cfg.cell_dim])
+
+    def forward(self, local_coords: torch.Tensor, cell: torch.Tensor, num_cells: int):
+        point_features = self.local(local_coords)
+        if self.transform is not None:
+            point_features = self.transform(point_features, cell, num_cells)
+        cell_features = cell_max(self.cell(point_features), cell, num_cells)
+        return point_features, cell_features
+
+
+class CrossScaleAttention(nn.Module):
+    """One post-norm transformer encoder layer with one head over the S scale tokens of a query.
+
+    Hand-written (same weights as ``nn.TransformerEncoderLayer``, no dropout) because it exports to
+    a smaller, faster graph than the generic layer.
+    """
+
+    def __init__(self, dim: int, ffn_dim: int):
+        super().__init__()
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm1 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, dim))
+        self.norm2 = nn.LayerNorm(dim)
+        self.scale = 1.0 / math.sqrt(dim)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """tokens [N, S, D] → [N, S, D]."""
+        q, k, v = self.qkv(tokens).chunk(3, dim=-1)
+        attention = torch.softmax(torch.bmm(q, k.transpose(1, 2)) * self.scale, dim=-1)
+        x = self.norm1(tokens + self.proj(torch.bmm(attention, v)))
+        return self.norm2(x + self.ffn(x))
+
+
+class SurfR(nn.Module):
+    def __init__(self, cfg: SurfRConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or SurfRConfig()
+        self.encoders = nn.ModuleList(ScaleEncoder(self.cfg) for _ in self.cfg.scales)
+        self.attention = CrossScaleAttention(self.cfg.query_dim, self.cfg.ffn_dim)
+        dims = [len(self.cfg.scales) * self.cfg.query_dim, *self.cfg.head_dims, 2]
+        self.head = mlp(dims, final_activation=False)
+
+    def encode(self, points: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """points [B, P, 3] → per scale (point features [B, P, F1], cell features [B, s³, F2])."""
+        b, p, _ = points.shape
+        flat = points.reshape(b * p, 3)
+        batch = torch.arange(b, device=points.device).repeat_interleave(p)
+        out = []
+        for s, encoder in zip(self.cfg.scales, self.encoders):
+            cell = cell_index(flat, s)
+            cell_id = flat_cell_id(cell, s).long() + batch * s ** 3
+            point_features, cell_features = encoder(cell_local(flat, s, cell), cell_id, b * s ** 3)
+            out.append((point_features.view(b, p, -1), cell_features.view(b, s ** 3, -1)))
+        return out
+
+    def decode(self, queries: torch.Tensor, points: torch.Tensor,
+               encoding: list[tuple[torch.Tensor, torch.Tensor]],
+               knn_index: list[torch.Tensor], knn_weight: list[torch.Tensor]):
+        """Signed distance and sign logit of queries [B, Q, 3] → ([B, Q], [B, Q]).
+
+        ``knn_index[i]``/``knn_weight[i]`` [B, Q, K] are the in-cell neighbours at scale i from
+        ``service.features.InCellKNN`` (indices into each cloud's own points).
+        """
+        b, q, _ = queries.shape
+        p = points.shape[1]
+        flat_q = queries.reshape(b * q, 3)
+        flat_p = points.reshape(b * p, 3)
+        batch = torch.arange(b, device=queries.device).repeat_interleave(q)
+        tokens = []
+        for s, (point_features, cell_features), index, weight in zip(
+                self.cfg.scales, encoding, knn_index, knn_weight):
+            cell = cell_index(flat_q, s)
+            cell_id = flat_cell_id(cell, s).long() + batch * s ** 3
+            cell_feature = cell_features.reshape(b * s ** 3, -1)[cell_id]
+            neighbour = (index + (torch.arange(b, device=index.device) * p)[:, None, None])
+            neighbour = neighbour.reshape(b * q * index.shape[-1])
+            w = weight.reshape(b * q, -1, 1)
+            nn_feature = (point_features.reshape(b * p, -1)[neighbour].view(b * q, -1,
+                          point_features.shape[-1]) * w).sum(1)
+            offsets = flat_p[neighbour].view(b * q, -1, 3) - flat_q[:, None, :]
+            nn_offset = s * (offsets * w).sum(1)
+            tokens.append(torch.cat([cell_local(flat_q, s, cell), cell_feature, nn_feature,
+                                     nn_offset], dim=1))
+        fused = self.attention(torch.stack(tokens, dim=1))
+        out = self.head(fused.reshape(b * q, -1))
+        sign_logit, magnitude = out[:, 0], out[:, 1].abs()
+        sdf = torch.where(sign_logit >= 0, magnitude, -magnitude)
+        return sdf.view(b, q), sign_logit.view(b, q), magnitude.view(b, q)
+
+    def forward(self, points, queries, knn_index, knn_weight):
+        return self.decode(queries, points, self.encode(points), knn_index, knn_weight)
+
+
+@dataclass
+class LossWeights:
+    magnitude: float = 5.0
+    sign: float = 2.0
+    regulariser: float = 1e-6
+
+
+def surfr_loss(model: SurfR, sign_logit: torch.Tensor, magnitude: torch.Tensor,
+               sdf_true: torch.Tensor, query_weight: torch.Tensor | None = None,
+               weights: LossWeights = LossWeights()) -> tuple[torch.Tensor, dict[str, float]]:
+    """Paper §3.6: λ_mag·|tanh(m) − tanh|d|| + λ_sgn·BCE(l, d > 0) + λ_reg·L1(head weights).
+
+    Per-query terms are averaged (optionally weighted by ``query_weight``). Sign convention:
+    negative inside, so the logit predicts "outside".
+    """
+    mag = (torch.tanh(magnitude) - torch.tanh(sdf_true.abs())).abs()
+    sgn = F.binary_cross_entropy_with_logits(sign_logit, (sdf_true > 0).float(), reduction="none")
+    if query_weight is None:
+        query_weight = torch.ones_like(mag)
+    norm = query_weight.sum()
+    mag, sgn = (mag * query_weight).sum() / norm, (sgn * query_weight).sum() / norm
+    reg = sum(m.weight.abs().sum() for m in model.head if isinstance(m, nn.Linear))
+    total = weights.magnitude * mag + weights.sign * sgn + weights.regulariser * reg
+    return total, {"loss": total.item(), "magnitude": mag.item(), "sign": sgn.item()}
