@@ -1,0 +1,47 @@
+# Scale-out recipe: Redis shared by two SurfR replicas behind nginx.
+#   docker compose up --build -d        then   curl http://localhost:8080/readyz
+# An id uploaded through the balancer can be meshed by either replica: both read Redis.
+x-surfr: &surfr
+  build: .
+  image: surfr:latest
+  environment:
+    SURFR_REDIS_URL: redis://redis:6379/0
+    SURFR_REDIS_TTL_S: "86400"
+    SURFR_THREADS: "2"
+    SURFR_MAX_CONCURRENT_JOBS: "1"
+    SURFR_QUEUE_TIMEOUT_S: "30"
+    SURFR_MAX_UPLOAD_BYTES: "67108864"
+  depends_on:
+    redis:
+      condition: service_healthy
+  restart: unless-stopped
+
+services:
+  redis:
+    image: redis:7-alpine
+    # A cache, not a database: no persistence, and least-recently-used encodings are evicted
+    # when memory runs out (their ids then answer 404 "upload again").
+    command: ["redis-server", "--maxmemory", "2gb", "--maxmemory-policy", "allkeys-lru",
+              "--save", "", "--appendonly", "no"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+    restart: unless-stopped
+
+  api-1: *surfr
+  api-2: *surfr
+
+  lb:
+    image: nginx:1.27-alpine
+    ports:
+      - "8080:80"
+    volumes:
+      - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
+    depends_on:
+      api-1:
+        condition: service_healthy
+      api-2:
+        condition: service_healthy
+    restart: unless-stopped

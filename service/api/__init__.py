@@ -1,0 +1,1 @@
+"""The HTTP service: FastAPI app (``service.api.app``), routers, schemas, errors, metrics, settings."""

@@ -1,0 +1,85 @@
+"""The FastAPI application: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
+
+The lifespan loads the engine (both ONNX graphs, hash-checked) once per process and opens the
+encoding cache: Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
+"""
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import uvicorn
+from fastapi import FastAPI
+
+from service.api.errors import install_error_handlers
+from service.api.jobs import JobRunner
+from service.api.metrics import Metrics, MetricsMiddleware
+from service.api.routers import clouds, health, reconstruct
+from service.api.settings import Settings
+from service.cache import EncodingCache, MemoryCache, RedisCache
+from service.engine import Engine
+
+log = logging.getLogger("surfr.api")
+
+DESCRIPTION = """Watertight meshes from raw, unoriented point clouds (SurfR, CPU, onnxruntime).
+
+Upload a cloud once (`POST /v1/clouds`): it is encoded and cached under its content hash. Then
+mesh it at any resolution or region (`GET /v1/clouds/{id}/mesh`) or query signed distances
+(`POST /v1/clouds/{id}/sdf`) without encoding it again. `POST /v1/reconstruct` does both at once.
+Every error is a JSON body with `status`, `error` and `message`."""
+
+
+def build_cache(settings: Settings, model_version: str) -> EncodingCache:
+    memory = MemoryCache(settings.cache_bytes)
+    if settings.redis_url is None:
+        return memory
+    return RedisCache(settings.redis_url, model_version, settings.redis_ttl_s, fallback=memory,
+                      timeout_s=settings.redis_timeout_s, retry_s=settings.redis_retry_s)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A service app; nothing heavy happens until its lifespan starts (engine, cache)."""
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = Engine(settings.artifacts, threads=settings.threads)
+        cache = build_cache(settings, engine.model_version)
+        app.state.engine, app.state.cache = engine, cache
+        app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,
+                                   settings.retry_after_s, metrics)
+        log.info("SurfR model %s loaded; cache: %s", engine.model_version, cache.health().detail)
+        try:
+            yield
+        finally:
+            if isinstance(cache, RedisCache):
+                cache.close()
+
+    app = FastAPI(title="SurfR", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings, app.state.metrics = settings, metrics
+
+    def memory_bytes() -> float:
+        cache = getattr(app.state, "cache", None)
+        memory = cache.fallback if isinstance(cache, RedisCache) else cache
+        return memory.nbytes if memory is not None else 0
+
+    metrics.watch("surfr_cache_memory_bytes", "Bytes of encodings held in this process.",
+                  memory_bytes)
+    metrics.watch("surfr_cache_backend_failures", "Redis calls that failed since start.",
+                  lambda: getattr(getattr(app.state, "cache", None), "failures", 0))
+    install_error_handlers(app)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+    for module in (clouds, reconstruct, health):
+        app.include_router(module.router)
+    return app
+
+
+def serve(host: str = "127.0.0.1", port: int = 8000, settings: Settings | None = None) -> None:
+    """Run the service in this process (what ``surfr serve`` calls)."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    uvicorn.run(create_app(settings), host=host, port=port)
+
+
+app = create_app()

@@ -1,0 +1,109 @@
+"""API errors and the handlers that turn every failure into a JSON :class:`ErrorBody`.
+
+No traceback reaches a client: user-fixable problems get 400/404/413/415/422 with a message that
+says what to change, saturation gets 503 with Retry-After, and anything unexpected is logged
+here and answered with a generic 500 body.
+"""
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.api.schemas import ErrorBody, FieldError
+from service.errors import InputError
+
+log = logging.getLogger("surfr.api")
+
+
+class ApiError(Exception):
+    """An error with its HTTP status; subclasses fix the status and the code."""
+
+    status = 400
+    code = "bad_request"
+
+    def __init__(self, message: str, headers: dict[str, str] | None = None):
+        super().__init__(message)
+        self.message = message
+        self.headers = headers
+
+
+class MalformedFile(ApiError):
+    """The body could not be parsed as the stated format (truncated, not a cloud, bad form)."""
+
+    status, code = 400, "malformed_file"
+
+
+class UnknownCloud(ApiError):
+    """No encoding under this id: never uploaded, evicted, expired or deleted."""
+
+    status, code = 404, "unknown_cloud"
+
+    def __init__(self, cloud_id: str):
+        super().__init__(f"no cloud with id {cloud_id!r}: it was never uploaded, or it has been "
+                         "deleted, evicted or has expired; upload the cloud again "
+                         "(POST /v1/clouds) to get an id")
+
+
+class PayloadTooLarge(ApiError):
+    status, code = 413, "too_large"
+
+
+class UnsupportedFormat(ApiError):
+    status, code = 415, "unsupported_format"
+
+
+class Saturated(ApiError):
+    """Every engine slot is busy and the wait for one timed out."""
+
+    status, code = 503, "saturated"
+
+    def __init__(self, retry_after_s: int):
+        super().__init__(f"the service is busy; retry in {retry_after_s} s",
+                         headers={"Retry-After": str(retry_after_s)})
+
+
+def error_response(status: int, code: str, message: str, detail: list[FieldError] | None = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    body = ErrorBody(status=status, error=code, message=message, detail=detail)
+    return JSONResponse(body.model_dump(exclude_none=True), status_code=status, headers=headers)
+
+
+async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+    return error_response(exc.status, exc.code, exc.message, headers=exc.headers)
+
+
+async def _input_error(request: Request, exc: InputError) -> JSONResponse:
+    return error_response(422, "invalid_input", str(exc))
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    detail = [FieldError(loc=list(e.get("loc", ())), msg=e.get("msg", ""), type=e.get("type", ""))
+              for e in exc.errors()]
+    message = "; ".join(f"{'.'.join(str(p) for p in d.loc)}: {d.msg}" for d in detail)
+    return error_response(422, "invalid_parameters", message or "invalid request", detail)
+
+
+_HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed",
+               413: "too_large", 415: "unsupported_format"}
+
+
+async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    return error_response(exc.status_code, _HTTP_CODES.get(exc.status_code, "http_error"),
+                          str(exc.detail), headers=getattr(exc, "headers", None))
+
+
+async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unexpected error on %s %s", request.method, request.url.path)
+    return error_response(500, "internal", "internal error; it has been logged")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(InputError, _input_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)

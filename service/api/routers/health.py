@@ -1,0 +1,35 @@
+"""Liveness, readiness and Prometheus metrics."""
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
+
+from service.api.routers.clouds import CacheDep, EngineDep, MetricsDep
+from service.api.schemas import CacheStatus, Health, Readiness
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=Health)
+async def healthz() -> Health:
+    """The process answers (the container's HEALTHCHECK)."""
+    return Health()
+
+
+@router.get("/readyz", response_model=Readiness)
+async def readyz(engine: EngineDep, cache: CacheDep) -> Readiness:
+    """Ready to serve: the model is loaded. ``degraded`` (still 200, still serving) when the
+    shared cache is unreachable; the body says why."""
+    health = await run_in_threadpool(cache.health)
+    return Readiness(status="ready" if health.ok else "degraded",
+                     model_version=engine.model_version,
+                     cache=CacheStatus(backend=health.backend, ok=health.ok,
+                                       detail=health.detail))
+
+
+@router.get("/metrics", response_class=Response,
+            responses={200: {"content": {"text/plain": {}}}})
+async def metrics(metrics: MetricsDep) -> Response:
+    """Prometheus text exposition: requests, latency, cache hits/misses, engine stage times."""
+    return Response(metrics.render(), media_type=metrics.content_type)

@@ -1,0 +1,89 @@
+"""Pydantic models of every JSON request and response body, as the OpenAPI schema shows them."""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vector3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class FieldError(BaseModel):
+    """One invalid field of a request (FastAPI's validation error, without the input echoed)."""
+
+    loc: list[str | int] = Field(description="Where: e.g. ['query', 'resolution'].")
+    msg: str
+    type: str
+
+
+class ErrorBody(BaseModel):
+    """Every error response: the HTTP status, a stable code and a message saying what to change."""
+
+    status: int = Field(examples=[422])
+    error: str = Field(description="Stable machine-readable code.", examples=["invalid_input"])
+    message: str = Field(examples=["the cloud has 3 points; at least 16 are needed"])
+    detail: list[FieldError] | None = Field(None, description="Per-field problems (422 only).")
+
+
+class Bounds(BaseModel):
+    """Axis-aligned bounding box of a cloud, in the upload's coordinates and units."""
+
+    min: Vector3
+    max: Vector3
+
+
+class CloudInfo(BaseModel):
+    """A cached cloud: what GET /v1/clouds/{id} returns."""
+
+    id: str = Field(description="Content hash of the parsed points (sha256, hex).")
+    points: int = Field(description="Number of points.")
+    bounds: Bounds
+    model_version: str
+
+
+class CloudCreated(CloudInfo):
+    """The answer to an upload."""
+
+    encode_ms: float = Field(description="Time spent encoding; 0 when the cloud was cached.")
+    cached: bool = Field(description="True when this cloud was already encoded (not encoded "
+                                     "again).")
+
+
+class SdfRequest(BaseModel):
+    """Query points for POST /v1/clouds/{id}/sdf, in the upload's coordinates."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    points: list[Vector3] = Field(min_length=1, examples=[[[0.0, 0.0, 0.0], [0.5, 0.1, 0.2]]])
+
+
+class SdfResponse(BaseModel):
+    """Signed distances in the upload's units, negative inside, one per query point."""
+
+    count: int
+    sdf: list[float]
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class CacheStatus(BaseModel):
+    backend: Literal["memory", "redis"]
+    ok: bool
+    detail: str
+
+
+class Readiness(BaseModel):
+    """``degraded``: the service answers, but its shared cache (Redis) is unreachable, so ids
+    uploaded to other replicas are not found here and uploads stay on this replica."""
+
+    status: Literal["ready", "degraded"]
+    model_version: str
+    cache: CacheStatus
+
+
+def error_responses(*statuses: int) -> dict[int, dict]:
+    """OpenAPI ``responses`` entries for these error statuses, all with the ErrorBody schema."""
+    return {status: {"model": ErrorBody} for status in statuses}
