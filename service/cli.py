@@ -1,0 +1,131 @@
+"""The ``surfr`` command: reconstruct a cloud file into a mesh file, show the model card, serve.
+
+    surfr reconstruct examples/example.ply -o example.glb --resolution 128 --verbose
+    surfr info
+    surfr serve --host 0.0.0.0 --port 8000
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from service.errors import InputError
+
+log = logging.getLogger("surfr.cli")
+
+
+def _region(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not six numbers: {text!r}") from None
+    if len(values) != 6:
+        raise argparse.ArgumentTypeError(
+            f"need six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {len(values)}")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="surfr", description="Watertight meshes from raw, "
+                                     "unoriented point clouds (SurfR on CPU).")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    rec = commands.add_parser("reconstruct", help="mesh a point-cloud file")
+    rec.add_argument("input", type=Path, help="cloud file: .ply (ascii or binary), .xyz, .pts, .npy")
+    rec.add_argument("-o", "--output", type=Path, required=True,
+                     help="mesh file, format by extension: .glb, .ply, .obj, .stl")
+    rec.add_argument("--resolution", type=int, default=128,
+                     help="voxels along the largest side of the meshed box, 32..512 (default 128)")
+    rec.add_argument("--region", type=_region, default=None,
+                     metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+                     help="mesh only this box (the cloud's units) at its own resolution")
+    rec.add_argument("--threads", type=int, default=None,
+                     help="onnxruntime threads (default: all cores)")
+    rec.add_argument("--artifacts", type=Path, default=None,
+                     help="folder with encoder.onnx, decoder.onnx, model.json "
+                          "(default: the graphs shipped with the package)")
+    rec.add_argument("--verbose", action="store_true", help="log the time of each stage")
+
+    info = commands.add_parser("info", help="print the model card")
+    info.add_argument("--artifacts", type=Path, default=None)
+
+    serve = commands.add_parser("serve", help="run the HTTP API (uvicorn)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    return parser
+
+
+def reconstruct(args: argparse.Namespace) -> None:
+    from service.engine import Engine
+    from service.formats import CLOUD_FORMATS, MESH_FORMATS, format_from_name, read_cloud, write_mesh
+
+    in_format, out_format = format_from_name(args.input.name), format_from_name(args.output.name)
+    if in_format not in CLOUD_FORMATS:
+        raise InputError(f"{args.input} is not a point-cloud file: use .ply, .xyz, .pts or .npy")
+    if out_format not in MESH_FORMATS:
+        raise InputError(f"{args.output} is not a mesh file name: use .glb, .ply, .obj or .stl")
+    try:
+        data = args.input.read_bytes()
+    except OSError as error:
+        raise InputError(f"cannot read {args.input}: {error.strerror}") from error
+
+    start = time.perf_counter()
+    engine = Engine(artifacts=args.artifacts, threads=args.threads)
+    log.info("load graphs: %.3f s", time.perf_counter() - start)
+    start = time.perf_counter()
+    points = read_cloud(data, in_format)
+    log.info("read %d points: %.3f s", len(points), time.perf_counter() - start)
+    encoding = engine.encode(points)
+    log.info("encode: %.3f s", encoding.timings["encode"])
+    mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region)
+    for stage, seconds in mesh.timings.items():
+        log.info("%s: %.3f s", stage, seconds)
+    start = time.perf_counter()
+    out = write_mesh(mesh, out_format)
+    args.output.write_bytes(out)
+    log.info("write %s: %.3f s", out_format, time.perf_counter() - start)
+    log.info("%d vertices, %d faces, %d decoder queries -> %s", len(mesh.vertices),
+             len(mesh.faces), mesh.num_queries, args.output)
+
+
+def info(args: argparse.Namespace) -> None:
+    from service.engine import load_artifacts
+
+    card, _ = load_artifacts(args.artifacts)
+    print(json.dumps(card, indent=1))
+
+
+def serve(args: argparse.Namespace) -> None:
+    import uvicorn
+
+    from service.api.app import app
+
+    uvicorn.run(app, host=args.host, port=args.port)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``surfr``; returns the exit status (2: bad input, 1: broken model files)."""
+    from service.engine import ModelIntegrityError
+
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(format="%(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger("surfr").setLevel(
+        logging.INFO if getattr(args, "verbose", False) else logging.WARNING)
+    command = {"reconstruct": reconstruct, "info": info, "serve": serve}[args.command]
+    try:
+        command(args)
+    except InputError as error:
+        print(f"surfr: error: {error}", file=sys.stderr)
+        return 2
+    except ModelIntegrityError as error:
+        print(f"surfr: model artifacts: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
