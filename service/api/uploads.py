@@ -76,9 +76,13 @@ def _cloud_format(stated: str | None, filename: str) -> str:
         return fmt
     if filename:
         try:
-            return format_from_name(filename)
+            fmt = format_from_name(filename)
         except InputError as error:
             raise UnsupportedFormat(str(error)) from None
+        if fmt not in CLOUD_FORMATS:
+            raise UnsupportedFormat(f"{filename!r} is a mesh file; upload a point cloud: "
+                                    f"{', '.join(CLOUD_FORMATS)}")
+        return fmt
     raise UnsupportedFormat("say which format the body is in: ?format= one of "
                             f"{', '.join(CLOUD_FORMATS)}, or upload a multipart form whose "
                             f"{UPLOAD_FIELD!r} field has a file name with that extension")

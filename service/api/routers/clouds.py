@@ -14,7 +14,8 @@ from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Re
                                  bounds_of, cached_encoding, encode, encoding_bounds, mesh_format,
                                  mesh_response, parse_region)
 from service.api.metrics import Metrics
-from service.api.schemas import CloudCreated, CloudInfo, SdfResponse, error_responses
+from service.api.schemas import (CloudCreated, CloudInfo, SdfRequest, SdfResponse,
+                                 error_responses)
 from service.api.settings import Settings
 from service.api.uploads import UPLOAD_FIELD, content_id, read_cloud_upload, read_sdf_queries
 from service.cache import EncodingCache
@@ -72,7 +73,7 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
                         cached=cached)
 
 
-@router.get("/{cloud_id}", response_model=CloudInfo, responses=error_responses(404))
+@router.get("/{cloud_id}", response_model=CloudInfo, responses=error_responses(404, 422))
 async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep,
                      metrics: MetricsDep) -> CloudInfo:
     """What is cached under this id: point count, bounds (upload units), model version."""
@@ -82,7 +83,7 @@ async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep,
 
 
 @router.delete("/{cloud_id}", status_code=204, response_class=Response,
-               responses=error_responses(404))
+               responses=error_responses(404, 422))
 async def delete_cloud(cloud_id: str, cache: CacheDep) -> Response:
     """Forget a cloud's encoding (on every replica sharing the cache)."""
     removed = CLOUD_ID.match(cloud_id) and await run_in_threadpool(cache.delete, cloud_id)
@@ -109,7 +110,7 @@ async def mesh_cloud(cloud_id: str, engine: EngineDep, cache: CacheDep, jobs: Jo
 SDF_BODY = {
     "required": True,
     "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/SdfRequest"}},
+        "application/json": {"schema": SdfRequest.model_json_schema()},
         "application/octet-stream": {"schema": {
             "type": "string", "format": "binary",
             "description": "An NPY array [Q, 3] (np.save; pickles are refused)."}},
