@@ -99,8 +99,10 @@ class ScaleEncoder(nn.Module):
 class CrossScaleAttention(nn.Module):
     """One post-norm transformer encoder layer with one head over the S scale tokens of a query.
 
-    Hand-written (same weights as ``nn.TransformerEncoderLayer``, no dropout) because it exports to
-    a smaller, faster graph than the generic layer.
+    Hand-written (same algebra as ``nn.TransformerEncoderLayer``, no dropout) because it exports to
+    a smaller, faster graph than the generic layer. With S = 3 tokens the score and mix products are
+    written as broadcast multiply-and-sum, which onnxruntime runs faster than a batched MatMul of
+    Q tiny 3×3 products.
     """
 
     def __init__(self, dim: int, ffn_dim: int):
@@ -115,8 +117,9 @@ class CrossScaleAttention(nn.Module):
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens [N, S, D] → [N, S, D]."""
         q, k, v = self.qkv(tokens).chunk(3, dim=-1)
-        attention = torch.softmax(torch.bmm(q, k.transpose(1, 2)) * self.scale, dim=-1)
-        x = self.norm1(tokens + self.proj(torch.bmm(attention, v)))
+        scores = (q[:, :, None, :] * k[:, None, :, :]).sum(-1) * self.scale       # [N, S, S]
+        mixed = (torch.softmax(scores, dim=-1)[..., None] * v[:, None, :, :]).sum(2)  # [N, S, D]
+        x = self.norm1(tokens + self.proj(mixed))
         return self.norm2(x + self.ffn(x))
 
 

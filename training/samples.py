@@ -86,6 +86,7 @@ def make_sample(mesh: trimesh.Trimesh, rng: np.random.Generator, cfg: SampleConf
         "knn_index": np.stack([n.index for n in neighbours]).astype(np.int16),
         "knn_weight": np.stack([n.weight for n in neighbours]),
         "noise_sigma": np.float32(sigma), "views": np.int16(views),
+        "centre": norm.centre.astype(np.float32), "scale": np.float32(norm.scale),
     }
 
 
