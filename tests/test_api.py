@@ -216,7 +216,8 @@ def line(n: int) -> np.ndarray:
 
 BAD_UPLOADS = {
     # name: (status, error code, request kwargs for client.post("/v1/clouds", ...))
-    "malformed ply": (400, "malformed_file", dict(params={"format": "ply"}, content=b"ply\nrubbish")),
+    "malformed ply": (400, "malformed_file",
+                      dict(params={"format": "ply"}, content=b"ply\nrubbish")),
     "truncated binary ply": (400, "malformed_file",
                              dict(params={"format": "ply"}, content=truncated_binary_ply())),
     "not npy": (400, "malformed_file", dict(params={"format": "npy"}, content=b"\x93NUMPY junk")),
@@ -348,7 +349,8 @@ def test_metrics_count_requests_cache_and_stages(client, cloud_id):
     client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 32})
     client.get(f"/v1/clouds/{'0' * 64}/mesh")
     text = client.get("/metrics").text
-    assert 'surfr_requests_total{method="GET",route="/v1/clouds/{cloud_id}/mesh",status="200"}' in text
+    route = "/v1/clouds/{cloud_id}/mesh"
+    assert f'surfr_requests_total{{method="GET",route="{route}",status="200"}}' in text
     assert 'surfr_cache_hits_total{operation="mesh"}' in text
     assert 'surfr_cache_misses_total{operation="mesh"}' in text
     assert 'surfr_stage_seconds_count{stage="decode"}' in text

@@ -1,1 +1,1 @@
-"""The HTTP service: FastAPI app (``service.api.app``), routers, schemas, errors, metrics, settings."""
+"""The HTTP service: the FastAPI app (``service.api.app``) and its parts."""

@@ -1,4 +1,4 @@
-"""The FastAPI application: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
+"""The FastAPI app: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
 
 The lifespan loads the engine (both ONNX graphs, hash-checked) once per process and opens the
 encoding cache: Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
@@ -21,6 +21,7 @@ from service.cache import EncodingCache, MemoryCache, RedisCache
 from service.engine import Engine
 
 log = logging.getLogger("surfr.api")
+LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
 
 DESCRIPTION = """Watertight meshes from raw, unoriented point clouds (SurfR, CPU, onnxruntime).
 
@@ -45,6 +46,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if not logging.getLogger().handlers:  # uvicorn configures only its own loggers
+            logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
         engine = Engine(settings.artifacts, threads=settings.threads)
         cache = build_cache(settings, engine.model_version)
         app.state.engine, app.state.cache = engine, cache
@@ -78,7 +81,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def serve(host: str = "127.0.0.1", port: int = 8000, settings: Settings | None = None) -> None:
     """Run the service in this process (what ``surfr serve`` calls)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     uvicorn.run(create_app(settings), host=host, port=port)
 
 

@@ -26,7 +26,8 @@ Resolution = Annotated[int, Query(
     ge=MIN_RESOLUTION, le=MAX_RESOLUTION,
     description="Voxels along the largest side of the cloud's (or the region's) bounding box.")]
 MeshFormat = Annotated[str, Query(
-    description=f"Mesh file format: {', '.join(MESH_MEDIA_TYPES)}.")]
+    description=f"Mesh file format: {', '.join(MESH_MEDIA_TYPES)} (415 for any other).",
+    json_schema_extra={"enum": list(MESH_MEDIA_TYPES)})]
 Region = Annotated[str | None, Query(
     description="Mesh only this box: xmin,ymin,zmin,xmax,ymax,zmax in the upload's units; it "
                 "must overlap the cloud.", examples=["-0.5,-0.5,-0.5,0.5,0.5,0.5"])]

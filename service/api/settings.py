@@ -1,6 +1,6 @@
 """Service settings, read from the environment (prefix ``SURFR_``) by pydantic-settings.
 
-Example: ``SURFR_REDIS_URL=redis://redis:6379/0 SURFR_MAX_POINTS=500000 uvicorn service.api.app:app``.
+Example: ``SURFR_REDIS_URL=redis://redis:6379/0 uvicorn service.api.app:app``.
 """
 from __future__ import annotations
 

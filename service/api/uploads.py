@@ -9,8 +9,10 @@ from __future__ import annotations
 import hashlib
 import io
 
+from typing import Annotated
+
 import numpy as np
-from fastapi import Request
+from fastapi import Query, Request
 from pydantic import TypeAdapter, ValidationError
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -25,6 +27,11 @@ from service.formats import CLOUD_FORMATS, format_from_name, read_cloud
 
 UPLOAD_FIELD = "file"
 """Name of the multipart field that carries the cloud."""
+
+CloudFormat = Annotated[str | None, Query(
+    description=f"Format of the cloud: {', '.join(CLOUD_FORMATS)} (415 for any other); needed "
+                "for a raw body, optional for a multipart upload whose file name says it.",
+    json_schema_extra={"enum": list(CLOUD_FORMATS)})]
 
 NPY_MEDIA_TYPES = ("application/octet-stream", "application/x-npy")
 
@@ -130,7 +137,8 @@ async def read_sdf_queries(request: Request, settings: Settings) -> np.ndarray:
         try:
             array = np.load(io.BytesIO(body), allow_pickle=False)
         except (ValueError, OSError, EOFError) as error:
-            raise MalformedFile(f"not a readable NPY array (pickles are refused): {error}") from None
+            raise MalformedFile(f"not a readable NPY array (pickles are refused): {error}"
+                                ) from None
         if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number):
             raise InputError(f"the query array must be numeric with shape [Q, 3], not "
                              f"{array.dtype} {list(array.shape)}")

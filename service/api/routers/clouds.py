@@ -3,24 +3,25 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.dependencies import get_cache, get_engine, get_jobs, get_metrics, get_settings
 from service.api.errors import UnknownCloud
 from service.api.jobs import JobRunner
-from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Region, Resolution,
-                                 bounds_of, cached_encoding, encode, encoding_bounds, mesh_format,
-                                 mesh_response, parse_region)
+from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Region,
+                                        Resolution, bounds_of, cached_encoding, encode,
+                                        encoding_bounds, mesh_format, mesh_response,
+                                        parse_region)
 from service.api.metrics import Metrics
 from service.api.schemas import (CloudCreated, CloudInfo, SdfRequest, SdfResponse,
                                  error_responses)
 from service.api.settings import Settings
-from service.api.uploads import UPLOAD_FIELD, content_id, read_cloud_upload, read_sdf_queries
+from service.api.uploads import (UPLOAD_FIELD, CloudFormat, content_id, read_cloud_upload,
+                                 read_sdf_queries)
 from service.cache import EncodingCache
 from service.engine import Engine
-from service.formats import CLOUD_FORMATS
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 
@@ -43,10 +44,6 @@ CLOUD_BODY = {
                                                                "with ?format=."}},
     },
 }
-
-CloudFormat = Annotated[str | None, Query(
-    description=f"Format of the cloud: {', '.join(CLOUD_FORMATS)}; needed for a raw body, "
-                "optional for a multipart upload with a file name.")]
 
 
 @router.post("", status_code=201, response_model=CloudCreated,

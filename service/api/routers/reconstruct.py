@@ -1,24 +1,18 @@
 """/v1/reconstruct: upload and mesh in one request."""
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.mesh_endpoints import (MESH_RESPONSES, MeshFormat, Region, Resolution, encode,
-                                 mesh_format, mesh_response, parse_region)
+from service.api.mesh_endpoints import (MESH_RESPONSES, MeshFormat, Region, Resolution,
+                                        encode, mesh_format, mesh_response, parse_region)
 from service.api.routers.clouds import (CLOUD_BODY, CacheDep, EngineDep, JobsDep, MetricsDep,
                                         SettingsDep)
 from service.api.schemas import error_responses
-from service.api.uploads import content_id, read_cloud_upload
-from service.formats import CLOUD_FORMATS
+from service.api.uploads import CloudFormat, content_id, read_cloud_upload
 
 router = APIRouter(prefix="/v1", tags=["reconstruct"])
-
-InputFormat = Annotated[str | None, Query(
-    description=f"Format of the cloud: {', '.join(CLOUD_FORMATS)}; needed for a raw body.")]
 
 
 @router.post("/reconstruct", response_class=Response, openapi_extra={"requestBody": CLOUD_BODY},
@@ -26,7 +20,7 @@ InputFormat = Annotated[str | None, Query(
 async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep,
                       cache: CacheDep, jobs: JobsDep, metrics: MetricsDep,
                       resolution: Resolution = 128, format: MeshFormat = "glb",
-                      region: Region = None, input_format: InputFormat = None) -> Response:
+                      region: Region = None, input_format: CloudFormat = None) -> Response:
     """One shot: upload a cloud and get its mesh. The encoding is cached as an upload's would
     be (its id is in the ``X-Cloud-Id`` header), so later re-meshes skip the encoder."""
     fmt = mesh_format(format)
