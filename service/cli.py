@@ -61,7 +61,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def reconstruct(args: argparse.Namespace) -> None:
     from service.engine import Engine
-    from service.formats import CLOUD_FORMATS, MESH_FORMATS, format_from_name, read_cloud, write_mesh
+    from service.formats import (
+        CLOUD_FORMATS,
+        MESH_FORMATS,
+        format_from_name,
+        read_cloud,
+        write_mesh,
+    )
 
     in_format, out_format = format_from_name(args.input.name), format_from_name(args.output.name)
     if in_format not in CLOUD_FORMATS:

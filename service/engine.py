@@ -74,7 +74,7 @@ class Encoding:
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, data: bytes) -> "Encoding":
+    def from_bytes(cls, data: bytes) -> Encoding:
         """The encoding ``to_bytes`` wrote; InputError for anything else."""
         try:
             with np.load(io.BytesIO(data), allow_pickle=False) as archive:
@@ -288,28 +288,18 @@ class Engine:
             lo, hi = parse_region(region)
             corners = encoding.normalisation.to_model(np.stack([lo, hi])).astype(np.float64)
             grid = meshing.region_grid(encoding.points, corners[0], corners[1], resolution)
-        known = meshing.near_voxels(grid, encoding.points)
-        queries = grid.positions(np.flatnonzero(known))
         timings["grid"] = time.perf_counter() - start
-
-        known_sdf = self._model_sdf(encoding, queries, timings)
-
+        model_vertices, faces, num_queries = meshing.mesh_near_points(
+            grid, encoding.points, lambda queries: self._model_sdf(encoding, queries, timings),
+            border_outside=region is None, timings=timings)
         start = time.perf_counter()
-        known_sign = np.zeros(grid.shape, dtype=np.int8)
-        known_sign[known] = np.where(known_sdf < 0, -1, 1)
-        sign = meshing.propagate_signs(known, known_sign, border_outside=region is None)
-        values = meshing.sdf_grid(grid, known, known_sdf, sign)
-        timings["sign_propagation"] = time.perf_counter() - start
-
-        start = time.perf_counter()
-        model_vertices, faces = meshing.marching_cubes(grid, values)
         vertices = encoding.normalisation.to_input(model_vertices)
-        timings["marching_cubes"] = time.perf_counter() - start
+        timings["marching_cubes"] += time.perf_counter() - start
         timings["total"] = sum(timings.values())
-        log.debug("meshed at %d: %d queries, %d faces, %s", resolution, len(queries), len(faces),
+        log.debug("meshed at %d: %d queries, %d faces, %s", resolution, num_queries, len(faces),
                   {k: round(v, 3) for k, v in timings.items()})
         return MeshResult(vertices=vertices, faces=faces, timings=timings,
-                          num_queries=len(queries))
+                          num_queries=num_queries)
 
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray,
                    timings: dict[str, float]) -> np.ndarray:

@@ -106,7 +106,7 @@ def _read_text(data: bytes, fmt: str) -> np.ndarray:
                          f"{error}") from error
 
 
-def write_mesh(mesh: "MeshResult", fmt: str) -> bytes:
+def write_mesh(mesh: MeshResult, fmt: str) -> bytes:
     """The mesh as a file's bytes in ``fmt`` (glb, ply, obj or stl)."""
     if fmt not in MESH_FORMATS:
         raise InputError(f"cannot write meshes as {fmt!r}: use one of {', '.join(MESH_FORMATS)}")

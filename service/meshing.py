@@ -4,13 +4,16 @@ DESIGN.md §5 (after Points2Surf's ``sdf.py``). Everything here works in the *mo
 ``service.features``) on a regular grid of sample points ("voxels"); the engine evaluates the
 decoder at the voxels this module selects, and maps the mesh back to the input frame.
 
-Only the voxels near the input points are evaluated (the surface passes through the points); every
-other voxel gets a sign from its evaluated neighbours and a magnitude of one voxel, so marching
-cubes places triangles only at evaluated zero crossings, or halfway between two unknown voxels
-where the propagated signs meet.
+Only voxels near the input points are evaluated (the surface passes through the points): the
+points' voxels dilated by 3³, and the few beside them that sign propagation cannot decide. Every
+other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes places
+triangles at evaluated zero crossings, or halfway between two unknown voxels where the propagated
+signs meet (across a hole in the band).
 """
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +40,9 @@ SIGN_FILTER_THRESHOLD = 13
 around it when that sum's magnitude is at least 13 (of 125)."""
 
 FAR_FIELD_FACTOR = 2
-"""Voxels per side of the coarse cells in which the far field's nearest seed is found."""
+"""Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
+ring is two voxels deep and the band at least three, so a cell beside the band never holds voxels
+assigned on both of its sides."""
 
 
 @dataclass(frozen=True)
@@ -137,78 +142,108 @@ def near_voxels(grid: Grid, points: np.ndarray) -> np.ndarray:
     return known
 
 
-def propagate_signs(known: np.ndarray, known_sign: np.ndarray, border_outside: bool) -> np.ndarray:
-    """Inside (-1) / outside (+1) for every voxel, from the signs of the evaluated voxels.
+def box_filter_pass(known: np.ndarray, known_sign: np.ndarray,
+                    border_outside: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Points2Surf's first pass of sign propagation, and the voxels it leaves undecided.
 
-    ``known`` is the boolean grid of evaluated voxels and ``known_sign`` an int8 grid holding their
-    signs (±1; anything elsewhere). ``border_outside`` makes the grid's border outside (the whole
-    cloud's grid; not a region's, whose border may cut through the solid).
-
-    Points2Surf repeats its 5³ box filter (take the sign where |sum| ≥ 13) until nothing changes:
-    fronts start at the evaluated band and the border and advance two voxels per pass, so each
-    voxel ends with the sign of the front that reaches it first, i.e. of its nearest assigned
-    voxel. This computes the same thing without the passes (≈ N/4 full-grid filters, seconds at
-    N = 128): one pass of the filter assigns the ring within two voxels of the band exactly as
-    Points2Surf's first pass does, and every voxel beyond the ring takes the sign of its nearest
-    assigned voxel, found by one Euclidean distance transform on cells of ``FAR_FIELD_FACTOR``³
-    voxels (each cell carrying the majority sign of the ring voxels in it; the ring is two voxels
-    deep and the band at least three, so a cell next to the band never holds both sides).
-
-    Why not connected components of the unknown region (one sign per component, by vote): it is
-    faster still, but scans leave holes in the band where no point was seen; a single hole joins
-    the inside to the outside and the whole interior turns outside. Nearest-front signs, like
-    Points2Surf's, close such a hole where the two fronts meet.
+    ``known`` is the boolean grid of evaluated voxels, ``known_sign`` an int8 grid of their signs
+    (±1; anything elsewhere); ``border_outside`` makes the grid border outside (the whole cloud's
+    grid, not a region's, whose border may cut through the solid). Returns ``sign`` (int8: ±1 on
+    evaluated voxels, the border and the ring of unknown voxels whose 5³ box sum of signs has
+    magnitude ≥ 13; 0 elsewhere) and ``undecided``: unknown voxels that see evaluated voxels in
+    their box but no clear majority (|sum| in 1..12), where the band has a gap or the decoder
+    disagrees with itself.
     """
     seed = np.where(known, known_sign, 0).astype(np.float32)
+    fixed = known.copy()
     if border_outside:
         border = np.ones(known.shape, dtype=bool)
         border[1:-1, 1:-1, 1:-1] = False
-        seed[border] = 1.0
-    else:
-        border = np.zeros(known.shape, dtype=bool)
-    box_mean = ndimage.uniform_filter(seed, size=SIGN_FILTER_SIZE, mode="constant", cval=0.0)
-    threshold = SIGN_FILTER_THRESHOLD / SIGN_FILTER_SIZE ** 3 - 1e-6
-    ring = ~known & ~border & (np.abs(box_mean) >= threshold)
-    sign = np.where(box_mean >= 0, 1, -1).astype(np.int8)
-    sign[known | border] = np.where(seed[known | border] >= 0, 1, -1)
-    assigned = known | border | ring
+        seed[border & ~known] = 1.0
+        fixed |= border
+    box_sum = ndimage.uniform_filter(seed, size=SIGN_FILTER_SIZE, mode="constant")
+    box_sum *= SIGN_FILTER_SIZE ** 3
+    votes = np.rint(box_sum).astype(np.int16)
+    ring = ~fixed & (np.abs(votes) >= SIGN_FILTER_THRESHOLD)
+    sign = np.zeros(known.shape, dtype=np.int8)
+    sign[fixed] = np.where(seed[fixed] < 0, -1, 1)
+    sign[ring] = np.where(votes[ring] < 0, -1, 1)
+    undecided = ~fixed & ~ring & (votes != 0)
+    return sign, undecided
 
-    far_sign = _nearest_cell_sign(assigned, np.where(ring | border, sign, 0), FAR_FIELD_FACTOR)
-    return np.where(assigned, sign, far_sign).astype(np.int8)
 
+def fill_by_nearest_front(sign: np.ndarray) -> np.ndarray:
+    """``sign`` with every 0 replaced by the sign of the nearest assigned voxels.
 
-def _nearest_cell_sign(assigned: np.ndarray, front_sign: np.ndarray, factor: int) -> np.ndarray:
-    """Sign of the nearest cell holding front voxels, per voxel (cells of ``factor``³ voxels).
-
-    ``front_sign`` is ±1 on the front (the outermost assigned voxels) and 0 elsewhere; a cell's
-    sign is the sign of the sum over its front voxels (ties outside). Voxels in cells without any
-    assigned voxel reached nowhere: every voxel is outside when nothing is assigned at all.
+    The nearest assigned voxel is found on cells of ``FAR_FIELD_FACTOR``³ voxels (one Euclidean
+    distance transform; each cell holding assigned voxels carries the sign of their sum, ties
+    outside). Every voxel is outside when nothing is assigned at all.
     """
-    shape = np.array(assigned.shape)
-    cells = -(-shape // factor)
-    padded = np.zeros(cells * factor, dtype=np.int32)
-    padded[:shape[0], :shape[1], :shape[2]] = front_sign
-    blocks = padded.reshape(cells[0], factor, cells[1], factor, cells[2], factor)
-    votes = blocks.sum(axis=(1, 3, 5))
-    has_front = np.zeros(cells * factor, dtype=bool)
-    has_front[:shape[0], :shape[1], :shape[2]] = front_sign != 0
-    seeded = has_front.reshape(blocks.shape).any(axis=(1, 3, 5))
+    shape = np.array(sign.shape)
+    cells = -(-shape // FAR_FIELD_FACTOR)
+    padded = np.zeros(cells * FAR_FIELD_FACTOR, dtype=np.int16)
+    padded[:shape[0], :shape[1], :shape[2]] = sign
+    blocks = padded.reshape(cells[0], FAR_FIELD_FACTOR, cells[1], FAR_FIELD_FACTOR,
+                            cells[2], FAR_FIELD_FACTOR)
+    votes = blocks.sum(axis=(1, 3, 5), dtype=np.int32)
+    seeded = (blocks != 0).any(axis=(1, 3, 5))
     if not seeded.any():
-        return np.ones(assigned.shape, dtype=np.int8)
-    cell_sign = np.where(votes >= 0, 1, -1).astype(np.int8)
+        return np.where(sign == 0, 1, sign).astype(np.int8)
+    cell_sign = np.where(votes < 0, -1, 1).astype(np.int8)
     nearest = ndimage.distance_transform_edt(~seeded, return_distances=False, return_indices=True)
     cell_sign = cell_sign[tuple(nearest)]
-    index = [np.arange(n) // factor for n in assigned.shape]
-    return cell_sign[np.ix_(*index)]
+    far = cell_sign[np.ix_(*[np.arange(n) // FAR_FIELD_FACTOR for n in sign.shape])]
+    return np.where(sign == 0, far, sign).astype(np.int8)
 
 
-def sdf_grid(grid: Grid, known: np.ndarray, known_sdf: np.ndarray, sign: np.ndarray) -> np.ndarray:
-    """The float32 grid marching cubes runs on: the decoder's SDF where evaluated, ±one voxel
-    (the propagated sign) elsewhere. ``known_sdf`` lists the evaluated values in row-major order
-    of ``known``'s True voxels (model units)."""
-    values = (sign * np.float32(grid.voxel)).astype(np.float32)
-    values[known] = known_sdf
-    return values
+def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], np.ndarray],
+              border_outside: bool, timings: dict[str, float]) -> tuple[np.ndarray, int]:
+    """The float32 grid marching cubes runs on, and how many voxels were evaluated.
+
+    Values are the decoder's SDF (model units) at the voxels near ``points`` (model frame) and
+    at the undecided voxels of the box filter, ±one voxel (the propagated sign) elsewhere.
+    ``evaluate`` maps model-frame float32 queries [M, 3] to their SDF [M] (negative inside) and
+    accounts for its own time; this adds "grid" and "sign_propagation" to ``timings``.
+
+    Sign propagation. Points2Surf repeats its 5³ box filter (assign the sign where |sum| ≥ 13)
+    until nothing changes: fronts start at the evaluated band and the border and advance two
+    voxels per pass, so each voxel ends with the sign of the front that reaches it first, that
+    of its nearest assigned voxel. Here one pass of that filter assigns the ring within two voxels
+    of the band exactly as Points2Surf's first pass does; the few voxels it leaves undecided next
+    to the band are asked of the decoder (they are near the points too) instead of being settled
+    by later passes; every other voxel takes the sign of its nearest assigned voxel
+    (``fill_by_nearest_front``). That replaces ≈ N/4 full-grid filter passes (seconds at N = 128)
+    by one pass and one distance transform on 8× fewer cells.
+
+    Why not connected components of the unknown region, one sign per component by vote: faster
+    still, but scans leave holes in the band where no point was seen, and one hole joins the
+    inside to the outside so that the whole interior turns outside. Nearest-front signs, like
+    Points2Surf's, close such a hole where the two fronts meet.
+    """
+    start = time.perf_counter()
+    known = near_voxels(grid, points)
+    known_index = np.flatnonzero(known)
+    timings["grid"] = timings.get("grid", 0.0) + time.perf_counter() - start
+
+    values = np.full(grid.shape, np.nan, dtype=np.float32)
+    values.flat[known_index] = evaluate(grid.positions(known_index))
+
+    start = time.perf_counter()
+    known_sign = np.where(values < 0, -1, 1).astype(np.int8)
+    sign, undecided = box_filter_pass(known, known_sign, border_outside)
+    undecided_index = np.flatnonzero(undecided)
+    timings["sign_propagation"] = time.perf_counter() - start
+    if len(undecided_index):
+        undecided_sdf = np.asarray(evaluate(grid.positions(undecided_index)), dtype=np.float32)
+        values.flat[undecided_index] = undecided_sdf
+        sign.flat[undecided_index] = np.where(undecided_sdf < 0, -1, 1)
+
+    start = time.perf_counter()
+    sign = fill_by_nearest_front(sign)
+    unknown = np.isnan(values)
+    values[unknown] = sign[unknown] * np.float32(grid.voxel)
+    timings["sign_propagation"] += time.perf_counter() - start
+    return values, len(known_index) + len(undecided_index)
 
 
 def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -226,3 +261,15 @@ def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarr
                                                    spacing=(grid.voxel,) * 3,
                                                    allow_degenerate=False)
     return vertices.astype(np.float64) + grid.origin, faces.astype(np.int64)
+
+
+def mesh_near_points(grid: Grid, points: np.ndarray,
+                     evaluate: Callable[[np.ndarray], np.ndarray], border_outside: bool,
+                     timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray, int]:
+    """The whole meshing of DESIGN §5 on ``grid`` (see ``sign_grid``): model-frame vertices,
+    faces, and the number of voxels evaluated; adds "marching_cubes" to ``timings``."""
+    values, num_queries = sign_grid(grid, points, evaluate, border_outside, timings)
+    start = time.perf_counter()
+    vertices, faces = marching_cubes(grid, values)
+    timings["marching_cubes"] = time.perf_counter() - start
+    return vertices, faces, num_queries

@@ -1,0 +1,214 @@
+"""The engine with the shipped graphs: reconstruction quality on synthetic shapes, frames and
+units, resolution, regions, encodings as bytes, every refused input, refused graphs."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from conftest import REPO, chamfer_distance, largest_component
+
+from service.engine import Encoding, Engine, ModelIntegrityError
+from service.errors import InputError
+
+QUALITY_RESOLUTION = 64
+
+
+@pytest.fixture(scope="module")
+def sphere_encoding(engine, sphere) -> Encoding:
+    return engine.encode(sphere.points)
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh_32(engine, sphere_encoding):
+    return engine.mesh(sphere_encoding, 32)
+
+
+@pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
+def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, request):
+    shape = request.getfixturevalue(shape_name)
+    result = engine.mesh(engine.encode(shape.points), QUALITY_RESOLUTION)
+    mesh = result.to_trimesh()
+    assert mesh.is_watertight  # a closed sign grid with the border outside
+    assert mesh.volume > 0  # outward normals
+    voxel = 1.0 / QUALITY_RESOLUTION  # the shapes have largest side 1
+    floor = chamfer_distance(shape.mesh, shape.mesh, seed=1)  # sampling alone, ≈ 0.012
+    chamfer = chamfer_distance(mesh, shape.mesh)
+    # Threshold: the sampling floor plus one voxel. The paper reaches CD 0.015 at 128 on Famous
+    # (floor included), scans of far harder shapes; clean samples of these primitives at 64
+    # should be off by well under a voxel on average, and a wrong sign anywhere in the band
+    # (extra sheets, a filled hole) costs more than a voxel.
+    assert chamfer < floor + voxel, f"{shape.name}: CD {chamfer:.4f}, floor {floor:.4f}"
+    assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives
+
+
+def test_scaled_and_shifted_cloud_gives_the_scaled_and_shifted_mesh(engine, sphere,
+                                                                    sphere_mesh_32):
+    scale, shift = 2.5, np.array([10.0, -3.0, 7.0])
+    moved = engine.mesh(engine.encode(sphere.points * scale + shift), 32)
+    np.testing.assert_array_equal(moved.faces, sphere_mesh_32.faces)
+    np.testing.assert_allclose(moved.vertices, sphere_mesh_32.vertices * scale + shift,
+                               rtol=0, atol=1e-9 * scale)
+
+
+def test_sdf_is_in_input_units_and_frame(engine, sphere, sphere_encoding):
+    scale, shift = 2.5, np.array([10.0, -3.0, 7.0])
+    moved = engine.encode(sphere.points * scale + shift)
+    queries = np.random.default_rng(0).uniform(-0.6, 0.6, (300, 3))
+    original = engine.sdf(sphere_encoding, queries)
+    assert original.shape == (300,) and original.dtype == np.float64
+    np.testing.assert_allclose(engine.sdf(moved, queries * scale + shift), original * scale,
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_sdf_is_negative_inside_positive_outside(engine, sphere_encoding):
+    sdf = engine.sdf(sphere_encoding, np.array([[0.0, 0.0, 0.0], [0.45, 0.45, 0.45]]))
+    assert sdf[0] < 0 < sdf[1]
+
+
+def test_higher_resolution_gives_more_detail(engine, sphere_encoding, sphere_mesh_32):
+    fine = engine.mesh(sphere_encoding, 64)
+    assert len(fine.faces) > 2.5 * len(sphere_mesh_32.faces)  # surface area in voxels: ×4
+    assert fine.num_queries > 2.5 * sphere_mesh_32.num_queries
+
+    def median_edge(result):
+        return np.median(result.to_trimesh().edges_unique_length)
+
+    assert 0.4 < median_edge(fine) / median_edge(sphere_mesh_32) < 0.6  # half the voxel
+
+
+def test_region_meshes_only_that_region_at_its_own_resolution(engine, sphere_encoding,
+                                                              sphere_mesh_32):
+    lo, hi = np.array([-0.3, -0.3, 0.2]), np.array([0.3, 0.3, 0.6])
+    region = engine.mesh(sphere_encoding, 32, region=(*lo, *hi))
+    assert len(region.faces) > 0
+    clipped_hi = np.minimum(hi, 0.5 + 0.05)  # the cloud's box grown by 5%
+    voxel = (clipped_hi - lo).max() / 32
+    assert np.all(region.vertices >= lo - voxel) and np.all(region.vertices <= clipped_hi + voxel)
+    edge = np.median(region.to_trimesh().edges_unique_length)
+    assert edge < 0.8 * np.median(sphere_mesh_32.to_trimesh().edges_unique_length)
+    # The part of the sphere in the box: its cap, within a voxel of the true radius.
+    assert np.median(np.abs(np.linalg.norm(region.vertices, axis=1) - 0.5)) < voxel
+
+
+def test_timings_of_every_stage(sphere_encoding, sphere_mesh_32):
+    assert sphere_encoding.timings["encode"] > 0
+    assert {"grid", "knn", "decode", "sign_propagation", "marching_cubes",
+            "total"} <= set(sphere_mesh_32.timings)
+    assert sphere_mesh_32.num_queries > 0
+
+
+def test_encoding_round_trips_through_bytes(engine, sphere_encoding, sphere_mesh_32):
+    data = sphere_encoding.to_bytes()
+    assert sphere_encoding.nbytes <= len(data) < sphere_encoding.nbytes + 10_000
+    restored = Encoding.from_bytes(data)
+    assert restored.model_version == engine.model_version
+    np.testing.assert_array_equal(restored.points, sphere_encoding.points)
+    again = engine.mesh(restored, 32)
+    np.testing.assert_array_equal(again.faces, sphere_mesh_32.faces)
+    np.testing.assert_array_equal(again.vertices, sphere_mesh_32.vertices)
+
+
+@pytest.mark.parametrize("corrupt", [b"", b"not an encoding", "truncated", "flipped"])
+def test_corrupt_encoding_bytes_are_refused(sphere_encoding, corrupt):
+    data = sphere_encoding.to_bytes()
+    if corrupt == "truncated":
+        corrupt = data[: len(data) // 2]
+    elif corrupt == "flipped":
+        corrupt = bytearray(data)
+        corrupt[100:140] = b"\xff" * 40
+        corrupt = bytes(corrupt)
+    with pytest.raises(InputError):
+        Encoding.from_bytes(corrupt)
+
+
+def test_encoding_of_another_model_version_is_refused(engine, sphere_encoding):
+    stale = Encoding(sphere_encoding.points, sphere_encoding.normalisation,
+                     sphere_encoding.point_features, sphere_encoding.cell_features, "0-old")
+    with pytest.raises(InputError, match="encode the cloud again"):
+        engine.mesh(stale, 32)
+
+
+def bad_clouds() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    good = rng.normal(size=(100, 3))
+    with_nan, with_inf = good.copy(), good.copy()
+    with_nan[7, 1] = np.nan
+    with_inf[3, 2] = np.inf
+    line = np.linspace(0, 1, 50)[:, None] * np.array([[1.0, 2.0, -0.5]]) + [3.0, 1.0, 2.0]
+    return {"15 points": good[:15], "NaN": with_nan, "inf": with_inf,
+            "zero extent": np.tile([[1.0, 2.0, 3.0]], (40, 1)), "collinear": line,
+            "two columns": good[:, :2], "text": np.array([["a", "b", "c"]] * 20)}
+
+
+@pytest.mark.parametrize("name", list(bad_clouds()))
+def test_bad_clouds_are_refused(engine, name):
+    with pytest.raises(InputError):
+        engine.encode(bad_clouds()[name])
+
+
+def test_sixteen_points_and_flat_clouds_are_accepted(engine):
+    rng = np.random.default_rng(1)
+    engine.encode(rng.normal(size=(16, 3)))
+    flat = np.column_stack([rng.uniform(size=(200, 2)), np.zeros(200)])
+    engine.encode(flat)  # a planar scan has a surface
+
+
+@pytest.mark.parametrize("resolution", [31, 513])
+def test_resolution_out_of_range_is_refused(engine, sphere_encoding, resolution):
+    with pytest.raises(InputError, match="resolution"):
+        engine.mesh(sphere_encoding, resolution)
+
+
+@pytest.mark.parametrize("region", [
+    (2.0, 2.0, 2.0, 3.0, 3.0, 3.0),     # beyond the cloud
+    (-0.1, -0.1, -0.1, 0.1, 0.1, 0.1),  # inside the sphere: none of its points
+    (0.0, 0.0, 0.0, 0.1, 0.1),          # five numbers
+    (0.3, 0.0, 0.0, 0.1, 0.1, 0.1),     # xmax < xmin
+    (0.0, 0.0, 0.0, np.nan, 0.1, 0.1),
+])
+def test_bad_regions_are_refused(engine, sphere_encoding, region):
+    with pytest.raises(InputError, match="region"):
+        engine.mesh(sphere_encoding, 32, region=region)
+
+
+def test_bad_sdf_queries_are_refused(engine, sphere_encoding):
+    with pytest.raises(InputError):
+        engine.sdf(sphere_encoding, np.array([[0.0, np.nan, 0.0]]))
+    with pytest.raises(InputError):
+        engine.sdf(sphere_encoding, np.zeros((4, 2)))
+
+
+@pytest.fixture
+def artifacts_copy(tmp_path):
+    for name in ("encoder.onnx", "decoder.onnx", "model.json"):
+        shutil.copy(REPO / "model_artifacts" / name, tmp_path / name)
+    return tmp_path
+
+
+def test_copied_artifacts_load(artifacts_copy):
+    assert Engine(artifacts=artifacts_copy).model_version == Engine().model_version
+
+
+@pytest.mark.parametrize("graph", ["encoder.onnx", "decoder.onnx"])
+def test_tampered_graph_is_refused(artifacts_copy, graph):
+    path = artifacts_copy / graph
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(ModelIntegrityError, match="sha256"):
+        Engine(artifacts=artifacts_copy)
+
+
+def test_missing_graph_is_refused(artifacts_copy):
+    (artifacts_copy / "decoder.onnx").unlink()
+    with pytest.raises(ModelIntegrityError, match="missing"):
+        Engine(artifacts=artifacts_copy)
+
+
+def test_engine_finds_the_graphs_as_package_data():
+    import importlib.resources
+
+    root = importlib.resources.files("model_artifacts")
+    assert (root / "encoder.onnx").is_file() and (root / "decoder.onnx").is_file()
+    assert Engine().model_card["graphs"]["decoder"]["file"] == "decoder.onnx"
