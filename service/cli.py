@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     rec = commands.add_parser("reconstruct", help="mesh a point-cloud file")
-    rec.add_argument("input", type=Path, help="cloud file: .ply (ascii or binary), .xyz, .pts, .npy")
+    rec.add_argument("input", type=Path,
+                     help="cloud file: .ply (ascii or binary), .xyz, .pts, .npy")
     rec.add_argument("-o", "--output", type=Path, required=True,
                      help="mesh file, format by extension: .glb, .ply, .obj, .stl")
     rec.add_argument("--resolution", type=int, default=128,

@@ -80,8 +80,10 @@ def _read_npy(data: bytes) -> np.ndarray:
         raise InputError(f"not a readable .npy file: {error}") from error
     except (OSError, EOFError) as error:
         raise InputError(f"not a readable .npy file: {error}") from error
-    if not isinstance(array, np.ndarray) or array.dtype.kind not in "iuf":
-        raise InputError(f"the .npy array must be numeric, got dtype {getattr(array, 'dtype', '?')}")
+    if not isinstance(array, np.ndarray):
+        raise InputError("not a .npy file (an .npz archive?): save one array with numpy.save")
+    if array.dtype.kind not in "iuf":
+        raise InputError(f"the .npy array must be numeric, got dtype {array.dtype}")
     if array.ndim != 2 or array.shape[1] < 3:
         raise InputError(f"the .npy array must have shape [P, 3] (extra columns are ignored), "
                          f"got {array.shape}")
