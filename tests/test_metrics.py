@@ -82,3 +82,21 @@ def test_empty_or_broken_reconstruction_is_a_failure(ground_truth, vertices, fac
     scores = score_mesh(vertices, faces, ground_truth)
     assert scores.failed and scores.failure
     assert math.isnan(scores.chamfer_x100) and math.isnan(scores.f_score)
+
+
+def test_failures_are_counted_in_the_table_not_skipped(ground_truth):
+    """bench.quality's means: a failed shape adds to ``failures`` and to ``shapes``, and the
+    figures average the shapes that reconstructed."""
+    from bench.quality import mean_rows
+
+    mesh = sphere(RADIUS)
+    good = score_mesh(mesh.vertices, mesh.faces, ground_truth)
+    failed = score_mesh(None, None, ground_truth)
+    records = [{"set": "famous", "variant": "no-noise", "method": "surfr", "resolution": 128,
+                "shape": shape, **scores.to_dict(), "seconds": seconds}
+               for shape, scores, seconds in [("a", good, 1.0), ("b", good, 3.0),
+                                              ("c", failed, math.nan)]]
+    (row,) = mean_rows(records)
+    assert row["shapes"] == 3 and row["failures"] == 1
+    assert row["seconds"] == pytest.approx(2.0)
+    assert row["chamfer_x100"] == pytest.approx(0.0, abs=1e-9)
