@@ -209,11 +209,15 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], n
     until nothing changes: fronts start at the evaluated band and the border and advance two
     voxels per pass, so each voxel ends with the sign of the front that reaches it first, that
     of its nearest assigned voxel. Here one pass of that filter assigns the ring within two voxels
-    of the band exactly as Points2Surf's first pass does; the few voxels it leaves undecided next
-    to the band are asked of the decoder (they are near the points too) instead of being settled
-    by later passes; every other voxel takes the sign of its nearest assigned voxel
-    (``fill_by_nearest_front``). That replaces ≈ N/4 full-grid filter passes (seconds at N = 128)
-    by one pass and one distance transform on 8× fewer cells.
+    of the band exactly as Points2Surf's first pass does; the voxels it leaves undecided next to
+    the band (where the band has gaps) are asked of the decoder instead of being settled by later
+    passes; every other voxel takes the sign of its nearest assigned voxel
+    (``fill_by_nearest_front``). That replaces ≈ N/4 full-grid filter passes by one pass and one
+    distance transform on 8× fewer cells. Measured with exact distances on examples/example.ply
+    (8k points) at N = 128: Points2Surf's passes 1.2 s, CD 0.0154, 19 components; this 0.19 s,
+    CD 0.0123 (sampling floor 0.0119), one component, for 83% more decoder queries (25% at 64,
+    300% at 256, where 8k points leave the band full of gaps); without the undecided queries
+    CD 0.0155 and 14 components.
 
     Why not connected components of the unknown region, one sign per component by vote: faster
     still, but scans leave holes in the band where no point was seen, and one hole joins the
