@@ -184,9 +184,14 @@ def check_points(points: object) -> np.ndarray:
     if bad.any():
         raise InputError(f"{int(bad.sum())} of {len(points)} points have NaN or infinite "
                          "coordinates: remove them")
-    if not float(np.ptp(points, axis=0).max()) > 0.0:
+    with np.errstate(over="ignore"):
+        largest = float(np.ptp(points, axis=0).max())
+    if not largest > 0.0:
         raise InputError("the cloud has zero extent: all points are equal")
-    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(points, rowvar=False)), 0.0))
+    if not np.isfinite(largest):
+        raise InputError("the cloud's extent overflows float64: rescale its coordinates")
+    unit = (points - points.mean(axis=0)) / largest
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(unit, rowvar=False)), 0.0))
     if spread[1] <= COLLINEAR_RATIO * spread[2]:
         raise InputError("the points are collinear: a line has no surface to reconstruct")
     return points

@@ -138,7 +138,8 @@ def bad_clouds() -> dict[str, np.ndarray]:
     line = np.linspace(0, 1, 50)[:, None] * np.array([[1.0, 2.0, -0.5]]) + [3.0, 1.0, 2.0]
     return {"15 points": good[:15], "NaN": with_nan, "inf": with_inf,
             "zero extent": np.tile([[1.0, 2.0, 3.0]], (40, 1)), "collinear": line,
-            "two columns": good[:, :2], "text": np.array([["a", "b", "c"]] * 20)}
+            "two columns": good[:, :2], "text": np.array([["a", "b", "c"]] * 20),
+            "overflowing extent": good / np.abs(good).max() * 1.5e308}
 
 
 @pytest.mark.parametrize("name", list(bad_clouds()))
