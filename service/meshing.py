@@ -5,7 +5,7 @@ DESIGN.md §5 (after Points2Surf's ``sdf.py``). Everything here works in the *mo
 decoder at the voxels this module selects, and maps the mesh back to the input frame.
 
 Only voxels near the input points are evaluated (the surface passes through the points): the
-points' voxels dilated by 3³, and the few beside them that sign propagation cannot decide. Every
+points' voxels dilated by 3³, and those beside them that sign propagation cannot decide. Every
 other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes places
 triangles at evaluated zero crossings, or halfway between two unknown voxels where the propagated
 signs meet (across a hole in the band).
