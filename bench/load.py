@@ -9,14 +9,18 @@ cache, ``SURFR_*`` settings from the environment, with a queue timeout long enou
 for a slot is not an error) and stops it afterwards. ``--clouds`` synthetic clouds (noisy
 samples of spheres, tori and boxes, each at its own position and scale) are shared out among
 ``--clients`` threads; for each cloud a client times the cold path (upload, then mesh) and then
-``--remeshes`` re-meshes at the same resolution from the cached encoding. The run is bounded:
-at most clouds × (2 + remeshes) requests, and no new cloud is started after ``--time-limit``
-seconds.
+``--remeshes`` re-meshes at the same resolution from the cached encoding. Before that, one
+untimed warm-up cloud, then one more cloud alone (the unloaded probe) go through the same steps,
+so the run gives the cold/re-mesh ratio both without and under contention. The run is bounded:
+at most (clouds + 2) × (2 + remeshes) requests, and no new cloud is started after
+``--time-limit`` seconds.
 
 Reported, from this one run: errors (any non-2xx or failed request; the exit status is 1 when
-there is one), p50/p95/p99 latency per kind of request, throughput, the server's cache hit ratio
-(``surfr_cache_hits`` / lookups, from /metrics before and after), and cold upload+mesh against a
-re-mesh from the cache as the ratio of their medians.
+there is one), p50/p95/p99 latency per kind of request, throughput, the cache hit ratio of the
+loaded phase as the clients saw it (an upload hits when it answers ``cached: true``, a mesh when
+it finds its id; this holds behind a load balancer too), cold upload+mesh against a re-mesh from
+the cache as the ratio of their medians, and the mean engine stage times from the /metrics of
+the service that answers the scrape (behind a balancer: one replica's).
 """
 from __future__ import annotations
 
@@ -47,6 +51,8 @@ log = logging.getLogger("surfr.bench.load")
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parents[1]
 KINDS = ("upload", "mesh (cold)", "cold upload+mesh", "re-mesh (cache)")
+PROBE = "unloaded: "
+"""Prefix of the kinds timed in the unloaded probe."""
 
 
 def synthetic_cloud(index: int, num_points: int) -> np.ndarray:
@@ -95,15 +101,13 @@ def start_service(log_path: Path) -> tuple[subprocess.Popen, str]:
     raise TimeoutError("the service did not become ready within 120 s")
 
 
-def scrape(url: str) -> dict[str, float]:
-    """Cache lookups and stage-time sums/counts from /metrics."""
+def scrape_stages(url: str) -> dict[str, float]:
+    """Stage-time sums and counts from /metrics."""
     text = httpx.get(f"{url}/metrics", timeout=10).text
     values: dict[str, float] = defaultdict(float)
     for family in text_string_to_metric_families(text):
         for sample in family.samples:
-            if sample.name in ("surfr_cache_hits_total", "surfr_cache_misses_total"):
-                values[sample.name] += sample.value
-            elif sample.name in ("surfr_stage_seconds_sum", "surfr_stage_seconds_count"):
+            if sample.name in ("surfr_stage_seconds_sum", "surfr_stage_seconds_count"):
                 values[f"{sample.name}:{sample.labels['stage']}"] += sample.value
     return values
 
@@ -113,6 +117,7 @@ class Recorder:
         self.latencies: dict[str, list[float]] = defaultdict(list)
         self.errors: list[str] = []
         self.requests = 0
+        self.cache_hits = self.cache_misses = 0
         self._lock = threading.Lock()
 
     def request(self, client: httpx.Client, kind: str, method: str, url: str,
@@ -138,28 +143,41 @@ class Recorder:
         with self._lock:
             self.latencies[kind].append(seconds)
 
+    def lookup(self, hit: bool) -> None:
+        with self._lock:
+            if hit:
+                self.cache_hits += 1
+            else:
+                self.cache_misses += 1
+
 
 def run_client(url: str, clouds: list[bytes], args: argparse.Namespace, deadline: float,
-               recorder: Recorder, progress: tqdm) -> None:
+               recorder: Recorder, progress: tqdm | None, prefix: str = "") -> None:
+    """Each cloud: upload, mesh (together: the cold path), then re-mesh from the cache."""
     mesh_params = {"resolution": args.resolution, "format": "glb"}
     with httpx.Client(base_url=url, timeout=args.time_limit + 60) as client:
         for data in clouds:
             if time.monotonic() > deadline:
                 return
             start = time.perf_counter()
-            uploaded = recorder.request(client, "upload", "POST", "/v1/clouds",
+            uploaded = recorder.request(client, prefix + "upload", "POST", "/v1/clouds",
                                         params={"format": "npy"}, content=data,
                                         headers={"content-type": "application/octet-stream"})
             if uploaded is None:
                 continue
+            recorder.lookup(uploaded.json()["cached"])
             mesh_path = f"/v1/clouds/{uploaded.json()['id']}/mesh"
-            if recorder.request(client, "mesh (cold)", "GET", mesh_path,
-                                params=mesh_params) is None:
-                continue
-            recorder.add("cold upload+mesh", time.perf_counter() - start)
-            for _ in range(args.remeshes):
-                recorder.request(client, "re-mesh (cache)", "GET", mesh_path, params=mesh_params)
-            progress.update(1)
+            for attempt in range(1 + args.remeshes):
+                kind = "mesh (cold)" if attempt == 0 else "re-mesh (cache)"
+                meshed = recorder.request(client, prefix + kind, "GET", mesh_path,
+                                          params=mesh_params)
+                recorder.lookup(meshed is not None)
+                if meshed is None:
+                    break
+                if attempt == 0:
+                    recorder.add(prefix + "cold upload+mesh", time.perf_counter() - start)
+            if progress is not None:
+                progress.update(1)
 
 
 def percentiles(seconds: list[float]) -> dict[str, float]:
@@ -186,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per request otherwise
 
-    clouds = [npy(synthetic_cloud(i, args.points)) for i in range(args.clouds)]
+    clouds = [npy(synthetic_cloud(i, args.points)) for i in range(args.clouds + 2)]
+    warm_up_cloud, probe_cloud, clouds = clouds[-2], clouds[-1], clouds[:-2]
     process = None
     if args.url:
         url = args.url.rstrip("/")
@@ -194,8 +213,14 @@ def main(argv: list[str] | None = None) -> int:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         process, url = start_service(args.out.with_suffix(".service.log"))
     try:
-        before = scrape(url)
         ready = httpx.get(f"{url}/readyz", timeout=10).json()
+        # Untimed: the first encoder and decoder runs pay one-off allocation costs.
+        run_client(url, [warm_up_cloud], args, time.monotonic() + args.time_limit, Recorder(),
+                   None)
+        probe = Recorder()
+        run_client(url, [probe_cloud], args, time.monotonic() + args.time_limit, probe, None,
+                   prefix=PROBE)
+        before = scrape_stages(url)
         recorder = Recorder()
         shares = [clouds[i::args.clients] for i in range(args.clients)]
         start = time.perf_counter()
@@ -206,34 +231,40 @@ def main(argv: list[str] | None = None) -> int:
                                        progress) for share in shares]:
                 future.result()
         wall = time.perf_counter() - start
-        after = scrape(url)
+        after = scrape_stages(url)
     finally:
         if process is not None:
             process.terminate()
             process.wait(timeout=30)
 
     delta = {key: after.get(key, 0.0) - before.get(key, 0.0) for key in after}
-    hits = delta.get("surfr_cache_hits_total", 0.0)
-    misses = delta.get("surfr_cache_misses_total", 0.0)
     stats = {kind: percentiles(recorder.latencies[kind]) for kind in KINDS}
-    cold, warm = stats["cold upload+mesh"], stats["re-mesh (cache)"]
+    stats.update({PROBE + kind: percentiles(probe.latencies[PROBE + kind]) for kind in KINDS})
+    lookups = recorder.cache_hits + recorder.cache_misses
+
+    def ratio(prefix: str) -> float | None:
+        cold, warm = stats[prefix + "cold upload+mesh"], stats[prefix + "re-mesh (cache)"]
+        return cold["p50_s"] / warm["p50_s"] if cold.get("n") and warm.get("n") else None
+
     stages = {key.split(":", 1)[1]: delta[key] / delta[key.replace("_sum", "_count")]
               for key in delta if key.startswith("surfr_stage_seconds_sum:")
               and delta.get(key.replace("_sum", "_count"))}
     report = {
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
+                    "load_average_1_5_15min": os.getloadavg()},
         "service": url, "model_version": ready.get("model_version"),
         "cache_backend": ready.get("cache", {}).get("backend"),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "requests": recorder.requests, "errors": len(recorder.errors),
-        "error_samples": recorder.errors[:10], "wall_s": wall,
+        "requests": recorder.requests + probe.requests,
+        "errors": len(recorder.errors) + len(probe.errors),
+        "error_samples": (probe.errors + recorder.errors)[:10], "wall_s": wall,
         "throughput_rps": recorder.requests / wall,
-        "clouds_completed": cold.get("n", 0),
-        "cache_hit_ratio": hits / (hits + misses) if hits + misses else None,
-        "cache_hits": hits, "cache_misses": misses,
-        "cold_over_remesh_p50": (cold["p50_s"] / warm["p50_s"]
-                                 if cold.get("n") and warm.get("n") else None),
+        "clouds_completed": stats["cold upload+mesh"].get("n", 0),
+        "cache_hit_ratio": recorder.cache_hits / lookups if lookups else None,
+        "cache_hits": recorder.cache_hits, "cache_misses": recorder.cache_misses,
+        "cold_over_remesh_p50": ratio(""),
+        "cold_over_remesh_p50_unloaded": ratio(PROBE),
         "latency": stats,
         "server_stage_mean_s": stages,
     }
@@ -241,25 +272,31 @@ def main(argv: list[str] | None = None) -> int:
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     print(format_table(report))
     print(f"wrote {args.out}")
-    return 1 if recorder.errors else 0
+    return 1 if report["errors"] else 0
 
 
 def format_table(report: dict) -> str:
-    lines = [f"SurfR load: {report['config']['clients']} clients, {report['clouds_completed']}/"
+    load = ", ".join(f"{x:.1f}" for x in report["machine"]["load_average_1_5_15min"])
+    lines = [f"machine: {report['machine']['cpus']} CPUs, load average {load} (1/5/15 min)",
+             f"SurfR load: {report['config']['clients']} clients, {report['clouds_completed']}/"
              f"{report['config']['clouds']} clouds of {report['config']['points']} points, "
              f"resolution {report['config']['resolution']}, cache {report['cache_backend']}",
-             f"{'request':<20}{'n':>5}{'p50 s':>9}{'p95 s':>9}{'p99 s':>9}{'max s':>9}"]
+             f"{'request':<30}{'n':>5}{'p50 s':>9}{'p95 s':>9}{'p99 s':>9}{'max s':>9}"]
     for kind, s in report["latency"].items():
         if s.get("n"):
-            lines.append(f"{kind:<20}{s['n']:>5}{s['p50_s']:>9.3f}{s['p95_s']:>9.3f}"
+            lines.append(f"{kind:<30}{s['n']:>5}{s['p50_s']:>9.3f}{s['p95_s']:>9.3f}"
                          f"{s['p99_s']:>9.3f}{s['max_s']:>9.3f}")
-    ratio = report["cold_over_remesh_p50"]
+    def times(value: float | None) -> str:
+        return f"{value:.2f}x" if value else "-"
+
     hit_ratio = report["cache_hit_ratio"]
-    lines += [f"requests {report['requests']}, errors {report['errors']}, "
+    lines += [f"requests {report['requests']}, errors {report['errors']}, loaded phase: "
               f"wall {report['wall_s']:.1f} s, throughput {report['throughput_rps']:.2f} req/s",
-              f"cache hit ratio {hit_ratio:.3f}" if hit_ratio is not None else "cache hit ratio -",
-              f"cold upload+mesh / re-mesh from cache (p50): {ratio:.2f}x" if ratio else
-              "cold upload+mesh / re-mesh: -",
+              f"cache hit ratio (loaded phase) {hit_ratio:.3f}" if hit_ratio is not None
+              else "cache hit ratio -",
+              "cold upload+mesh / re-mesh from cache (p50): "
+              f"{times(report['cold_over_remesh_p50'])} under load, "
+              f"{times(report['cold_over_remesh_p50_unloaded'])} unloaded",
               "server stage means (s): " + ", ".join(
                   f"{k} {v:.3f}" for k, v in sorted(report["server_stage_mean_s"].items()))]
     return "\n".join(lines)

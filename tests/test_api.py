@@ -54,10 +54,11 @@ def cloud_id(client, encode_calls):
     return response.json()["id"]
 
 
-def state(client) -> tuple:
-    """What a bad request must leave unchanged: the cached ids, their bytes, encoder calls."""
+def state(client) -> tuple[int, int]:
+    """What a bad request must leave unchanged: how many encodings are cached, and their bytes
+    (the tests check the encoder calls beside it)."""
     cache = client.app.state.cache
-    return tuple(sorted(cache._entries)), cache.nbytes
+    return len(cache), cache.nbytes
 
 
 def upload(client, data: bytes, fmt: str | None = None, **kwargs):

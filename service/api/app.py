@@ -9,7 +9,6 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-import uvicorn
 from fastapi import FastAPI
 
 from service.api.errors import install_error_handlers
@@ -77,11 +76,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (clouds, reconstruct, health):
         app.include_router(module.router)
     return app
-
-
-def serve(host: str = "127.0.0.1", port: int = 8000, settings: Settings | None = None) -> None:
-    """Run the service in this process (what ``surfr serve`` calls)."""
-    uvicorn.run(create_app(settings), host=host, port=port)
 
 
 app = create_app()
