@@ -7,8 +7,6 @@ sends them (Content-Length or chunked), and so that a raw body with any Content-
 from __future__ import annotations
 
 import hashlib
-import io
-
 from typing import Annotated
 
 import numpy as np
@@ -135,18 +133,9 @@ async def read_sdf_queries(request: Request, settings: Settings) -> np.ndarray:
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type in NPY_MEDIA_TYPES:
         try:
-            array = np.load(io.BytesIO(body), allow_pickle=False)
-        except (ValueError, OSError, EOFError) as error:
-            raise MalformedFile(f"not a readable NPY array (pickles are refused): {error}"
-                                ) from None
-        if array.ndim != 2 or array.shape[1] != 3 or not np.issubdtype(array.dtype, np.number):
-            raise InputError(f"the query array must be numeric with shape [Q, 3], not "
-                             f"{array.dtype} {list(array.shape)}")
-        queries = array.astype(np.float64)
-        if len(queries) == 0:
-            raise InputError("no query points")
-        if not np.isfinite(queries).all():
-            raise InputError("query points must be finite (no NaN or inf)")
+            queries = read_cloud(body, "npy")
+        except InputError as error:
+            raise MalformedFile(f"not a readable NPY array of query points: {error}") from None
     elif content_type in ("application/json", ""):
         try:
             queries = np.asarray(_SDF_REQUEST.validate_json(body).points, dtype=np.float64)
@@ -159,6 +148,8 @@ async def read_sdf_queries(request: Request, settings: Settings) -> np.ndarray:
     else:
         raise UnsupportedFormat(f"send the queries as application/json or as NPY "
                                 f"(application/octet-stream), not {content_type!r}")
+    if len(queries) == 0:
+        raise InputError("no query points")
     if len(queries) > settings.max_queries:
         raise PayloadTooLarge(f"{len(queries)} query points; the limit is {settings.max_queries} "
                               "(SURFR_MAX_QUERIES)")
