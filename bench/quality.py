@@ -136,7 +136,12 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.ticker import FormatStrFormatter
+    from matplotlib.ticker import FormatStrFormatter, FuncFormatter
+
+    def minor_label(x: float, _position: int) -> str:
+        """Label the 2 and 5 of each decade only, so the log axis stays legible."""
+        mantissa = round(x / 10 ** math.floor(math.log10(x)))
+        return f"{x:g}" if mantissa in (2, 5) else ""
 
     sets = [s for s in SETS if any(r["set"] == s for r in rows)]
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in rows)]
@@ -159,9 +164,10 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
                     ax.plot(r["seconds"], r["chamfer_x100"], "s", color="tab:orange",
                             label="Poisson (Open3D)")
             ax.set_xscale("log")
-            for axis_formatter in (ax.xaxis.set_major_formatter, ax.xaxis.set_minor_formatter):
-                axis_formatter(FormatStrFormatter("%g"))
+            ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+            ax.xaxis.set_minor_formatter(FuncFormatter(minor_label))
             ax.tick_params(axis="x", which="both", labelsize=7)
+            ax.margins(0.15)
             ax.set_title(f"{set_name} / {variant}", fontsize=9)
             ax.set_xlabel("mean seconds per cloud")
             if j == 0:
