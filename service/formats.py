@@ -9,6 +9,7 @@ Parsing only checks that a file holds an array of points; the engine checks the 
 from __future__ import annotations
 
 import io
+import re
 from pathlib import PurePath
 from typing import TYPE_CHECKING
 
@@ -67,7 +68,18 @@ def _read_ply(data: bytes) -> np.ndarray:
     vertices = getattr(loaded, "vertices", None)
     if vertices is None:
         raise InputError("the PLY file has no vertex element")
+    declared = _declared_vertex_count(data)
+    if declared is not None and declared != len(vertices):
+        raise InputError(f"the PLY file is truncated: its header declares {declared} vertices, "
+                         f"the body holds {len(vertices)}")
     return np.asarray(vertices)
+
+
+def _declared_vertex_count(data: bytes) -> int | None:
+    """The ``element vertex N`` of a PLY header (trimesh reads short ascii bodies silently)."""
+    header = data[:data.find(b"end_header")] if b"end_header" in data else b""
+    match = re.search(rb"^element\s+vertex\s+(\d+)", header, flags=re.MULTILINE)
+    return int(match.group(1)) if match else None
 
 
 def _read_npy(data: bytes) -> np.ndarray:

@@ -116,3 +116,10 @@ def test_unknown_mesh_format_is_refused():
     result = MeshResult(np.zeros((3, 3)), np.array([[0, 1, 2]]), {})
     with pytest.raises(InputError):
         write_mesh(result, "fbx")
+
+
+@pytest.mark.parametrize("encoding", ["ascii", "binary"])
+def test_truncated_ply_is_refused(encoding):
+    data = trimesh.PointCloud(POINTS).export(file_type="ply", encoding=encoding)
+    with pytest.raises(InputError, match="truncated|readable"):
+        read_cloud(data[: len(data) * 2 // 3], "ply")
