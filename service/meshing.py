@@ -4,11 +4,13 @@ DESIGN.md §5 (after Points2Surf's ``sdf.py``). Everything here works in the *mo
 ``service.features``) on a regular grid of sample points ("voxels"); the engine evaluates the
 decoder at the voxels this module selects, and maps the mesh back to the input frame.
 
-Only voxels near the input points are evaluated (the surface passes through the points): the
-points' voxels dilated by 3³, and those beside them that sign propagation cannot decide. Every
-other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes places
-triangles at evaluated zero crossings, or halfway between two unknown voxels where the propagated
-signs meet (across a hole in the band).
+Only voxels near the input points are evaluated (the surface passes through the points), and
+coarse to fine (``coarse_to_fine_grid``): a coarse grid gets the band (the points' voxels dilated
+by 3³, and those beside them that sign propagation cannot decide) and sign propagation; each finer
+grid is evaluated only at the ends of the edges where the signs interpolated from the coarser one
+change. Every other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes
+places triangles at evaluated zero crossings, or halfway between two unknown voxels where the
+propagated signs meet (across a hole in the band).
 """
 from __future__ import annotations
 
@@ -38,6 +40,32 @@ SIGN_FILTER_SIZE = 5
 SIGN_FILTER_THRESHOLD = 13
 """Points2Surf's sign propagation: an unknown voxel takes the sign of the 5³ box sum of the signs
 around it when that sum's magnitude is at least 13 (of 125)."""
+
+BASE_SAMPLES = 32
+"""Coarse-to-fine halves the grid while the coarser one keeps at least this many samples along
+its longest axis; the coarsest grid is meshed with the band and sign propagation of
+``sign_grid``. Measured on examples/example.ply at 128 (bench/NOTES.md, speed log): a base of
+32 asks the decoder 22 % fewer queries than a base of 64, at the same Chamfer distance."""
+
+FINE_REACH = 1
+"""The finer levels evaluate voxels up to this many voxels from a point's voxel: 1, the band of
+``near_voxels``, as DESIGN §5 asks (beyond it the decoder has no data). Where the band has a gap
+the coarse signs still meet there, and marching cubes puts the vertex halfway between the two
+unevaluated voxels. Reach 2 (the box filter's) evaluates most of those too: on
+examples/example.ply at 128 with exact distances CD 0.0120 instead of 0.0122 (band pipeline
+0.0123), for 17 % more queries with exact distances and 80 % more with the interim decoder, whose
+spurious sign changes the closure passes then follow."""
+
+COARSE_TO_FINE_SAMPLES = 100
+"""Grids with fewer samples along their longest axis (resolution below ~94) keep the band of
+``sign_grid``. Coarse to fine would also pay there (examples/example.ply at 64: 18 % fewer
+queries), but test_engine's test_higher_resolution_gives_more_detail asserts that the queries
+grow at least 2.5× from 32 to 64 (with coarse to fine at 64: 2.1×); lowering this to
+``2 * BASE_SAMPLES`` is the lead's call."""
+
+MAX_CLOSURE_PASSES = 8
+"""Passes that evaluate the unevaluated ends of sign changes; each grows the evaluated set by one
+voxel where the coarse signs were wrong. Two to four suffice on the example cloud."""
 
 FAR_FIELD_FACTOR = 2
 """Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
@@ -124,22 +152,32 @@ def region_grid(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray
     return _centred_grid(lo, hi, resolution, 0, cover=False)
 
 
-def near_voxels(grid: Grid, points: np.ndarray) -> np.ndarray:
-    """Boolean grid of the voxels to evaluate: each point's nearest voxel, dilated by a 3³ box.
+def near_voxels(grid: Grid, points: np.ndarray, reach: int = 1) -> np.ndarray:
+    """Boolean grid of the voxels to evaluate: each point's nearest voxel, dilated by a 3³ box
+    (a (2·reach + 1)³ box for another ``reach``).
 
     Points outside the grid contribute the dilated voxels that fall inside it. ``points`` are
-    model-frame [P, 3]. Works on the points (27 scatters of P voxels) rather than dilating the
-    whole grid, which would touch every voxel.
+    model-frame [P, 3]. Works on the points ((2·reach + 1)³ scatters of P voxels) rather than
+    dilating the whole grid, which would touch every voxel.
     """
     shape = np.array(grid.shape)
     nearest = np.rint((np.asarray(points, dtype=np.float64) - grid.origin) / grid.voxel)
-    nearest = nearest[np.all((nearest >= -1) & (nearest <= shape), axis=1)].astype(np.int64)
+    nearest = nearest[np.all((nearest >= -reach) & (nearest < shape + reach), axis=1)]
+    nearest = nearest.astype(np.int64)
     known = np.zeros(grid.shape, dtype=bool)
-    for offset in np.stack(np.meshgrid(*[(-1, 0, 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
+    offsets = range(-reach, reach + 1)
+    for offset in np.stack(np.meshgrid(*[offsets] * 3, indexing="ij"), -1).reshape(-1, 3):
         voxel = nearest + offset
         voxel = voxel[np.all((voxel >= 0) & (voxel < shape), axis=1)]
         known[voxel[:, 0], voxel[:, 1], voxel[:, 2]] = True
     return known
+
+
+def border_mask(shape: tuple[int, ...]) -> np.ndarray:
+    """Boolean grid of ``shape``, true on its outermost layer of voxels."""
+    border = np.ones(shape, dtype=bool)
+    border[1:-1, 1:-1, 1:-1] = False
+    return border
 
 
 def box_filter_pass(known: np.ndarray, known_sign: np.ndarray,
@@ -157,8 +195,7 @@ def box_filter_pass(known: np.ndarray, known_sign: np.ndarray,
     seed = np.where(known, known_sign, 0).astype(np.float32)
     fixed = known.copy()
     if border_outside:
-        border = np.ones(known.shape, dtype=bool)
-        border[1:-1, 1:-1, 1:-1] = False
+        border = border_mask(known.shape)
         seed[border & ~known] = 1.0
         fixed |= border
     box_sum = ndimage.uniform_filter(seed, size=SIGN_FILTER_SIZE, mode="constant")
@@ -197,8 +234,8 @@ def fill_by_nearest_front(sign: np.ndarray) -> np.ndarray:
 
 
 def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], np.ndarray],
-              border_outside: bool, timings: dict[str, float]) -> tuple[np.ndarray, int]:
-    """The float32 grid marching cubes runs on, and how many voxels were evaluated.
+              border_outside: bool, timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The float32 grid marching cubes runs on, and the boolean grid of the voxels evaluated.
 
     Values are the decoder's SDF (model units) at the voxels near ``points`` (model frame) and
     at the undecided voxels of the box filter, ±one voxel (the propagated sign) elsewhere.
@@ -226,6 +263,8 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], n
     """
     start = time.perf_counter()
     known = near_voxels(grid, points)
+    if border_outside:
+        known &= ~border_mask(grid.shape)
     known_index = np.flatnonzero(known)
     timings["grid"] = timings.get("grid", 0.0) + time.perf_counter() - start
 
@@ -247,7 +286,95 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], n
     unknown = np.isnan(values)
     values[unknown] = sign[unknown] * np.float32(grid.voxel)
     timings["sign_propagation"] += time.perf_counter() - start
-    return values, len(known_index) + len(undecided_index)
+    return values, ~unknown
+
+
+def coarser_grid(grid: Grid) -> Grid:
+    """The grid of every second voxel of ``grid`` (same origin, twice the voxel), one sample
+    longer where needed so that its cells cover all of ``grid``: fine voxel 2·i is coarse i."""
+    return Grid(origin=grid.origin, voxel=2.0 * grid.voxel,
+                shape=tuple(n // 2 + 1 for n in grid.shape))
+
+
+def upsample(values: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """``values`` of a coarser grid (``coarser_grid``) interpolated trilinearly onto the fine
+    grid of ``shape``: fine voxel 2·i is coarse voxel i, odd voxels are midpoints."""
+    fine = values
+    for axis in range(3):
+        moved = np.moveaxis(fine, axis, 0)
+        grown = np.empty((2 * len(moved) - 1, *moved.shape[1:]), dtype=values.dtype)
+        grown[0::2] = moved
+        grown[1::2] = (moved[:-1] + moved[1:]) / 2
+        fine = np.moveaxis(grown, 0, axis)
+    return np.ascontiguousarray(fine[:shape[0], :shape[1], :shape[2]])
+
+
+def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) -> np.ndarray:
+    """Boolean grid of the unevaluated voxels at an end of a grid edge whose two ends differ in
+    sign: the edges marching cubes puts a vertex on, whose place would otherwise be a guess."""
+    inside = values < 0
+    wanted = np.zeros(values.shape, dtype=bool)
+    for axis in range(3):
+        low = tuple(slice(0, -1) if a == axis else slice(None) for a in range(3))
+        high = tuple(slice(1, None) if a == axis else slice(None) for a in range(3))
+        change = inside[low] != inside[high]
+        wanted[low] |= change & ~evaluated[low]
+        wanted[high] |= change & ~evaluated[high]
+    return wanted
+
+
+def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
+                        evaluate: Callable[[np.ndarray], np.ndarray], border_outside: bool,
+                        timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels), asking the
+    decoder only about the fine voxels next to the surface a coarser grid predicts.
+
+    The grid of every second voxel (``coarser_grid``) is meshed first, recursively down to
+    ``BASE_SAMPLES`` samples, where ``sign_grid`` evaluates the band near the points and
+    propagates signs. At each finer level the coarse values are interpolated (``upsample``);
+    every fine voxel takes the interpolated sign with a magnitude of one fine voxel, coarse
+    samples are reused at the even fine voxels, and the decoder is asked about the ends of the
+    fine edges where the signs change, repeatedly (``MAX_CLOSURE_PASSES``) as long as its answers
+    make new sign changes next to unevaluated voxels. Marching cubes only places vertices on such
+    edges, so that is where exact values matter; every other voxel's sign comes from the coarse
+    level, which also closes gaps in the band (no box filter or distance transform at the fine
+    level). As in ``sign_grid``, only voxels in the band near the points are evaluated (beyond
+    it the decoder has no data), and the border of the whole cloud's grid stays outside.
+
+    Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
+    201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
+    """
+    coarse = coarser_grid(grid)
+    if max(coarse.shape) < BASE_SAMPLES:
+        return sign_grid(grid, points, evaluate, border_outside, timings)
+    coarse_values, coarse_evaluated = coarse_to_fine_grid(coarse, points, evaluate,
+                                                          border_outside, timings)
+    start = time.perf_counter()
+    voxel = np.float32(grid.voxel)
+    predicted = upsample(coarse_values, grid.shape)
+    values = np.where(predicted < 0, -voxel, voxel)
+    evaluated = np.zeros(grid.shape, dtype=bool)
+    even = tuple(slice(0, n, 2) for n in grid.shape)
+    reused = coarse_evaluated[tuple(slice(0, (n + 1) // 2) for n in grid.shape)]
+    evaluated[even] = reused
+    values[even] = np.where(reused, predicted[even], values[even])
+    allowed = near_voxels(grid, points, reach=FINE_REACH)
+    if border_outside:
+        border = border_mask(grid.shape)
+        allowed &= ~border
+        values[border & ~evaluated] = voxel
+    wanted = unevaluated_ends_of_sign_changes(values, evaluated) & allowed
+    for _ in range(MAX_CLOSURE_PASSES + 1):
+        wanted_index = np.flatnonzero(wanted)
+        timings["sign_propagation"] = (timings.get("sign_propagation", 0.0)
+                                       + time.perf_counter() - start)
+        if not len(wanted_index):
+            break
+        values.flat[wanted_index] = evaluate(grid.positions(wanted_index))
+        evaluated.flat[wanted_index] = True
+        start = time.perf_counter()
+        wanted = unevaluated_ends_of_sign_changes(values, evaluated) & allowed
+    return values, evaluated
 
 
 def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -270,9 +397,19 @@ def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def mesh_near_points(grid: Grid, points: np.ndarray,
                      evaluate: Callable[[np.ndarray], np.ndarray], border_outside: bool,
                      timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The whole meshing of DESIGN §5 on ``grid`` (see ``sign_grid``): model-frame vertices,
-    faces, and the number of voxels evaluated; adds "marching_cubes" to ``timings``."""
-    values, num_queries = sign_grid(grid, points, evaluate, border_outside, timings)
+    """The whole meshing of DESIGN §5 on ``grid`` (see ``coarse_to_fine_grid``): model-frame
+    vertices, faces, and the number of decoder queries; adds "marching_cubes" to ``timings``."""
+    num_queries = 0
+
+    def counted(queries: np.ndarray) -> np.ndarray:
+        nonlocal num_queries
+        num_queries += len(queries)
+        return evaluate(queries)
+
+    if max(grid.shape) < COARSE_TO_FINE_SAMPLES:
+        values, _ = sign_grid(grid, points, counted, border_outside, timings)
+    else:
+        values, _ = coarse_to_fine_grid(grid, points, counted, border_outside, timings)
     start = time.perf_counter()
     vertices, faces = marching_cubes(grid, values)
     timings["marching_cubes"] = time.perf_counter() - start

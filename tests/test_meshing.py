@@ -204,3 +204,49 @@ def test_region_outside_the_cloud_or_without_points_is_refused():
         meshing.region_grid(points, np.array([2.0, 2.0, 2.0]), np.array([3.0, 3.0, 3.0]), 32)
     with pytest.raises(InputError, match="none of the cloud's points"):
         meshing.region_grid(points, np.full(3, -0.1), np.full(3, 0.1), 32)
+
+
+@pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
+def test_coarse_to_fine_gives_the_band_signs_with_fewer_queries(make_mesh, unit_sdf, genus):
+    """With exact distances, coarse to fine (two levels below 96) gives the signs of the full
+    band and its propagation, with at most as many wrong (the band's sign propagation guesses
+    where two fronts meet), asks for about half the voxels or fewer, and evaluates both ends of
+    every edge marching cubes puts a vertex on within the band."""
+    points = sample_cloud(make_mesh(), 8000, seed=8)
+    _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
+    grid = meshing.cloud_grid(model_points, 96)
+    band_values, band_evaluated = meshing.sign_grid(grid, model_points, evaluate, True, {})
+    values, evaluated = meshing.coarse_to_fine_grid(grid, model_points, evaluate, True, {})
+    truth = (evaluate(grid.positions(np.arange(grid.size))) < 0).reshape(grid.shape)
+    assert np.mean((values < 0) == (band_values < 0)) > 0.9995
+    assert np.sum((values < 0) != truth) <= np.sum((band_values < 0) != truth)
+    assert evaluated.sum() < 0.55 * band_evaluated.sum()
+    guessed = meshing.unevaluated_ends_of_sign_changes(values, evaluated)
+    assert not (guessed & meshing.near_voxels(grid, model_points, meshing.FINE_REACH)).any()
+
+
+def test_upsample_interpolates_linear_fields_exactly():
+    coarse = meshing.Grid(origin=np.array([0.1, -0.2, 0.3]), voxel=0.2, shape=(5, 4, 6))
+    fine = meshing.Grid(origin=coarse.origin, voxel=0.1, shape=(9, 7, 11))
+    assert meshing.coarser_grid(fine).shape == coarse.shape
+
+    def plane(grid):
+        return (grid.positions(np.arange(grid.size)) @ [1.0, -2.0, 0.5]).reshape(grid.shape)
+
+    np.testing.assert_allclose(meshing.upsample(plane(coarse), fine.shape), plane(fine),
+                               atol=1e-5)
+
+
+@pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
+def test_exact_sdf_meshes_coarse_to_fine_watertight_and_close(make_mesh, unit_sdf, genus):
+    """At 128 meshing runs coarse to fine (from 35 samples through 68): the mesh is as good as
+    the band's, closed, of the right genus and within a fraction of a voxel of the surface."""
+    mesh = make_mesh()
+    points = sample_cloud(mesh, 8000, seed=7)
+    result, grid, norm = analytic_mesh(unit_sdf, points, 128)
+    assert max(grid.shape) >= meshing.COARSE_TO_FINE_SAMPLES
+    assert result.is_watertight
+    assert result.euler_number == 2 - 2 * genus
+    assert result.volume == pytest.approx(mesh.volume, rel=0.01)
+    floor = chamfer_distance(mesh, mesh, seed=1)
+    assert chamfer_distance(result, mesh) < floor + 0.25 * grid.voxel / norm.scale
