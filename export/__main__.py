@@ -15,6 +15,7 @@ import numpy as np
 import onnx
 import torch
 
+from export.quantize import INT8_FILE, INT8_GRAPH, quantize_decoder
 from export.wrappers import (DecoderGraph, EncoderGraph, decoder_input_names,
                              encoder_output_names, fold_batchnorm)
 from service.features import MODEL_EXTENT, InCellKNN
@@ -108,6 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     model, ckpt = load_checkpoint(args.checkpoint)
     paths = export_graphs(model, args.out)
+    paths[INT8_GRAPH] = quantize_decoder(paths["decoder"], args.out / INT8_FILE)
     extra = json.loads(args.validation.read_text()) if args.validation else None
     card = write_model_card(args.out, model, ckpt, paths, extra)
     log.info("wrote %s, %s and %s", paths["encoder"], paths["decoder"], card)

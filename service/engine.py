@@ -28,9 +28,12 @@ from service.features import InCellKNN, Normalisation
 log = logging.getLogger("surfr.engine")
 
 MIN_POINTS = 16
-DECODE_BATCH = 8192
-"""Queries per decoder run: large enough to amortise a run's overhead, small enough that the
-kNN arrays and activations of one batch stay in cache-friendly tens of MB (DESIGN §5: 4k–8k)."""
+DECODE_BATCH = 4096
+"""Queries per decoder run (DESIGN §5: 4k–8k). A run's overhead is microseconds against ~12 GFLOP
+of work, so the size matters only for cache use: 4096 was 3–8 % faster than 8192 without thread
+spinning, 16384 and 2048 ~9 % slower (bench/NOTES.md, speed log 2). kNN is queried per batch, not
+for all queries at once, which measured within 4 % and keeps memory bounded for large ``sdf``
+requests."""
 
 COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line."""
@@ -138,10 +141,16 @@ def default_artifacts() -> Traversable:
     return importlib.resources.files("model_artifacts")
 
 
-def load_artifacts(artifacts: Path | Traversable | None = None) -> tuple[dict, dict[str, bytes]]:
-    """The model card and each graph's bytes, after checking every sha256 against the card.
+DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
+"""The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
 
-    Raises ModelIntegrityError when a file is missing or a hash differs.
+
+def load_artifacts(artifacts: Path | Traversable | None = None,
+                   names: tuple[str, ...] = ("encoder", "decoder")) -> tuple[dict, dict[str, bytes]]:
+    """The model card and the bytes of the graphs it names ``names``, after checking each sha256
+    against the card.
+
+    Raises ModelIntegrityError when the card lacks a graph, a file is missing or a hash differs.
     """
     root = default_artifacts() if artifacts is None else artifacts
     card_file = root / "model.json"
@@ -151,9 +160,15 @@ def load_artifacts(artifacts: Path | Traversable | None = None) -> tuple[dict, d
             "(python -m export --checkpoint runs/shipped/checkpoint.pt --out model_artifacts)")
     try:
         card = json.loads(card_file.read_text())
-        graphs_on_card = {name: card["graphs"][name] for name in ("encoder", "decoder")}
+        listed = card["graphs"]
+        missing = [name for name in names if name not in listed]
+        graphs_on_card = {name: listed[name] for name in names if name in listed}
     except (ValueError, KeyError, TypeError) as error:
         raise ModelIntegrityError(f"unreadable model card {card_file}: {error}") from error
+    if missing:
+        raise ModelIntegrityError(
+            f"the model card {card_file} lists no {', '.join(missing)} graph: export it first "
+            "(python -m export.quantize makes the int8 decoder)")
     graphs = {}
     for name, entry in graphs_on_card.items():
         graph_file = root / entry["file"]
@@ -213,10 +228,21 @@ def parse_region(region: object) -> tuple[np.ndarray, np.ndarray]:
 
 
 class Engine:
-    """Both graphs loaded once on the CPU, with ``threads`` intra-op threads (None: all cores)."""
+    """Both graphs loaded once on the CPU, with ``threads`` intra-op threads (None: all cores).
 
-    def __init__(self, artifacts: Path | None = None, threads: int | None = None):
-        self.model_card, graphs = load_artifacts(artifacts)
+    ``decoder_precision`` "int8" runs the int8 decoder graph (int8 weights, activations quantised
+    per run; bench/NOTES.md has its speed and its SDF error against fp32) instead of the float32
+    one; the encoder is float32 either way.
+    """
+
+    def __init__(self, artifacts: Path | None = None, threads: int | None = None,
+                 decoder_precision: str = "fp32"):
+        if decoder_precision not in DECODER_GRAPHS:
+            raise ValueError(f"decoder_precision must be one of {sorted(DECODER_GRAPHS)}, "
+                             f"got {decoder_precision!r}")
+        self.decoder_precision = decoder_precision
+        decoder_graph = DECODER_GRAPHS[decoder_precision]
+        self.model_card, graphs = load_artifacts(artifacts, ("encoder", decoder_graph))
         self.model_version: str = str(self.model_card.get("version", "unknown"))
         architecture = self.model_card.get("architecture", {})
         self.scales: tuple[int, ...] = tuple(architecture.get("scales", (1, 4, 16)))
@@ -228,10 +254,14 @@ class Engine:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3  # the encoder's harmless shape-inference warning
+        # Idle pool threads sleep instead of spinning: with the cores shared (training, other
+        # requests) spinning threads take time from working ones; measured 10–18 % faster decoding
+        # on the loaded 2-core machine (bench/NOTES.md, speed log 2).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         try:
             self._encoder = ort.InferenceSession(graphs["encoder"], options,
                                                  providers=["CPUExecutionProvider"])
-            self._decoder = ort.InferenceSession(graphs["decoder"], options,
+            self._decoder = ort.InferenceSession(graphs[decoder_graph], options,
                                                  providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own untyped failures
             raise ModelIntegrityError(f"onnxruntime cannot load the graphs: {error}") from error
@@ -272,7 +302,9 @@ class Engine:
             raise InputError(f"the queries must be an array of shape [Q, 3], got {queries.shape}")
         if not np.isfinite(queries).all():
             raise InputError("the queries contain NaN or infinite coordinates")
-        model_sdf = self._model_sdf(encoding, encoding.normalisation.to_model(queries), {})
+        timings: dict[str, float] = {}
+        model_sdf = self._model_sdf(encoding, encoding.normalisation.to_model(queries), timings,
+                                    self._knn(encoding, timings))
         return model_sdf.astype(np.float64) / encoding.normalisation.scale
 
     def mesh(self, encoding: Encoding, resolution: int = 128,
@@ -294,8 +326,10 @@ class Engine:
             corners = encoding.normalisation.to_model(np.stack([lo, hi])).astype(np.float64)
             grid = meshing.region_grid(encoding.points, corners[0], corners[1], resolution)
         timings["grid"] = time.perf_counter() - start
+        knn = self._knn(encoding, timings)
         model_vertices, faces, num_queries = meshing.mesh_near_points(
-            grid, encoding.points, lambda queries: self._model_sdf(encoding, queries, timings),
+            grid, encoding.points,
+            lambda queries: self._model_sdf(encoding, queries, timings, knn),
             border_outside=region is None, timings=timings)
         start = time.perf_counter()
         vertices = encoding.normalisation.to_input(model_vertices)
@@ -306,13 +340,17 @@ class Engine:
         return MeshResult(vertices=vertices, faces=faces, timings=timings,
                           num_queries=num_queries)
 
-    def _model_sdf(self, encoding: Encoding, queries: np.ndarray,
-                   timings: dict[str, float]) -> np.ndarray:
-        """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches; adds the
-        seconds spent on kNN and on the decoder to ``timings``."""
+    def _knn(self, encoding: Encoding, timings: dict[str, float]) -> InCellKNN:
+        """The in-cell kNN index of the encoded points; adds its build time to "knn"."""
         start = time.perf_counter()
         knn = InCellKNN(encoding.points, k=self.k, scales=self.scales)
         timings["knn"] = timings.get("knn", 0.0) + time.perf_counter() - start
+        return knn
+
+    def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timings: dict[str, float],
+                   knn: InCellKNN) -> np.ndarray:
+        """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches; adds the
+        seconds spent on kNN and on the decoder to ``timings``."""
         feed = {"points": encoding.points}
         for s, point, cell in zip(self.scales, encoding.point_features, encoding.cell_features):
             feed[f"point_features_{s}"] = point

@@ -213,3 +213,48 @@ def test_engine_finds_the_graphs_as_package_data():
     root = importlib.resources.files("model_artifacts")
     assert (root / "encoder.onnx").is_file() and (root / "decoder.onnx").is_file()
     assert Engine().model_card["graphs"]["decoder"]["file"] == "decoder.onnx"
+
+
+@pytest.fixture(scope="module")
+def int8_artifacts(tmp_path_factory):
+    """A copy of the shipped graphs with the int8 decoder made and recorded on its card."""
+    from export.quantize import main as quantize
+
+    folder = tmp_path_factory.mktemp("int8")
+    for name in ("encoder.onnx", "decoder.onnx", "model.json"):
+        shutil.copy(REPO / "model_artifacts" / name, folder / name)
+    quantize(["--artifacts", str(folder)])
+    return folder
+
+
+def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
+    """The int8 graph is a quantised copy of the fp32 one, not another network. The graph's SDF
+    is a distance head's |d| with the sign head's sign, so they are compared apart: |SDF| within
+    2 % of the cloud's size (int8 weight steps are 1/127 of each channel's range, ~1 % through
+    the layers; measured on the interim model: max 0.7 %, p99 0.4 %), and the sign the same on
+    98 % of the queries (it flips where the sign logit is near 0, mostly off the surface;
+    measured 0.3 %)."""
+    fp32 = Engine(artifacts=int8_artifacts, threads=2)
+    int8 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="int8")
+    assert int8.model_version == fp32.model_version
+    encoding = fp32.encode(sphere.points)
+    queries = sphere.points + np.random.default_rng(0).normal(0.0, 0.03, sphere.points.shape)
+    reference, quantised = fp32.sdf(encoding, queries), int8.sdf(encoding, queries)
+    assert np.abs(np.abs(quantised) - np.abs(reference)).max() < 0.02  # largest side 1
+    assert np.mean(np.sign(quantised) == np.sign(reference)) > 0.98
+    assert not np.array_equal(quantised, reference)
+
+
+def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts):
+    with pytest.raises(ModelIntegrityError, match="decoder_int8"):
+        Engine(artifacts=artifacts_copy, decoder_precision="int8")
+    for name in ("encoder.onnx", "decoder.onnx", "decoder.int8.onnx", "model.json"):
+        shutil.copy(int8_artifacts / name, artifacts_copy / name)
+    path = artifacts_copy / "decoder.int8.onnx"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(ModelIntegrityError, match="sha256"):
+        Engine(artifacts=artifacts_copy, decoder_precision="int8")
+    with pytest.raises(ValueError, match="decoder_precision"):
+        Engine(artifacts=artifacts_copy, decoder_precision="fp16")

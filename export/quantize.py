@@ -1,0 +1,111 @@
+"""An int8 copy of the decoder graph for the CPU: int8 weights, activations quantised per run.
+
+    python -m export.quantize [--artifacts model_artifacts]
+
+Writes ``decoder.int8.onnx`` beside ``decoder.onnx`` and records it on the model card as the
+``decoder_int8`` graph (file and sha256), which ``Engine(decoder_precision="int8")`` loads.
+``python -m export`` makes it too, with the other graphs. DESIGN §4: onnxruntime's
+``quantize_dynamic`` quantises MatMul but not Gemm, so every Gemm (the SDF head) is first
+rewritten as MatMul + Add; the head's last layer (64 → 2, 0.004 % of the FLOPs, its outputs are
+the SDF itself) stays float32.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+from onnxruntime.quantization import QuantType, quantize_dynamic
+
+log = logging.getLogger("surfr.export.quantize")
+
+INT8_FILE = "decoder.int8.onnx"
+INT8_GRAPH = "decoder_int8"
+"""The model card's name for the int8 decoder graph."""
+
+FLOAT_MIN_OUTPUTS = 8
+"""Layers with fewer output features than this stay float32 (the head's 64 → 2 output layer)."""
+
+
+def gemm_to_matmul_add(model: onnx.ModelProto) -> onnx.ModelProto:
+    """``model`` with each Gemm of a constant weight (``Y = alpha·A·B' + beta·C``, A not
+    transposed) replaced by MatMul with the weight stored pre-transposed and scaled, and Add."""
+    graph = model.graph
+    initializers = {tensor.name: tensor for tensor in graph.initializer}
+    nodes = []
+    for node in graph.node:
+        attributes = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        if node.op_type != "Gemm" or node.input[1] not in initializers or attributes.get("transA"):
+            nodes.append(node)
+            continue
+        weight = numpy_helper.to_array(initializers[node.input[1]])
+        if attributes.get("transB"):
+            weight = weight.T
+        weight = np.ascontiguousarray(weight * attributes.get("alpha", 1.0), dtype=np.float32)
+        weight_name = f"{node.name or node.output[0]}/matmul_weight"
+        graph.initializer.append(numpy_helper.from_array(weight, weight_name))
+        product = f"{node.output[0]}/matmul"
+        nodes.append(helper.make_node("MatMul", [node.input[0], weight_name], [product],
+                                      name=f"{node.name}/MatMul"))
+        if len(node.input) > 2 and node.input[2]:
+            bias = numpy_helper.to_array(initializers[node.input[2]]) * attributes.get("beta", 1.0)
+            bias_name = f"{node.name or node.output[0]}/add_bias"
+            graph.initializer.append(numpy_helper.from_array(bias.astype(np.float32), bias_name))
+            nodes.append(helper.make_node("Add", [product, bias_name], [node.output[0]],
+                                          name=f"{node.name}/Add"))
+        else:
+            nodes.append(helper.make_node("Identity", [product], [node.output[0]]))
+    del graph.node[:]
+    graph.node.extend(nodes)
+    used = {name for node in graph.node for name in node.input}
+    kept = [tensor for tensor in graph.initializer if tensor.name in used]
+    del graph.initializer[:]
+    graph.initializer.extend(kept)
+    return model
+
+
+def small_matmuls(model: onnx.ModelProto) -> list[str]:
+    """Names of the MatMul nodes whose constant weight has fewer than FLOAT_MIN_OUTPUTS columns."""
+    initializers = {tensor.name: tensor for tensor in model.graph.initializer}
+    return [node.name for node in model.graph.node
+            if node.op_type == "MatMul" and node.input[1] in initializers
+            and initializers[node.input[1]].dims[-1] < FLOAT_MIN_OUTPUTS]
+
+
+def quantize_decoder(decoder: Path, out: Path) -> Path:
+    """Write the int8 decoder of the float32 graph ``decoder`` to ``out`` and return ``out``."""
+    model = gemm_to_matmul_add(onnx.load(decoder))
+    with tempfile.TemporaryDirectory() as folder:
+        rewritten = Path(folder) / "decoder.matmul.onnx"
+        onnx.save(model, rewritten)
+        quantize_dynamic(rewritten, out, weight_type=QuantType.QInt8, per_channel=True,
+                         op_types_to_quantize=["MatMul"], nodes_to_exclude=small_matmuls(model),
+                         extra_options={"MatMulConstBOnly": True})
+    onnx.checker.check_model(onnx.load(out))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    from export.__main__ import sha256
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--artifacts", type=Path,
+                        default=Path(__file__).resolve().parents[1] / "model_artifacts")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    card_path = args.artifacts / "model.json"
+    card = json.loads(card_path.read_text())
+    path = quantize_decoder(args.artifacts / card["graphs"]["decoder"]["file"],
+                            args.artifacts / INT8_FILE)
+    card["graphs"][INT8_GRAPH] = {"file": path.name, "sha256": sha256(path)}
+    card_path.write_text(json.dumps(card, indent=1))
+    log.info("wrote %s and its sha256 to %s", path, card_path)
+
+
+if __name__ == "__main__":
+    main()
