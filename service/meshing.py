@@ -65,7 +65,8 @@ grow at least 2.5× from 32 to 64 (with coarse to fine at 64: 2.1×); lowering t
 
 MAX_CLOSURE_PASSES = 8
 """Passes that evaluate the unevaluated ends of sign changes; each grows the evaluated set by one
-voxel where the coarse signs were wrong. Two to four suffice on the example cloud."""
+voxel where the coarse signs were wrong. Two to six suffice on the example cloud. After the first
+(a scan of the whole grid) each looks only at the neighbours of the voxels just evaluated."""
 
 FAR_FIELD_FACTOR = 2
 """Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
@@ -363,9 +364,8 @@ def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
         border = border_mask(grid.shape)
         allowed &= ~border
         values[border & ~evaluated] = voxel
-    wanted = unevaluated_ends_of_sign_changes(values, evaluated) & allowed
+    wanted_index = np.flatnonzero(unevaluated_ends_of_sign_changes(values, evaluated) & allowed)
     for _ in range(MAX_CLOSURE_PASSES + 1):
-        wanted_index = np.flatnonzero(wanted)
         timings["sign_propagation"] = (timings.get("sign_propagation", 0.0)
                                        + time.perf_counter() - start)
         if not len(wanted_index):
@@ -373,8 +373,31 @@ def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
         values.flat[wanted_index] = evaluate(grid.positions(wanted_index))
         evaluated.flat[wanted_index] = True
         start = time.perf_counter()
-        wanted = unevaluated_ends_of_sign_changes(values, evaluated) & allowed
+        wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
+                                                                  wanted_index)
     return values, evaluated
+
+
+def unevaluated_neighbours_across_sign_changes(values: np.ndarray, evaluated: np.ndarray,
+                                               allowed: np.ndarray,
+                                               index: np.ndarray) -> np.ndarray:
+    """Flat indices of the allowed, unevaluated grid neighbours (6-connected) of the voxels
+    ``index`` whose sign differs from theirs: after evaluating ``index``, the only new ends of
+    sign changes ``unevaluated_ends_of_sign_changes`` could find, at the cost of ``index``'s
+    size instead of the grid's."""
+    shape = values.shape
+    ijk = np.stack(np.unravel_index(index, shape), axis=1)
+    inside = values.flat[index] < 0
+    found = []
+    for axis in range(3):
+        for step in (-1, 1):
+            neighbour = ijk.copy()
+            neighbour[:, axis] += step
+            ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
+            flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
+            flat = flat[(values.flat[flat] < 0) != inside[ok]]
+            found.append(flat[~evaluated.flat[flat] & allowed.flat[flat]])
+    return np.unique(np.concatenate(found))
 
 
 def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
