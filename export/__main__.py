@@ -74,6 +74,16 @@ def export_graphs(model: SurfR, out: Path) -> dict[str, Path]:
     return paths
 
 
+def last_validation(log_path: Path | None) -> dict | None:
+    """The last validation row of the training log beside the checkpoint (val-abc scans,
+    near-surface queries; |sdf error| in model-frame units)."""
+    if log_path is None or not Path(log_path).exists():
+        return None
+    rows = [json.loads(line) for line in Path(log_path).read_text().splitlines()]
+    rows = [r for r in rows if "val_sign_accuracy" in r]
+    return {"set": "val-abc scans, near-surface queries", **rows[-1]} if rows else None
+
+
 def write_model_card(out: Path, model: SurfR, ckpt: dict, paths: dict[str, Path],
                      extra: dict | None = None) -> Path:
     """model.json: what the graphs are, how they were trained, and their sha256 hashes."""
@@ -93,6 +103,7 @@ def write_model_card(out: Path, model: SurfR, ckpt: dict, paths: dict[str, Path]
         "graphs": {name: {"file": path.name, "sha256": sha256(path)}
                    for name, path in paths.items()},
     }
+    card["validation"] = last_validation(ckpt.get("log_path"))
     card.update(extra or {})
     path = out / "model.json"
     path.write_text(json.dumps(card, indent=1))
@@ -108,6 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     model, ckpt = load_checkpoint(args.checkpoint)
+    ckpt["log_path"] = args.checkpoint.parent / "train_log.jsonl"
     paths = export_graphs(model, args.out)
     paths[INT8_GRAPH] = quantize_decoder(paths["decoder"], args.out / INT8_FILE)
     extra = json.loads(args.validation.read_text()) if args.validation else None
