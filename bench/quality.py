@@ -183,11 +183,11 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
 
 def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int],
         methods: list[str], limit: int | None,
-        artifacts: Path | None) -> tuple[list[dict], dict]:
+        artifacts: Path | None, precision: str = "fp32") -> tuple[list[dict], dict]:
     engine = None
     if "surfr" in methods:
         from service.engine import Engine
-        engine = Engine(artifacts)
+        engine = Engine(artifacts, decoder_precision=precision)
     jobs = [(s, shape) for s in sets for shape in shape_names(data, s, limit)]
     records: list[dict] = []
     progress = tqdm(total=len(jobs) * len(variants), desc="clouds", unit="cloud")
@@ -214,7 +214,7 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                         "processor": platform.processor()},
             "data": str(data), "sets": sets, "variants": variants, "resolutions": resolutions,
-            "methods": methods, "limit": limit,
+            "methods": methods, "limit": limit, "precision": precision,
             "metrics": {"samples_per_mesh": NUM_SAMPLES, "f_score_tau": F_SCORE_TAU,
                         "means": "over shapes that reconstructed; failures counted separately"},
             "poisson": poisson.PARAMETERS}
@@ -239,6 +239,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", type=Path, default=None,
                         help="a folder of exported graphs and model.json to benchmark instead of "
                              "the shipped model_artifacts (e.g. a candidate export)")
+    parser.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                        help="SurfR decoder graph")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)
@@ -253,7 +255,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--resolutions takes comma-separated integers, not {args.resolutions!r}")
 
     records, meta = run(args.data, sets, variants, resolutions, methods, args.limit,
-                          args.artifacts)
+                        args.artifacts, args.precision)
     rows = mean_rows(records)
     for set_name in sets:
         print(format_table(rows, set_name), end="\n\n")

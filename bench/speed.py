@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", type=Path, default=None,
                         help="a folder of exported graphs and model.json to time instead of the "
                              "shipped model_artifacts (e.g. a candidate export)")
+    parser.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                        help="decoder graph")
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--resolutions takes comma-separated integers, not {args.resolutions!r}")
 
     from service.engine import Engine, load_artifacts
-    engine = Engine(args.artifacts)
+    engine = Engine(args.artifacts, decoder_precision=args.precision)
     clouds = {shape: load_cloud(cloud_path(args.data, "famous", "no-noise", shape))
               for shape in shape_names(args.data, "famous", args.limit)}
     flops = decoder_flops(load_artifacts(args.artifacts)[1]["decoder"])

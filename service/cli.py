@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="mesh only this box (the cloud's units) at its own resolution")
     rec.add_argument("--threads", type=int, default=None,
                      help="onnxruntime threads (default: all cores)")
+    rec.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+                     help="decoder graph: fp32 or int8 (faster, within the benchmark's tolerance)")
     rec.add_argument("--artifacts", type=Path, default=None,
                      help="folder with encoder.onnx, decoder.onnx, model.json "
                           "(default: the graphs shipped with the package)")
@@ -81,7 +83,8 @@ def reconstruct(args: argparse.Namespace) -> None:
         raise InputError(f"cannot read {args.input}: {error.strerror}") from error
 
     start = time.perf_counter()
-    engine = Engine(artifacts=args.artifacts, threads=args.threads)
+    engine = Engine(artifacts=args.artifacts, threads=args.threads,
+                    decoder_precision=args.precision)
     log.info("load graphs: %.3f s", time.perf_counter() - start)
     start = time.perf_counter()
     points = read_cloud(data, in_format)

@@ -38,7 +38,7 @@ requests."""
 COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line."""
 
-ENCODING_FORMAT = 1
+ENCODING_FORMAT = 2
 """Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other."""
 
 
@@ -63,15 +63,24 @@ class Encoding:
     timings: dict[str, float] = field(default_factory=dict, compare=False)
 
     def to_bytes(self) -> bytes:
-        """An uncompressed ``.npz`` archive (numpy's own format, no pickles) with a JSON header."""
+        """An uncompressed ``.npz`` archive (numpy's own format, no pickles) with a JSON header.
+
+        Lossless and compact: cell features are stored as the occupied rows and their indices
+        (empty cells are exactly zero, and at scale 16 most of the 4096 cells are empty), so an
+        encoding costs its point features plus little more; a replica reading it from Redis
+        meshes exactly what the replica that encoded it would.
+        """
         header = {"format": ENCODING_FORMAT, "model_version": self.model_version,
-                  "scale": self.normalisation.scale, "scales": len(self.point_features)}
+                  "scale": self.normalisation.scale, "scales": len(self.point_features),
+                  "cells": [len(cell) for cell in self.cell_features]}
         arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
                   "centre": np.asarray(self.normalisation.centre, dtype=np.float64),
                   "points": self.points}
         for i, (point, cell) in enumerate(zip(self.point_features, self.cell_features)):
+            occupied = np.flatnonzero(cell.any(axis=1)).astype(np.int32)
             arrays[f"point_features_{i}"] = point
-            arrays[f"cell_features_{i}"] = cell
+            arrays[f"occupied_cells_{i}"] = occupied
+            arrays[f"cell_features_{i}"] = cell[occupied]
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         return buffer.getvalue()
@@ -86,12 +95,18 @@ class Encoding:
                     raise InputError(f"encoding format {header.get('format')!r} is not "
                                      f"{ENCODING_FORMAT}: encode the cloud again")
                 scales = int(header["scales"])
+                cell_features = []
+                for i, num_cells in enumerate(header["cells"]):
+                    rows = archive[f"cell_features_{i}"]
+                    cell = np.zeros((int(num_cells), rows.shape[1]), dtype=rows.dtype)
+                    cell[archive[f"occupied_cells_{i}"]] = rows
+                    cell_features.append(cell)
                 encoding = cls(
                     points=archive["points"],
                     normalisation=Normalisation(centre=archive["centre"],
                                                 scale=float(header["scale"])),
                     point_features=[archive[f"point_features_{i}"] for i in range(scales)],
-                    cell_features=[archive[f"cell_features_{i}"] for i in range(scales)],
+                    cell_features=cell_features,
                     model_version=str(header["model_version"]))
         except InputError:
             raise

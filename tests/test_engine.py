@@ -100,10 +100,14 @@ def test_timings_of_every_stage(sphere_encoding, sphere_mesh_32):
 
 def test_encoding_round_trips_through_bytes(engine, sphere_encoding, sphere_mesh_32):
     data = sphere_encoding.to_bytes()
-    assert sphere_encoding.nbytes <= len(data) < sphere_encoding.nbytes + 10_000
+    dense_cells = sum(c.nbytes for c in sphere_encoding.cell_features)
+    assert len(data) < sphere_encoding.nbytes - dense_cells / 2  # empty cells are not stored
     restored = Encoding.from_bytes(data)
     assert restored.model_version == engine.model_version
     np.testing.assert_array_equal(restored.points, sphere_encoding.points)
+    for a, b in zip(restored.cell_features + restored.point_features,
+                    sphere_encoding.cell_features + sphere_encoding.point_features):
+        np.testing.assert_array_equal(a, b)
     again = engine.mesh(restored, 32)
     np.testing.assert_array_equal(again.faces, sphere_mesh_32.faces)
     np.testing.assert_array_equal(again.vertices, sphere_mesh_32.vertices)

@@ -47,7 +47,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if not logging.getLogger().handlers:  # uvicorn configures only its own loggers
             logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
-        engine = Engine(settings.artifacts, threads=settings.threads)
+        engine = Engine(settings.artifacts, threads=settings.threads,
+                        decoder_precision=settings.decoder_precision)
         cache = build_cache(settings, engine.model_version)
         app.state.engine, app.state.cache = engine, cache
         app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,

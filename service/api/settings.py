@@ -5,6 +5,7 @@ Example: ``SURFR_REDIS_URL=redis://redis:6379/0 uvicorn service.api.app:app``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -20,6 +21,8 @@ class Settings(BaseSettings):
                           "None: the graphs shipped in the package.")
     threads: int | None = Field(
         None, ge=1, description="onnxruntime intra-op threads per engine call; None: all cores.")
+    decoder_precision: Literal["fp32", "int8"] = Field(
+        "fp32", description="Decoder graph: fp32, or int8 (faster; see bench/NOTES.md).")
     max_upload_bytes: int = Field(
         64 * 2**20, ge=1, description="Largest request body accepted, in bytes (413 above).")
     max_points: int = Field(
