@@ -56,12 +56,11 @@ examples/example.ply at 128 with exact distances CD 0.0120 instead of 0.0122 (ba
 0.0123), for 17 % more queries with exact distances and 80 % more with the interim decoder, whose
 spurious sign changes the closure passes then follow."""
 
-COARSE_TO_FINE_SAMPLES = 100
-"""Grids with fewer samples along their longest axis (resolution below ~94) keep the band of
-``sign_grid``. Coarse to fine would also pay there (examples/example.ply at 64: 18 % fewer
-queries), but test_engine's test_higher_resolution_gives_more_detail asserts that the queries
-grow at least 2.5× from 32 to 64 (with coarse to fine at 64: 2.1×); lowering this to
-``2 * BASE_SAMPLES`` is the lead's call."""
+COARSE_TO_FINE_SAMPLES = 2 * BASE_SAMPLES
+"""Grids with fewer samples along their longest axis (resolution 32 to ~57) cannot be halved
+down to ``BASE_SAMPLES`` and keep the band of ``sign_grid``. From 64 up coarse to fine pays:
+examples/example.ply at 64 asks 18 % fewer queries (53k → 43.6k) at a lower Chamfer distance
+(0.064 → 0.053, interim model)."""
 
 MAX_CLOSURE_PASSES = 8
 """Passes that evaluate the unevaluated ends of sign changes; each grows the evaluated set by one

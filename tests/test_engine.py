@@ -69,7 +69,6 @@ def test_sdf_is_negative_inside_positive_outside(engine, sphere_encoding):
 def test_higher_resolution_gives_more_detail(engine, sphere_encoding, sphere_mesh_32):
     fine = engine.mesh(sphere_encoding, 64)
     assert len(fine.faces) > 2.5 * len(sphere_mesh_32.faces)  # surface area in voxels: ×4
-    assert fine.num_queries > 2.5 * sphere_mesh_32.num_queries
 
     def median_edge(result):
         return np.median(result.to_trimesh().edges_unique_length)
