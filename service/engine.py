@@ -200,14 +200,20 @@ def load_artifacts(artifacts: Path | Traversable | None = None,
     return card, graphs
 
 
+def as_xyz(values: object, what: str) -> np.ndarray:
+    """``values`` as float64 [N, 3], or InputError naming ``what`` ("points", "queries")."""
+    try:
+        values = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError) as error:
+        raise InputError(f"the {what} are not numbers: {error}") from error
+    if values.ndim != 2 or values.shape[1] != 3:
+        raise InputError(f"the {what} must be an array of shape [N, 3], got {values.shape}")
+    return values
+
+
 def check_points(points: object) -> np.ndarray:
     """The cloud as float64 [P, 3], or InputError saying what is wrong with it."""
-    try:
-        points = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise InputError(f"the points are not numbers: {error}") from error
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"the points must be an array of shape [P, 3], got {points.shape}")
+    points = as_xyz(points, "points")
     if len(points) < MIN_POINTS:
         raise InputError(f"the cloud has {len(points)} points; at least {MIN_POINTS} are needed")
     bad = ~np.isfinite(points).all(axis=1)
@@ -309,12 +315,7 @@ class Engine:
     def sdf(self, encoding: Encoding, queries: np.ndarray) -> np.ndarray:
         """Signed distances (float64 [Q], input units, negative inside) at input-frame queries."""
         self._check_encoding(encoding)
-        try:
-            queries = np.asarray(queries, dtype=np.float64)
-        except (TypeError, ValueError) as error:
-            raise InputError(f"the queries are not numbers: {error}") from error
-        if queries.ndim != 2 or queries.shape[1] != 3:
-            raise InputError(f"the queries must be an array of shape [Q, 3], got {queries.shape}")
+        queries = as_xyz(queries, "queries")
         if not np.isfinite(queries).all():
             raise InputError("the queries contain NaN or infinite coordinates")
         timings: dict[str, float] = {}
