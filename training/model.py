@@ -11,7 +11,7 @@ The forward pass is split in two halves that the ONNX export wraps one to one:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn as nn

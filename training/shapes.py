@@ -5,6 +5,7 @@ ground truth: bounding-box centre at the origin, largest side 1.
 """
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import manifold3d as m3
@@ -68,7 +69,10 @@ def list_mesh_files(folder: Path) -> list[Path]:
     return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in MESH_SUFFIXES)
 
 
+@functools.lru_cache(maxsize=64)
 def load_mesh(path: Path) -> trimesh.Trimesh:
+    """A mesh file, read once per process (callers copy before changing it:
+    ``rotate_and_normalise`` does)."""
     mesh = trimesh.load(path, force="mesh", process=True)
     if len(mesh.faces) == 0:
         raise ValueError(f"{path} has no triangles")
