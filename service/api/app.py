@@ -14,7 +14,7 @@ from fastapi import FastAPI
 from service.api.errors import install_error_handlers
 from service.api.jobs import JobRunner
 from service.api.metrics import Metrics, MetricsMiddleware
-from service.api.routers import clouds, health, reconstruct
+from service.api.routers import clouds, health, reconstruct, web
 from service.api.settings import Settings
 from service.cache import EncodingCache, MemoryCache, RedisCache
 from service.engine import Engine
@@ -60,7 +60,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if isinstance(cache, RedisCache):
                 cache.close()
 
-    app = FastAPI(title="SurfR", version="1", description=DESCRIPTION, lifespan=lifespan)
+    # /docs comes from routers.web, with the packaged swagger-ui (no CDN); no ReDoc (CDN only).
+    app = FastAPI(title="SurfR", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)
     app.state.settings, app.state.metrics = settings, metrics
 
     def memory_bytes() -> float:
@@ -76,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     for module in (clouds, reconstruct, health):
         app.include_router(module.router)
+    web.install(app)
     return app
 
 

@@ -1,0 +1,287 @@
+// The page: pick or drop a cloud, upload it (progress), show its points, then the mesh; re-mesh
+// on every slider or region change from the cached encoding; downloads; the API key on a 401.
+//
+// Deep link: /?cloud=<id>&resolution=<n>[&region=xmin,ymin,zmin,xmax,ymax,zmax] opens a cloud the
+// service already holds. #viewer carries data-state (empty|uploading|meshing|mesh|error),
+// data-faces, data-vertices, data-resolution and data-mesh-requests for scripts and tests.
+
+import { ApiError, call, forgetKey, meshPath, onKeyNeeded, parseServerTiming, storedKey,
+  storeKey, uploadCloud } from "./api.js";
+import { boundsOf, readCloud } from "./clouds.js";
+import { Viewer } from "./viewer.js";
+
+const $ = (selector) => document.querySelector(selector);
+const AXES = ["x", "y", "z"];
+const MESH_HEADERS = ["X-Decoder-Queries"];  // shown when the API sends them
+
+const viewerElement = $("#viewer");
+const viewer = new Viewer(viewerElement);
+const slider = $("#resolution");
+const regionInputs = ["min", "max"].flatMap((end) => AXES.map((axis) => $(`#region-${axis}${end}`)));
+const state = { cloudId: null, bounds: null, meshAbort: null, meshRequests: 0 };
+
+function setState(name) {
+  viewerElement.dataset.state = name;
+  $("#viewer-hint").hidden = name !== "empty";
+}
+
+function setStatus(text) {
+  $("#status").textContent = text;
+}
+
+function showError(error) {
+  const box = $("#error");
+  box.textContent = error instanceof ApiError ? error.describe() : `Error: ${error.message || error}`;
+  box.hidden = false;
+}
+
+function clearError() {
+  $("#error").hidden = true;
+  $("#error").textContent = "";
+}
+
+function region() {
+  if (!$("#region-on").checked) return null;
+  const values = regionInputs.map((input) => Number(input.value));
+  return values.every(Number.isFinite) ? values : null;
+}
+
+function showRegionBox() {
+  const box = region();
+  viewer.setRegion(box && { min: box.slice(0, 3), max: box.slice(3) });
+}
+
+function fillRegion({ min, max }, values = null) {
+  const [lo, hi] = [min, max].map((end) => end.map(Number));
+  // Default: the central half of the cloud along every axis.
+  const defaults = [0, 1, 2].map((a) => lo[a] + (hi[a] - lo[a]) / 4)
+    .concat([0, 1, 2].map((a) => hi[a] - (hi[a] - lo[a]) / 4));
+  regionInputs.forEach((input, i) => { input.value = Number((values || defaults)[i].toPrecision(6)); });
+}
+
+function enableControls() {
+  for (const element of [slider, $("#region-on"), $("#region-apply"), ...regionInputs,
+    ...document.querySelectorAll("#downloads button")]) element.disabled = false;
+}
+
+function showCloud(info, encodingText) {
+  state.cloudId = info.id;
+  state.bounds = info.bounds;
+  $("#cloud-id").textContent = info.id.slice(0, 16);
+  $("#cloud-id").title = info.id;
+  $("#cloud-points").textContent = info.points.toLocaleString("en");
+  $("#cloud-cache").textContent = encodingText;
+  $("#cloud-info").hidden = false;
+  fillRegion(info.bounds);
+  enableControls();
+}
+
+function updateLink() {
+  const query = new URLSearchParams({ cloud: state.cloudId, resolution: slider.value });
+  const box = region();
+  if (box) query.set("region", box.join(","));
+  history.replaceState(null, "", `?${query}`);
+}
+
+function showTimings(response) {
+  const stages = parseServerTiming(response.headers.get("Server-Timing"));
+  const total = stages.find(([name]) => name === "total");
+  const longest = Math.max(...stages.filter(([name]) => name !== "total").map(([, ms]) => ms), 1e-9);
+  const body = $("#timings tbody");
+  body.replaceChildren(...stages.map(([name, ms]) => {
+    const row = document.createElement("tr");
+    const bar = name === "total" ? "" : `<span class="bar" style="width:${(100 * ms / longest).toFixed(1)}%"></span>`;
+    row.innerHTML = `<th></th><td>${ms.toFixed(1)}</td><td class="bars">${bar}</td>`;
+    row.firstChild.textContent = name;
+    return row;
+  }));
+  const extras = MESH_HEADERS.filter((name) => response.headers.has(name))
+    .map((name) => `${name.replace(/^X-/, "").replaceAll("-", " ").toLowerCase()}: `
+      + Number(response.headers.get(name)).toLocaleString("en"));
+  $("#mesh-queries").textContent = extras.join(" · ");
+  $("#mesh-queries").hidden = !extras.length;
+  return total ? total[1] : null;
+}
+
+/** GET the mesh at the slider's resolution (and the region, if on) and draw it. */
+async function remesh() {
+  if (!state.cloudId) return;
+  state.meshAbort?.abort();
+  const abort = new AbortController();
+  state.meshAbort = abort;
+  const resolution = Number(slider.value);
+  const box = region();
+  clearError();
+  setState("meshing");
+  setStatus(`Meshing at ${resolution}${box ? " (region)" : ""} from the cached encoding…`);
+  state.meshRequests += 1;
+  viewerElement.dataset.meshRequests = String(state.meshRequests);
+  try {
+    const response = await call(meshPath(state.cloudId, { resolution, region: box }), { signal: abort.signal });
+    const glb = await response.arrayBuffer();
+    if (abort.signal.aborted) return;
+    const drawn = await viewer.showMesh(glb);
+    const totalMs = showTimings(response);
+    $("#mesh-faces").textContent = drawn.faces.toLocaleString("en");
+    $("#mesh-vertices").textContent = drawn.vertices.toLocaleString("en");
+    // A mesh request never runs the encoder: the encoding comes from the service's cache.
+    $("#mesh-cache").textContent = "cache: hit (encoding reused)";
+    $("#mesh-stats").hidden = false;
+    Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution });
+    setState("mesh");
+    setStatus(`Mesh at ${resolution}${totalMs === null ? "" : ` in ${Math.round(totalMs)} ms`}.`);
+    updateLink();
+  } catch (error) {
+    if (abort.signal.aborted) return;
+    setState("error");
+    setStatus("The mesh request failed.");
+    showError(error);
+  }
+}
+
+async function openFile(file) {
+  clearError();
+  state.meshAbort?.abort();
+  viewer.clearMesh();
+  viewer.clearPoints();
+  const progress = $("#upload-progress");
+  progress.hidden = false;
+  progress.value = 0;
+  setState("uploading");
+  setStatus(`Uploading ${file.name}…`);
+  const preview = readCloud(file.name, await file.arrayBuffer());
+  if (preview) {
+    viewer.showPoints(preview);
+    viewer.frame(boundsOf(preview));
+  }
+  try {
+    const created = await uploadCloud(file, (share) => {
+      progress.value = share;
+      if (share >= 1) {
+        progress.removeAttribute("value");  // indeterminate while the service encodes
+        setStatus(`Encoding ${file.name}…`);
+      }
+    });
+    if (!preview) viewer.frame(created.bounds);
+    showCloud(created, created.cached
+      ? "cache: hit (encoded before, 0 ms)"
+      : `cache: miss (encoded in ${Math.round(created.encode_ms)} ms)`);
+    progress.hidden = true;
+    await remesh();
+  } catch (error) {
+    progress.hidden = true;
+    setState("error");
+    setStatus(`${file.name} was not accepted.`);
+    showError(error);
+  }
+}
+
+async function openDeepLink(params) {
+  const cloudId = params.get("cloud");
+  setState("meshing");
+  setStatus("Opening the linked cloud…");
+  try {
+    const info = await (await call(`v1/clouds/${encodeURIComponent(cloudId)}`)).json();
+    showCloud(info, "cache: hit (held by the service)");
+    viewer.frame(info.bounds);
+    const box = (params.get("region") || "").split(",").map(Number);
+    if (box.length === 6 && box.every(Number.isFinite)) {
+      fillRegion(info.bounds, box);
+      $("#region-on").checked = true;
+      showRegionBox();
+    }
+    await remesh();
+  } catch (error) {
+    setState("error");
+    setStatus("The linked cloud could not be opened; upload it again.");
+    showError(error);
+  }
+}
+
+function askForKey() {
+  const dialog = $("#api-key-dialog");
+  const input = $("#api-key-input");
+  input.value = "";
+  dialog.showModal();
+  return new Promise((resolve) => {
+    dialog.addEventListener("close", () => {
+      const key = input.value.trim();
+      const saved = dialog.returnValue === "save" && key !== "";
+      if (saved) storeKey(key);
+      showKeyState();
+      resolve(saved);
+    }, { once: true });
+  });
+}
+
+function showKeyState() {
+  $("#api-key-state").hidden = !storedKey();
+}
+
+async function download(format) {
+  clearError();
+  try {
+    const response = await call(meshPath(state.cloudId, { resolution: slider.value, format, region: region() }));
+    const name = /filename="([^"]+)"/.exec(response.headers.get("Content-Disposition") || "");
+    const link = document.createElement("a");
+    link.href = URL.createObjectURL(await response.blob());
+    link.download = name ? name[1] : `mesh.${format}`;
+    link.click();
+    setTimeout(() => URL.revokeObjectURL(link.href), 10_000);
+  } catch (error) {
+    showError(error);
+  }
+}
+
+function wire() {
+  onKeyNeeded(askForKey);
+  showKeyState();
+  $("#forget-key").addEventListener("click", () => { forgetKey(); showKeyState(); });
+
+  $("#file-input").addEventListener("change", (event) => {
+    const [file] = event.target.files;
+    if (file) openFile(file);
+  });
+  const dropZone = $("#drop-zone");
+  window.addEventListener("dragover", (event) => { event.preventDefault(); dropZone.classList.add("over"); });
+  window.addEventListener("dragleave", () => dropZone.classList.remove("over"));
+  window.addEventListener("drop", (event) => {
+    event.preventDefault();
+    dropZone.classList.remove("over");
+    const [file] = event.dataTransfer.files;
+    if (file) openFile(file);
+  });
+
+  slider.addEventListener("input", () => { $("#resolution-value").textContent = slider.value; });
+  slider.addEventListener("change", remesh);
+
+  const layers = () => viewer.setVisible({
+    mesh: $("#show-mesh").checked, points: $("#show-points").checked,
+    wireframe: $("#show-wireframe").checked,
+  });
+  for (const id of ["#show-mesh", "#show-points", "#show-wireframe"]) $(id).addEventListener("change", layers);
+
+  $("#region-on").addEventListener("change", () => { showRegionBox(); remesh(); });
+  for (const input of regionInputs) input.addEventListener("input", showRegionBox);
+  $("#region-apply").addEventListener("click", () => {
+    $("#region-on").checked = true;
+    showRegionBox();
+    remesh();
+  });
+  for (const button of document.querySelectorAll("#downloads button")) {
+    button.addEventListener("click", () => download(button.dataset.format));
+  }
+}
+
+function start() {
+  wire();
+  const params = new URLSearchParams(location.search);
+  const resolution = Number(params.get("resolution"));
+  if (params.has("resolution") && Number.isFinite(resolution)) {
+    slider.value = String(Math.round(resolution));  // the range input clamps to 32..512
+  }
+  $("#resolution-value").textContent = slider.value;
+  if (params.get("cloud")) openDeepLink(params);
+}
+
+start();
