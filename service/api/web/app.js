@@ -56,12 +56,24 @@ function fillRegion({ min, max }, values = null) {
   // Default: the central half of the cloud along every axis.
   const defaults = [0, 1, 2].map((a) => lo[a] + (hi[a] - lo[a]) / 4)
     .concat([0, 1, 2].map((a) => hi[a] - (hi[a] - lo[a]) / 4));
-  regionInputs.forEach((input, i) => { input.value = Number((values || defaults)[i].toPrecision(6)); });
+  regionInputs.forEach((input, i) => { input.value = Number((values || defaults)[i].toPrecision(4)); });
 }
 
-function enableControls() {
+function enableControls(enabled) {
   for (const element of [slider, $("#region-on"), $("#region-apply"), ...regionInputs,
-    ...document.querySelectorAll("#downloads button")]) element.disabled = false;
+    ...document.querySelectorAll("#downloads button")]) element.disabled = !enabled;
+}
+
+/** Forget the shown cloud (a new upload starts): controls off until the API accepts it. */
+function clearCloud() {
+  state.meshAbort?.abort();
+  state.cloudId = state.bounds = null;
+  enableControls(false);
+  $("#cloud-info").hidden = $("#mesh-stats").hidden = true;
+  viewer.clearMesh();
+  viewer.clearPoints();
+  $("#region-on").checked = false;
+  viewer.setRegion(null);
 }
 
 function showCloud(info, encodingText) {
@@ -73,7 +85,7 @@ function showCloud(info, encodingText) {
   $("#cloud-cache").textContent = encodingText;
   $("#cloud-info").hidden = false;
   fillRegion(info.bounds);
-  enableControls();
+  enableControls(true);
 }
 
 function updateLink() {
@@ -86,6 +98,7 @@ function updateLink() {
 function showTimings(response) {
   const stages = parseServerTiming(response.headers.get("Server-Timing"));
   const total = stages.find(([name]) => name === "total");
+  if (total) stages.push(...stages.splice(stages.indexOf(total), 1));  // the sum goes last
   const longest = Math.max(...stages.filter(([name]) => name !== "total").map(([, ms]) => ms), 1e-9);
   const body = $("#timings tbody");
   body.replaceChildren(...stages.map(([name, ms]) => {
@@ -141,9 +154,7 @@ async function remesh() {
 
 async function openFile(file) {
   clearError();
-  state.meshAbort?.abort();
-  viewer.clearMesh();
-  viewer.clearPoints();
+  clearCloud();
   const progress = $("#upload-progress");
   progress.hidden = false;
   progress.value = 0;

@@ -1,0 +1,293 @@
+"""The page at / in a real browser: Debian's chromium (software WebGL) driven by selenium against
+the real service (uvicorn subprocess, the shipped model).
+
+Skipped only when chromium, chromium-driver or selenium is missing; .ci/run installs them.
+Set SURFR_BROWSER_SCREENSHOTS=<folder> to keep a screenshot of each checked state.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+from pathlib import Path
+
+import httpx
+import pytest
+import trimesh
+
+from api_support import ServiceProcess, free_port, wait_until
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHROMEDRIVER = shutil.which("chromedriver")
+try:
+    from selenium import webdriver
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.chrome.service import Service as DriverService
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+except ImportError:  # the dev extra installs it
+    webdriver = None
+
+pytestmark = pytest.mark.skipif(
+    not (CHROMIUM and CHROMEDRIVER and webdriver),
+    reason="needs Debian's chromium and chromium-driver (apt-get install -y chromium "
+           "chromium-driver) and selenium (pip install '.[dev]')")
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "examples" / "example.ply"
+WAIT_S = 180  # a mesh on two cores shared with a training job, software WebGL
+
+# Counts the canvas pixels that differ from its top-left corner (the clear colour).
+CANVAS_COVERAGE_JS = """
+const canvas = document.querySelector('#viewer canvas');
+const copy = document.createElement('canvas');
+copy.width = canvas.width; copy.height = canvas.height;
+const context = copy.getContext('2d');
+context.drawImage(canvas, 0, 0);
+const data = context.getImageData(0, 0, copy.width, copy.height).data;
+const [r, g, b] = [data[0], data[1], data[2]];
+let differ = 0;
+for (let i = 0; i < data.length; i += 4) {
+  if (Math.abs(data[i] - r) + Math.abs(data[i + 1] - g) + Math.abs(data[i + 2] - b) > 24) differ++;
+}
+return {share: differ / (data.length / 4), background: [r, g, b], width: copy.width};
+"""
+
+MESH_REQUESTS_JS = """
+return performance.getEntriesByType('resource').map(e => e.name).filter(n => n.includes('/mesh?'));
+"""
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    process = ServiceProcess({"SURFR_THREADS": "2"},
+                             tmp_path_factory.mktemp("browser") / "service.log")
+    try:
+        yield process.wait_ready()
+    finally:
+        process.stop()
+
+
+def new_driver():
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for argument in ("--headless=new", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                     "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1280,800"):
+        options.add_argument(argument)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver = webdriver.Chrome(service=DriverService(executable_path=CHROMEDRIVER), options=options)
+    # --window-size includes the window frame; fix the page's viewport itself.
+    driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride",
+                           {"width": 1280, "height": 800, "deviceScaleFactor": 1, "mobile": False})
+    return driver
+
+
+@pytest.fixture
+def browser():
+    driver = new_driver()
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def screenshot(driver, name: str) -> None:
+    folder = os.environ.get("SURFR_BROWSER_SCREENSHOTS")
+    if folder:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+        driver.save_screenshot(str(Path(folder) / f"{name}.png"))
+
+
+def viewer(driver) -> dict[str, str]:
+    return driver.execute_script("return {...document.querySelector('#viewer').dataset};")
+
+
+def wait_for_mesh(driver, resolution: int) -> dict[str, str]:
+    def meshed(d):
+        data = viewer(d)
+        if data.get("state") == "error":
+            raise AssertionError(d.find_element(By.ID, "error").text)
+        return data if data.get("state") == "mesh" and data.get("resolution") == str(resolution) \
+            else False
+
+    try:
+        return WebDriverWait(driver, WAIT_S).until(meshed)
+    except TimeoutException:
+        raise AssertionError(f"no mesh at {resolution} within {WAIT_S} s: {viewer(driver)}, "
+                             f"status {driver.find_element(By.ID, 'status').text!r}") from None
+
+
+def wait_for_mesh_request(driver, count: int) -> dict[str, str]:
+    """The viewer's data once its ``count``-th mesh request is drawn."""
+    def drawn(d):
+        data = viewer(d)
+        if data.get("state") == "error":
+            raise AssertionError(d.find_element(By.ID, "error").text)
+        return data if data.get("state") == "mesh" and data["meshRequests"] == str(count) else False
+
+    return WebDriverWait(driver, WAIT_S).until(drawn)
+
+
+def severe_console_entries(driver) -> list[str]:
+    return [entry["message"] for entry in driver.get_log("browser") if entry["level"] == "SEVERE"]
+
+
+def click(driver, element_id: str) -> None:
+    driver.find_element(By.ID, element_id).click()
+
+
+def test_upload_shows_mesh_and_slider_remeshes(service, browser):
+    browser.get(f"{service.url}/?resolution=48")
+    browser.find_element(By.ID, "file-input").send_keys(str(EXAMPLE))
+    first = wait_for_mesh(browser, 48)
+    faces_48 = int(first["faces"])
+    assert faces_48 > 100
+    assert "miss" in browser.find_element(By.ID, "cloud-cache").text  # a fresh service encodes it
+    assert browser.find_element(By.ID, "cloud-points").text == "8,000"
+    assert browser.find_elements(By.CSS_SELECTOR, "#timings tbody tr"), "no Server-Timing shown"
+    screenshot(browser, "mesh-with-points")
+
+    click(browser, "show-points")  # measure the mesh alone, not the orange points
+    coverage = browser.execute_script(CANVAS_COVERAGE_JS)
+    assert coverage["width"] > 300
+    assert coverage["share"] >= 0.02, coverage
+    click(browser, "show-mesh")  # nothing drawn: the same measure must drop to ~0
+    assert browser.execute_script(CANVAS_COVERAGE_JS)["share"] < 0.005
+    click(browser, "show-mesh")
+    click(browser, "show-wireframe")
+    screenshot(browser, "mesh-wireframe")
+    click(browser, "show-wireframe")
+    click(browser, "show-points")
+
+    browser.execute_script("""
+        const slider = document.querySelector('#resolution');
+        slider.value = '80';
+        slider.dispatchEvent(new Event('input'));
+        slider.dispatchEvent(new Event('change'));""")
+    second = wait_for_mesh(browser, 80)
+    assert second["meshRequests"] == "2"
+    assert int(second["faces"]) != faces_48
+    requests = browser.execute_script(MESH_REQUESTS_JS)
+    assert [url for url in requests if "resolution=48" in url]
+    assert [url for url in requests if "resolution=80" in url]
+    assert f"resolution=80" in browser.current_url and "cloud=" in browser.current_url
+    screenshot(browser, "mesh-80")
+
+    click(browser, "region-apply")  # the default box: the central half of the cloud
+    region = wait_for_mesh_request(browser, 3)
+    region_requests = [url for url in browser.execute_script(MESH_REQUESTS_JS) if "region=" in url]
+    assert region_requests and "resolution=80" in region_requests[-1]
+    assert int(region["faces"]) != int(second["faces"])
+    screenshot(browser, "region")
+    assert severe_console_entries(browser) == []
+
+
+def test_download_buttons_save_the_mesh_shown(service, browser, tmp_path):
+    browser.execute_cdp_cmd("Browser.setDownloadBehavior",
+                            {"behavior": "allow", "downloadPath": str(tmp_path)})
+    browser.get(f"{service.url}/?resolution=40")
+    browser.find_element(By.ID, "file-input").send_keys(str(EXAMPLE))
+    faces = int(wait_for_mesh(browser, 40)["faces"])
+    for fmt in ("stl", "ply"):
+        browser.find_element(By.CSS_SELECTOR, f"#downloads button[data-format={fmt}]").click()
+        wait_until(lambda: any(p.suffix == f".{fmt}" for p in tmp_path.iterdir()), WAIT_S,
+                   f"the {fmt} download")
+        [saved] = [p for p in tmp_path.iterdir() if p.suffix == f".{fmt}"]
+        mesh = trimesh.load(saved, file_type=fmt, process=False)
+        assert len(mesh.faces) == faces, fmt
+    assert severe_console_entries(browser) == []
+
+
+def test_deep_link_opens_a_cloud_the_service_holds(service, browser):
+    created = httpx.post(f"{service.url}/v1/clouds",
+                         files={"file": ("example.ply", EXAMPLE.read_bytes())}, timeout=WAIT_S)
+    assert created.status_code == 201, created.text
+    cloud_id = created.json()["id"]
+    browser.get(f"{service.url}/?cloud={cloud_id}&resolution=64")
+    data = wait_for_mesh(browser, 64)
+    assert int(data["faces"]) > 100
+    assert browser.find_element(By.ID, "cloud-id").get_attribute("title") == cloud_id
+    assert "hit" in browser.find_element(By.ID, "cloud-cache").text
+    assert browser.find_element(By.ID, "resolution-value").text == "64"
+    assert severe_console_entries(browser) == []
+
+
+def test_refused_upload_shows_the_api_message(service, browser, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a point cloud\n")
+    expected = httpx.post(f"{service.url}/v1/clouds",
+                          files={"file": ("notes.txt", notes.read_bytes())}).json()
+    browser.get(f"{service.url}/")
+    browser.find_element(By.ID, "file-input").send_keys(str(notes))
+    WebDriverWait(browser, 30).until(lambda d: viewer(d).get("state") == "error")
+    error = browser.find_element(By.ID, "error").text
+    assert error.startswith(f"{expected['status']} {expected['error']}: ")
+    assert expected["message"] in error
+    screenshot(browser, "refused-upload")
+    # The one console error is the refused request itself.
+    entries = severe_console_entries(browser)
+    assert entries and all(f"status of {expected['status']}" in entry for entry in entries)
+
+
+class KeyRequired:
+    """ASGI wrapper answering 401 to /v1 calls without X-API-Key: <key> (the page's side of the
+    API-key contract; the service's own key checking is tested with the service)."""
+
+    def __init__(self, app, key: str):
+        self.app, self.key, self.keys_seen = app, key, []
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["path"].startswith("/v1/"):
+            headers = dict(scope["headers"])
+            sent = headers.get(b"x-api-key", b"").decode()
+            self.keys_seen.append(sent)
+            if sent != self.key:
+                body = (b'{"status": 401, "error": "unauthorized", '
+                        b'"message": "send an API key as X-API-Key"}')
+                await send({"type": "http.response.start", "status": 401,
+                            "headers": [(b"content-type", b"application/json")]})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
+
+
+@pytest.fixture
+def keyed_service():
+    import uvicorn
+
+    from service.api.app import create_app
+    from service.api.settings import Settings
+
+    app = KeyRequired(create_app(Settings(threads=2)), key="s3cret")
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    wait_until(lambda: server.started, 120, "the keyed service")
+    try:
+        yield app, f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def test_page_asks_for_the_api_key_on_401_and_sends_it(keyed_service, browser):
+    app, url = keyed_service
+    browser.get(f"{url}/?resolution=40")
+    browser.find_element(By.ID, "file-input").send_keys(str(EXAMPLE))
+    WebDriverWait(browser, 30).until(
+        lambda d: d.find_element(By.ID, "api-key-dialog").get_attribute("open") is not None)
+    browser.find_element(By.ID, "api-key-input").send_keys("s3cret")
+    browser.find_element(By.CSS_SELECTOR, "#api-key-dialog button[value=save]").click()
+    wait_for_mesh(browser, 40)
+    assert browser.execute_script("return localStorage.getItem('surfr.apiKey')") == "s3cret"
+    assert app.keys_seen[0] == "" and app.keys_seen[-1] == "s3cret"
+
+    # A reload keeps the key: every call sends it, no dialog.
+    cloud_url = browser.current_url
+    seen_before = len(app.keys_seen)
+    browser.get(cloud_url)
+    wait_for_mesh(browser, 40)
+    assert app.keys_seen[seen_before:] and set(app.keys_seen[seen_before:]) == {"s3cret"}
+    assert browser.find_element(By.ID, "api-key-dialog").get_attribute("open") is None
+    assert browser.find_element(By.ID, "api-key-state").is_displayed()
