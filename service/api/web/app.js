@@ -18,7 +18,7 @@ const viewerElement = $("#viewer");
 const viewer = new Viewer(viewerElement);
 const slider = $("#resolution");
 const regionInputs = ["min", "max"].flatMap((end) => AXES.map((axis) => $(`#region-${axis}${end}`)));
-const state = { cloudId: null, bounds: null, meshAbort: null, meshRequests: 0 };
+const state = { cloudId: null, bounds: null, encodeMs: 0, meshAbort: null, meshRequests: 0 };
 
 function setState(name) {
   viewerElement.dataset.state = name;
@@ -68,6 +68,7 @@ function enableControls(enabled) {
 function clearCloud() {
   state.meshAbort?.abort();
   state.cloudId = state.bounds = null;
+  state.encodeMs = 0;
   enableControls(false);
   $("#cloud-info").hidden = $("#mesh-stats").hidden = true;
   viewer.clearMesh();
@@ -138,7 +139,9 @@ async function remesh() {
     $("#mesh-faces").textContent = drawn.faces.toLocaleString("en");
     $("#mesh-vertices").textContent = drawn.vertices.toLocaleString("en");
     // A mesh request never runs the encoder: the encoding comes from the service's cache.
-    $("#mesh-cache").textContent = "cache: hit (encoding reused)";
+    $("#mesh-cache").textContent = state.encodeMs
+      ? `cache: hit (encoding reused: ${Math.round(state.encodeMs)} ms of encoder saved)`
+      : "cache: hit (encoding reused)";
     $("#mesh-stats").hidden = false;
     Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution });
     setState("mesh");
@@ -174,6 +177,7 @@ async function openFile(file) {
       }
     });
     if (!preview) viewer.frame(created.bounds);
+    state.encodeMs = created.encode_ms;
     showCloud(created, created.cached
       ? "cache: hit (encoded before, 0 ms)"
       : `cache: miss (encoded in ${Math.round(created.encode_ms)} ms)`);
