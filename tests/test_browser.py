@@ -7,6 +7,7 @@ Set SURFR_BROWSER_SCREENSHOTS=<folder> to keep a screenshot of each checked stat
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import threading
 from pathlib import Path
@@ -15,7 +16,7 @@ import httpx
 import pytest
 import trimesh
 
-from api_support import ServiceProcess, free_port, wait_until
+from api_support import ServiceProcess, free_port, ply_bytes, sphere_cloud, wait_until
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
@@ -35,6 +36,7 @@ pytestmark = pytest.mark.skipif(
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "example.ply"
+MAX_UPLOAD_BYTES = 256 * 1024  # example.ply is 96 kB
 WAIT_S = 180  # a mesh on two cores shared with a training job, software WebGL
 
 # Counts the canvas pixels that differ from its top-left corner (the clear colour).
@@ -53,6 +55,8 @@ for (let i = 0; i < data.length; i += 4) {
 return {share: differ / (data.length / 4), background: [r, g, b], width: copy.width};
 """
 
+LOADED_URLS_JS = "return performance.getEntriesByType('resource').map(e => e.name);"
+
 MESH_REQUESTS_JS = """
 return performance.getEntriesByType('resource').map(e => e.name).filter(n => n.includes('/mesh?'));
 """
@@ -60,7 +64,7 @@ return performance.getEntriesByType('resource').map(e => e.name).filter(n => n.i
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    process = ServiceProcess({"SURFR_THREADS": "2"},
+    process = ServiceProcess({"SURFR_THREADS": "2", "SURFR_MAX_UPLOAD_BYTES": str(MAX_UPLOAD_BYTES)},
                              tmp_path_factory.mktemp("browser") / "service.log")
     try:
         yield process.wait_ready()
@@ -180,6 +184,19 @@ def test_upload_shows_mesh_and_slider_remeshes(service, browser):
     assert int(region["faces"]) != int(second["faces"])
     screenshot(browser, "region")
     assert severe_console_entries(browser) == []
+    loaded = browser.execute_script(LOADED_URLS_JS)
+    assert loaded and all(url.startswith(f"{service.url}/") for url in loaded), loaded
+
+
+def test_docs_render_from_the_package(service, browser):
+    browser.get(f"{service.url}/docs")
+    operations = WebDriverWait(browser, 60).until(
+        lambda d: d.find_elements(By.CSS_SELECTOR, ".opblock-summary-path"))
+    paths = {element.text.replace("\u200b", "") for element in operations}
+    assert {"/v1/clouds", "/v1/clouds/{cloud_id}/mesh"} <= paths
+    loaded = browser.execute_script(LOADED_URLS_JS)
+    assert loaded and all(url.startswith(f"{service.url}/") for url in loaded), loaded
+    assert severe_console_entries(browser) == []
 
 
 def test_download_buttons_save_the_mesh_shown(service, browser, tmp_path):
@@ -212,21 +229,33 @@ def test_deep_link_opens_a_cloud_the_service_holds(service, browser):
     assert severe_console_entries(browser) == []
 
 
-def test_refused_upload_shows_the_api_message(service, browser, tmp_path):
-    notes = tmp_path / "notes.txt"
-    notes.write_text("not a point cloud\n")
+REFUSED_UPLOADS = {
+    "txt": ("notes.txt", lambda: b"not a point cloud\n", 415),
+    "too-few-points": ("five.ply", lambda: ply_bytes(sphere_cloud(5), ascii=True), 422),
+    "too-large": ("big.ply", lambda: ply_bytes(sphere_cloud(MAX_UPLOAD_BYTES // 12 + 100)), 413),
+}
+
+
+@pytest.mark.parametrize("case", list(REFUSED_UPLOADS))
+def test_refused_upload_shows_the_api_message(service, browser, tmp_path, case):
+    name, content, status = REFUSED_UPLOADS[case]
+    refused = tmp_path / name
+    refused.write_bytes(content())
     expected = httpx.post(f"{service.url}/v1/clouds",
-                          files={"file": ("notes.txt", notes.read_bytes())}).json()
+                          files={"file": (name, refused.read_bytes())}).json()
+    assert expected["status"] == status
     browser.get(f"{service.url}/")
-    browser.find_element(By.ID, "file-input").send_keys(str(notes))
+    browser.find_element(By.ID, "file-input").send_keys(str(refused))
     WebDriverWait(browser, 30).until(lambda d: viewer(d).get("state") == "error")
     error = browser.find_element(By.ID, "error").text
-    assert error.startswith(f"{expected['status']} {expected['error']}: ")
-    assert expected["message"] in error
-    screenshot(browser, "refused-upload")
+    assert error.startswith(f"{status} {expected['error']}: ")
+    # The same message the API gives (a 413 names the body's size, and form boundaries differ).
+    assert re.sub(r"\d+", "N", expected["message"]) in re.sub(r"\d+", "N", error)
+    assert browser.find_element(By.ID, "resolution").get_attribute("disabled")
+    screenshot(browser, f"refused-{case}")
     # The one console error is the refused request itself.
     entries = severe_console_entries(browser)
-    assert entries and all(f"status of {expected['status']}" in entry for entry in entries)
+    assert entries and all(f"status of {status}" in entry for entry in entries)
 
 
 class KeyRequired:

@@ -213,20 +213,25 @@ async function openDeepLink(params) {
   }
 }
 
+let keyAnswer = null;  // the open dialog's answer: calls refused at the same time share it
+
 function askForKey() {
+  if (keyAnswer) return keyAnswer;
   const dialog = $("#api-key-dialog");
   const input = $("#api-key-input");
   input.value = "";
   dialog.showModal();
-  return new Promise((resolve) => {
+  keyAnswer = new Promise((resolve) => {
     dialog.addEventListener("close", () => {
       const key = input.value.trim();
       const saved = dialog.returnValue === "save" && key !== "";
       if (saved) storeKey(key);
       showKeyState();
+      keyAnswer = null;
       resolve(saved);
     }, { once: true });
   });
+  return keyAnswer;
 }
 
 function showKeyState() {
