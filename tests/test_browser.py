@@ -320,3 +320,28 @@ def test_page_asks_for_the_api_key_on_401_and_sends_it(keyed_service, browser):
     assert app.keys_seen[seen_before:] and set(app.keys_seen[seen_before:]) == {"s3cret"}
     assert browser.find_element(By.ID, "api-key-dialog").get_attribute("open") is None
     assert browser.find_element(By.ID, "api-key-state").is_displayed()
+
+
+def service_checks_keys() -> bool:
+    from service.api.settings import Settings
+
+    return "api_keys" in Settings.model_fields
+
+
+@pytest.mark.skipif(not service_checks_keys(), reason="this tree's service has no SURFR_API_KEYS")
+def test_page_works_with_the_services_own_api_keys(browser, tmp_path):
+    keyed = ServiceProcess({"SURFR_THREADS": "2", "SURFR_API_KEYS": "k-one,k-two"},
+                           tmp_path / "service.log").wait_ready()
+    try:
+        assert httpx.get(f"{keyed.url}/v1/clouds/{'0' * 64}").status_code == 401
+        assert httpx.get(f"{keyed.url}/").status_code == 200  # the page itself needs no key
+        browser.get(f"{keyed.url}/?resolution=40")
+        browser.find_element(By.ID, "file-input").send_keys(str(EXAMPLE))
+        WebDriverWait(browser, 30).until(
+            lambda d: d.find_element(By.ID, "api-key-dialog").get_attribute("open") is not None)
+        browser.find_element(By.ID, "api-key-input").send_keys("k-two")
+        browser.find_element(By.CSS_SELECTOR, "#api-key-dialog button[value=save]").click()
+        wait_for_mesh(browser, 40)
+        assert browser.execute_script("return localStorage.getItem('surfr.apiKey')") == "k-two"
+    finally:
+        keyed.stop()
