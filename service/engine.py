@@ -22,7 +22,7 @@ import onnxruntime as ort
 import trimesh
 
 from service import meshing
-from service.errors import InputError
+from service.errors import InputError, NoSurfaceError
 from service.features import InCellKNN, Normalisation
 
 log = logging.getLogger("surfr.engine")
@@ -347,6 +347,11 @@ class Engine:
             grid, encoding.points,
             lambda queries: self._model_sdf(encoding, queries, timings, knn),
             border_outside=region is None, timings=timings)
+        if len(faces) == 0:
+            raise NoSurfaceError(
+                "no surface found: the mesh has no faces. The points must sample a closed "
+                "surface (not a plane, a line or a few scattered points); for a region, choose a "
+                "box that the cloud's surface crosses")
         start = time.perf_counter()
         vertices = encoding.normalisation.to_input(model_vertices)
         timings["marching_cubes"] += time.perf_counter() - start

@@ -1,20 +1,26 @@
 """Point-cloud files in, mesh files out: the formats the CLI and the HTTP API accept.
 
-Clouds: PLY (ascii and binary, via trimesh; only the vertex positions are used), XYZ and PTS text
-(one point per line, the first three columns are x y z; whitespace or commas; ``#`` comments; the
-count line a PTS file may start with), NPY (a numeric [P, ≥3] array, read with
-``allow_pickle=False``). Meshes: GLB, PLY (binary), OBJ, STL (binary), written by trimesh.
-Parsing only checks that a file holds an array of points; the engine checks the points themselves.
+Clouds: PLY (ascii and binary; only the vertex positions are used), XYZ and PTS text (one point
+per line, the first three columns are x y z; whitespace or commas; ``#`` comments; the count line
+a PTS file may start with), NPY (a numeric [P, ≥3] array; never unpickled). Meshes: GLB, PLY
+(binary), OBJ, STL (binary), written by trimesh.
+
+Readers are written for hostile input: the size a header declares (PLY ``element vertex N``, an
+NPY shape) is checked against the bytes actually present and against ``max_points`` before any
+array is allocated, binary bodies are viewed in place (``np.frombuffer``), and text is parsed in
+slices of :data:`TEXT_CHUNK_LINES` lines into one preallocated array, so a parse never holds
+Python's GIL (and hence a server's event loop) for long. Parsing only checks that a file holds an
+array of points; the engine checks the points themselves.
 """
 from __future__ import annotations
 
 import io
 import re
+from dataclasses import dataclass
 from pathlib import PurePath
 from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from service.errors import InputError
 
@@ -32,6 +38,36 @@ MESH_MEDIA_TYPES: dict[str, str] = {
 }
 """Media type of each mesh format (IANA-registered where one exists; PLY has none)."""
 
+MAX_HEADER_BYTES = 64 * 1024
+"""A PLY header must end (``end_header``) within this many bytes; an NPY header is far shorter.
+It is also how much of an upload the API looks at to refuse an over-limit cloud early."""
+
+TEXT_CHUNK_LINES = 16_384
+"""Lines of text parsed per ``np.loadtxt`` call (~20 ms on this machine): numpy holds the GIL
+during one call, so slices keep other threads (the event loop) answering."""
+
+NPY_MAGIC = b"\x93NUMPY"
+_NON_SPACE = re.compile(rb"\S")
+PLY_TYPES: dict[str, str] = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+    "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+"""PLY scalar property types and their numpy dtype codes (byte order added per file)."""
+
+
+class TooManyPoints(InputError):
+    """The cloud holds (or its header declares) more points than the caller's limit."""
+
+    def __init__(self, count: int | None, limit: int, declared: bool = False):
+        amount = f"more than {limit}" if count is None else str(count)
+        super().__init__(f"the cloud {'declares' if declared else 'holds'} {amount} points; "
+                         f"the limit is {limit}")
+        self.count, self.limit = count, limit
+
+
+class _MoreRowsThanRoom(InputError):
+    """A text file has more point lines than the array preallocated for it."""
+
 
 def format_from_name(name: str) -> str:
     """The format a file name's extension names (lower case, no dot), or InputError."""
@@ -43,81 +79,277 @@ def format_from_name(name: str) -> str:
     return suffix
 
 
-def read_cloud(data: bytes, fmt: str) -> np.ndarray:
+def read_cloud(data: bytes | bytearray, fmt: str, max_points: int | None = None) -> np.ndarray:
     """The points [P, 3] (float64, the file's own frame) of a cloud file's bytes.
 
-    InputError for an unknown format or bytes that do not hold a cloud in that format.
+    InputError for an unknown format or bytes that do not hold a cloud in that format;
+    TooManyPoints (an InputError) as soon as the file declares or holds more than ``max_points``.
+    Float64 keeps the precision of georeferenced coordinates (12 MB at 500k points).
     """
     if fmt not in CLOUD_FORMATS:
         raise InputError(f"cannot read point clouds in {fmt!r}: use one of "
                          f"{', '.join(CLOUD_FORMATS)}")
     if fmt == "ply":
-        points = _read_ply(data)
-    elif fmt == "npy":
-        points = _read_npy(data)
-    else:
-        points = _read_text(data, fmt)
-    return np.ascontiguousarray(points, dtype=np.float64)
+        return _read_ply(data, max_points)
+    if fmt == "npy":
+        return _read_npy(data, max_points)
+    return _read_text(data, fmt, max_points)
 
 
-def _read_ply(data: bytes) -> np.ndarray:
+def declared_point_count(prefix: bytes) -> int | None:
+    """The point count a PLY or NPY header at the start of ``prefix`` declares, or None (another
+    format, or a header not complete or not valid: the full parse reports that)."""
     try:
-        loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
-    except Exception as error:  # trimesh raises many types for malformed files
-        raise InputError(f"not a readable PLY file: {error}") from error
-    vertices = getattr(loaded, "vertices", None)
-    if vertices is None:
-        raise InputError("the PLY file has no vertex element")
-    declared = _declared_vertex_count(data)
-    if declared is not None and declared != len(vertices):
-        raise InputError(f"the PLY file is truncated: its header declares {declared} vertices, "
-                         f"the body holds {len(vertices)}")
-    return np.asarray(vertices)
+        if prefix.startswith(b"ply"):
+            return _ply_header(prefix).vertex.count
+        if prefix.startswith(NPY_MAGIC):
+            shape = _npy_header(prefix)[0]
+            return shape[0] if shape else None
+    except InputError:
+        return None
+    return None
 
 
-def _declared_vertex_count(data: bytes) -> int | None:
-    """The ``element vertex N`` of a PLY header (trimesh reads short ascii bodies silently)."""
-    header = data[:data.find(b"end_header")] if b"end_header" in data else b""
-    match = re.search(rb"^element\s+vertex\s+(\d+)", header, flags=re.MULTILINE)
-    return int(match.group(1)) if match else None
+def _check_count(count: int, max_points: int | None, declared: bool) -> None:
+    if max_points is not None and count > max_points:
+        raise TooManyPoints(count, max_points, declared)
 
 
-def _read_npy(data: bytes) -> np.ndarray:
+# --- PLY ------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class PlyElement:
+    name: str
+    count: int
+    properties: tuple[tuple[str, str], ...]
+    """(name, PLY type) of each scalar property, in file order."""
+    has_list: bool
+
+
+@dataclass(frozen=True)
+class PlyHeader:
+    encoding: str
+    elements: tuple[PlyElement, ...]
+    body_offset: int
+    """Byte offset of the first body byte (after ``end_header`` and its newline)."""
+
+    @property
+    def vertex(self) -> PlyElement:
+        return self.elements[0]
+
+
+def _ply_header(data: bytes) -> PlyHeader:
+    """The header of a PLY file whose vertex element comes first; InputError otherwise."""
+    if not data.startswith(b"ply"):
+        raise InputError("not a PLY file: it does not start with 'ply'")
+    end = data.find(b"end_header", 0, MAX_HEADER_BYTES)
+    if end < 0:
+        raise InputError(f"no 'end_header' line in the first {MAX_HEADER_BYTES} bytes: the PLY "
+                         "header is truncated or not a header")
+    newline = data.find(b"\n", end)
+    if newline < 0:
+        raise InputError("the PLY file ends right after its header: it holds no vertices")
+    encoding, elements = None, []
+    for number, raw in enumerate(data[:end].decode("ascii", "replace").splitlines()[1:], 2):
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        try:
+            if words[0] == "format":
+                encoding = words[1]
+            elif words[0] == "element":
+                elements.append(PlyElement(words[1], int(words[2]), (), False))
+            elif words[0] == "property" and elements:
+                last = elements[-1]
+                if words[1] == "list":
+                    elements[-1] = PlyElement(last.name, last.count, last.properties, True)
+                elif words[1] in PLY_TYPES:
+                    elements[-1] = PlyElement(last.name, last.count,
+                                              last.properties + ((words[2], words[1]),),
+                                              last.has_list)
+                else:
+                    raise InputError(f"PLY header line {number}: unknown type {words[1]!r}")
+            else:
+                raise InputError(f"PLY header line {number} is not a header line: {raw[:60]!r}")
+        except (IndexError, ValueError):
+            raise InputError(f"PLY header line {number} is malformed: {raw[:60]!r}") from None
+    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"unknown PLY format {encoding!r}: ascii, binary_little_endian or "
+                         "binary_big_endian")
+    if not elements or elements[0].name != "vertex":
+        raise InputError("the PLY file's first element must be 'vertex'")
+    vertex = elements[0]
+    names = [name for name, _ in vertex.properties]
+    if vertex.count < 0 or not {"x", "y", "z"} <= set(names):
+        raise InputError("the PLY vertex element needs a count and x, y, z properties")
+    if vertex.has_list:
+        raise InputError("the PLY vertex element has a list property: only scalar vertex "
+                         "properties are supported")
+    return PlyHeader(encoding, tuple(elements), newline + 1)
+
+
+def _read_ply(data: bytes, max_points: int | None) -> np.ndarray:
+    header = _ply_header(data)
+    vertex = header.vertex
+    _check_count(vertex.count, max_points, declared=True)
+    names = [name for name, _ in vertex.properties]
+    columns = [names.index(axis) for axis in "xyz"]
+    only_vertices = len(header.elements) == 1
+    if header.encoding == "ascii":
+        return _read_ply_ascii(data, header, columns, only_vertices)
+    order = "<" if header.encoding == "binary_little_endian" else ">"
+    dtype = np.dtype([(f"p{i}", order + PLY_TYPES[kind])
+                      for i, (_, kind) in enumerate(vertex.properties)])
+    body = len(data) - header.body_offset
+    needed = vertex.count * dtype.itemsize
+    if body < needed:
+        raise InputError(f"the PLY file is truncated: its header declares {vertex.count} "
+                         f"vertices ({needed} bytes), the body has {body} bytes")
+    if only_vertices and body > needed:
+        raise InputError(f"the PLY body has {body - needed} bytes more than the {vertex.count} "
+                         "vertices its header declares: fix the vertex count")
+    rows = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=header.body_offset)
+    points = np.empty((vertex.count, 3), dtype=np.float64)
+    for axis, column in enumerate(columns):
+        points[:, axis] = rows[f"p{column}"]
+    return points
+
+
+def _line_ends(data: bytes, start: int) -> np.ndarray:
+    """Offsets (into ``data``) of the newline ending each line from ``start`` on, plus the end
+    of a last line that has no newline."""
+    ends = np.flatnonzero(np.frombuffer(data, dtype=np.uint8, offset=start) == 10) + start
+    if ends.size == 0 or ends[-1] != len(data) - 1:
+        ends = np.append(ends, len(data))
+    return ends
+
+
+def _read_ply_ascii(data: bytes, header: PlyHeader, columns: list[int],
+                    only_vertices: bool) -> np.ndarray:
+    count = header.vertex.count
+    ends = _line_ends(data, header.body_offset)
+    if len(ends) < count:
+        raise InputError(f"the PLY file is truncated: its header declares {count} vertices, "
+                         f"the body has {len(ends)} lines")
+    points = np.empty((count, 3), dtype=np.float64)
+    written = _parse_lines(data, np.concatenate([[header.body_offset - 1], ends[:count]]),
+                           columns, points, "PLY vertex")
+    if written != count:
+        raise InputError(f"the PLY file is truncated or has blank lines: its header declares "
+                         f"{count} vertices, {written} vertex lines were read")
+    after_vertices = int(ends[count - 1]) + 1 if count else header.body_offset
+    if only_vertices and _NON_SPACE.search(data, after_vertices):
+        raise InputError(f"the PLY body has more vertex lines than the {count} its header "
+                         "declares: fix the vertex count")
+    return points
+
+
+def _parse_lines(data: bytes, bounds: np.ndarray, columns: list[int], out: np.ndarray,
+                 what: str) -> int:
+    """Parse the lines between consecutive ``bounds`` (newline offsets; line i is
+    ``data[bounds[i] + 1 : bounds[i + 1]]``) into ``out`` rows, TEXT_CHUNK_LINES at a time.
+    Columns ``columns`` are x, y, z; commas count as spaces, ``#`` starts a comment and blank
+    lines are skipped. Returns the rows written; InputError for a line that is not numbers or a
+    file with more rows than ``out``."""
+    written = 0
+    for first in range(0, len(bounds) - 1, TEXT_CHUNK_LINES):
+        last = min(first + TEXT_CHUNK_LINES, len(bounds) - 1)
+        chunk = data[bounds[first] + 1:bounds[last]].replace(b",", b" ")
+        try:
+            rows = np.loadtxt(io.BytesIO(chunk), dtype=np.float64, usecols=columns, ndmin=2,
+                              comments="#", max_rows=len(out) - written + 1)
+        except (ValueError, UnicodeDecodeError) as error:
+            raise InputError(f"{what} lines must hold numbers, x y z first: "
+                             f"{str(error)[:200]}") from None
+        if written + len(rows) > len(out):
+            raise _MoreRowsThanRoom(f"more {what} lines than the {len(out)} expected")
+        out[written:written + len(rows)] = rows
+        written += len(rows)
+    return written
+
+
+# --- NPY ------------------------------------------------------------------------------------
+
+def _npy_header(data: bytes) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """(shape, fortran_order, dtype, data offset) of an NPY file; InputError if it is none."""
+    if data.startswith(b"PK\x03\x04"):
+        raise InputError("not an NPY file but a zip (an .npz archive?): save one array with "
+                         "numpy.save")
+    if not data.startswith(NPY_MAGIC):
+        raise InputError("not an NPY file: it does not start with the NPY magic string "
+                         "(\\x93NUMPY); save the array with numpy.save")
+    stream = io.BytesIO(bytes(data[:MAX_HEADER_BYTES]))
     try:
-        array = np.load(io.BytesIO(data), allow_pickle=False)
-    except ValueError as error:
-        if "allow_pickle" in str(error):
-            raise InputError("the .npy file holds Python objects (a pickle); only numeric "
-                             "arrays are accepted") from error
-        raise InputError(f"not a readable .npy file: {error}") from error
-    except (OSError, EOFError) as error:
-        raise InputError(f"not a readable .npy file: {error}") from error
-    if not isinstance(array, np.ndarray):
-        raise InputError("not a .npy file (an .npz archive?): save one array with numpy.save")
-    if array.dtype.kind not in "iuf":
-        raise InputError(f"the .npy array must be numeric, got dtype {array.dtype}")
-    if array.ndim != 2 or array.shape[1] < 3:
-        raise InputError(f"the .npy array must have shape [P, 3] (extra columns are ignored), "
-                         f"got {array.shape}")
-    return array[:, :3]
+        version = np.lib.format.read_magic(stream)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
+        else:
+            raise InputError(f"NPY format version {version} is not supported (1.0 or 2.0: "
+                             "numpy.save of a numeric array)")
+    except InputError:
+        raise
+    except Exception as error:  # numpy raises ValueError, SyntaxError, EOFError, TypeError ...
+        raise InputError(f"not a readable NPY header: {str(error)[:200]}") from None
+    return tuple(int(n) for n in shape), bool(fortran), dtype, stream.tell()
 
 
-def _read_text(data: bytes, fmt: str) -> np.ndarray:
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as error:
-        raise InputError(f"the .{fmt} file is not UTF-8 text: {error}") from error
-    lines = [line.replace(",", " ") for line in text.splitlines()]
-    lines = [line for line in lines if line.strip() and not line.lstrip().startswith("#")]
-    if lines and len(lines[0].split()) == 1:  # a PTS count line
-        lines = lines[1:]
-    if not lines:
+def _read_npy(data: bytes, max_points: int | None) -> np.ndarray:
+    shape, fortran, dtype, offset = _npy_header(data)
+    if dtype.hasobject:
+        raise InputError("the NPY file holds Python objects (a pickle); only numeric arrays "
+                         "are accepted")
+    if dtype.kind not in "iuf" or dtype.fields is not None:
+        raise InputError(f"the NPY array must be numeric, got dtype {dtype}")
+    if len(shape) != 2 or shape[1] < 3:
+        raise InputError(f"the NPY array must have shape [P, 3] (extra columns are ignored), "
+                         f"got {shape}")
+    _check_count(shape[0], max_points, declared=True)
+    needed = shape[0] * shape[1] * dtype.itemsize  # Python ints: no overflow
+    present = len(data) - offset
+    if present != needed:
+        raise InputError(f"the NPY header declares shape {shape} ({needed} bytes of data), the "
+                         f"file holds {present}: it is truncated or corrupt")
+    array = np.frombuffer(data, dtype=dtype, count=shape[0] * shape[1], offset=offset)
+    array = array.reshape(shape, order="F" if fortran else "C")
+    return np.array(array[:, :3], dtype=np.float64, order="C")  # a copy: never a view of data
+
+
+# --- XYZ / PTS ------------------------------------------------------------------------------
+
+def _read_text(data: bytes, fmt: str, max_points: int | None) -> np.ndarray:
+    if b"\x00" in data[:MAX_HEADER_BYTES]:
+        raise InputError(f"the .{fmt} file is binary, not text")
+    ends = _line_ends(data, 0)
+    bounds = np.concatenate([[-1], ends])
+    first_data_line = _first_data_line(data, bounds)
+    if first_data_line is None:
         raise InputError(f"the .{fmt} file holds no points")
+    start, line = first_data_line
+    if len(line.replace(b",", b" ").split()) == 1:  # a PTS count line
+        start += 1
+    bounds = bounds[start:]
+    capacity = len(bounds) - 1
+    if max_points is not None:
+        capacity = min(capacity, max_points)
+    points = np.empty((capacity, 3), dtype=np.float64)
     try:
-        return np.loadtxt(lines, usecols=(0, 1, 2), ndmin=2, comments="#")
-    except ValueError as error:
-        raise InputError(f"the .{fmt} file must hold one point per line, 'x y z' first: "
-                         f"{error}") from error
+        written = _parse_lines(data, bounds, [0, 1, 2], points, f".{fmt}")
+    except _MoreRowsThanRoom:  # only possible when the capacity is max_points
+        raise TooManyPoints(None, max_points) from None
+    if written == 0:
+        raise InputError(f"the .{fmt} file holds no points")
+    return points[:written]
+
+
+def _first_data_line(data: bytes, bounds: np.ndarray) -> tuple[int, bytes] | None:
+    """(index, bytes) of the first line that is neither blank nor a comment."""
+    for index in range(min(len(bounds) - 1, 10_000)):
+        line = data[bounds[index] + 1:bounds[index + 1]].strip()
+        if line and not line.startswith(b"#"):
+            return index, line
+    return None
 
 
 def write_mesh(mesh: MeshResult, fmt: str) -> bytes:

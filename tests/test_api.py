@@ -160,7 +160,8 @@ def test_region_mesh_stays_in_its_box(client, cloud_id):
 # --------------------------------------------------------------------------------------- sdf
 
 def test_sdf_json_and_npy_agree_with_the_engine(client, cloud_id):
-    queries = np.array([[10.0, -5.0, 3.0], [10.0, -5.0, 5.5], [12.5, -5.0, 3.0]])
+    # Inside the model cube (the sphere's box grown by 1/0.9): there the SDF is the network's.
+    queries = np.array([[10.0, -5.0, 3.0], [10.0, -5.0, 5.1], [12.1, -5.0, 3.0]])
     expected = client.app.state.engine.sdf(client.app.state.cache.get(cloud_id), queries)
     as_json = client.post(f"/v1/clouds/{cloud_id}/sdf", json={"points": queries.tolist()})
     as_npy = client.post(f"/v1/clouds/{cloud_id}/sdf", content=npy_bytes(queries),

@@ -10,14 +10,20 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from starlette.middleware.cors import CORSMiddleware
 
+from service.api.auth import ApiKeyMiddleware, cors_options
 from service.api.errors import install_error_handlers
 from service.api.jobs import JobRunner
 from service.api.metrics import Metrics, MetricsMiddleware
+from service.api.ownership import build_ownership
+from service.api.ratelimit import RateLimitMiddleware
 from service.api.routers import clouds, health, reconstruct, web
 from service.api.settings import Settings
+from service.api.uploads import BodyBudget
 from service.cache import EncodingCache, MemoryCache, RedisCache
 from service.engine import Engine
+from service.singleflight import SingleFlight
 
 log = logging.getLogger("surfr.api")
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"
@@ -30,12 +36,14 @@ mesh it at any resolution or region (`GET /v1/clouds/{id}/mesh`) or query signed
 Every error is a JSON body with `status`, `error` and `message`."""
 
 
-def build_cache(settings: Settings, model_version: str) -> EncodingCache:
+def build_cache(settings: Settings, model_version: str,
+                scales: tuple[int, ...] | None = None) -> EncodingCache:
     memory = MemoryCache(settings.cache_bytes)
     if settings.redis_url is None:
         return memory
     return RedisCache(settings.redis_url, model_version, settings.redis_ttl_s, fallback=memory,
-                      timeout_s=settings.redis_timeout_s, retry_s=settings.redis_retry_s)
+                      timeout_s=settings.redis_timeout_s, retry_s=settings.redis_retry_s,
+                      scales=scales)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -49,7 +57,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
         engine = Engine(settings.artifacts, threads=settings.threads,
                         decoder_precision=settings.decoder_precision)
-        cache = build_cache(settings, engine.model_version)
+        cache = build_cache(settings, engine.model_version, engine.scales)
+        app.state.ownership = build_ownership(settings.redis_url, engine.model_version,
+                                              settings.redis_ttl_s, settings.redis_timeout_s)
         app.state.engine, app.state.cache = engine, cache
         app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,
                                    settings.retry_after_s, metrics)
@@ -64,6 +74,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="SurfR", version="1", description=DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None)
     app.state.settings, app.state.metrics = settings, metrics
+    app.state.body_budget = BodyBudget(settings.max_body_bytes_in_flight)
+    app.state.encode_flights = SingleFlight()
 
     def memory_bytes() -> float:
         cache = getattr(app.state, "cache", None)
@@ -75,7 +87,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics.watch("surfr_cache_backend_failures", "Redis calls that failed since start.",
                   lambda: getattr(getattr(app.state, "cache", None), "failures", 0))
     install_error_handlers(app)
+    # Innermost first: the rate limit needs the caller the key check found; metrics count
+    # the 401s and 429s too; CORS answers browsers' preflights before any key is asked for.
+    app.add_middleware(RateLimitMiddleware, per_minute=settings.rate_limit_per_minute)
+    app.add_middleware(ApiKeyMiddleware, settings=settings)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    if settings.cors_origin_list:
+        app.add_middleware(CORSMiddleware, **cors_options(settings))
     for module in (clouds, reconstruct, health):
         app.include_router(module.router)
     web.install(app)

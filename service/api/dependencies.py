@@ -1,4 +1,5 @@
-"""FastAPI dependencies: the process-wide objects the lifespan puts on ``app.state``.
+"""FastAPI dependencies: the process-wide objects the lifespan puts on ``app.state``, and who
+the caller is.
 
 Tests replace any of them with ``app.dependency_overrides[get_engine] = ...``.
 """
@@ -6,11 +7,15 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from service.api.jobs import JobRunner
+from service.api.auth import OWNER_STATE
+from service.api.jobs import RequestJobs
 from service.api.metrics import Metrics
+from service.api.ownership import Ownership
 from service.api.settings import Settings
+from service.api.uploads import BodyBudget
 from service.cache import EncodingCache
 from service.engine import Engine
+from service.singleflight import SingleFlight
 
 
 def get_settings(request: Request) -> Settings:
@@ -29,5 +34,23 @@ def get_cache(request: Request) -> EncodingCache:
     return request.app.state.cache
 
 
-def get_jobs(request: Request) -> JobRunner:
-    return request.app.state.jobs
+def get_jobs(request: Request) -> RequestJobs:
+    """The job runner, dropping this request's queued jobs if its client goes away."""
+    return request.app.state.jobs.for_request(request)
+
+
+def get_body_budget(request: Request) -> BodyBudget:
+    return request.app.state.body_budget
+
+
+def get_flights(request: Request) -> SingleFlight:
+    return request.app.state.encode_flights
+
+
+def get_ownership(request: Request) -> Ownership:
+    return request.app.state.ownership
+
+
+def get_owner(request: Request) -> str | None:
+    """The caller's owner id when API keys are on (set by ApiKeyMiddleware), else None."""
+    return request.scope.get("state", {}).get(OWNER_STATE)

@@ -1,8 +1,9 @@
 """API errors and the handlers that turn every failure into a JSON :class:`ErrorBody`.
 
-No traceback reaches a client: user-fixable problems get 400/404/413/415/422 with a message that
-says what to change, saturation gets 503 with Retry-After, and anything unexpected is logged
-here and answered with a generic 500 body.
+No traceback reaches a client: user-fixable problems get 400/401/404/408/413/415/422/429 with a
+message that says what to change, saturation gets 503 with Retry-After, a client that went away
+mid-request is logged in one line and counted as 499, and anything unexpected is logged here and
+answered with a generic 500 body.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api.schemas import ErrorBody, FieldError
-from service.errors import InputError
+from service.errors import InputError, NoSurfaceError
 
 log = logging.getLogger("surfr.api")
 
@@ -57,13 +58,45 @@ class UnsupportedFormat(ApiError):
 
 
 class Saturated(ApiError):
-    """Every engine slot is busy and the wait for one timed out."""
+    """Every engine slot is busy and the wait for one timed out, or the bytes of request bodies
+    in flight are at their cap."""
 
     status, code = 503, "saturated"
 
-    def __init__(self, retry_after_s: int):
-        super().__init__(f"the service is busy; retry in {retry_after_s} s",
+    def __init__(self, retry_after_s: int, reason: str = "the service is busy"):
+        super().__init__(f"{reason}; retry in {retry_after_s} s",
                          headers={"Retry-After": str(retry_after_s)})
+
+
+class Unauthorized(ApiError):
+    """API keys are on and the request carries none, or an unknown one."""
+
+    status, code = 401, "unauthorized"
+
+    def __init__(self, message: str):
+        super().__init__(message, headers={"WWW-Authenticate": "Bearer"})
+
+
+class BodyTimeout(ApiError):
+    """The client did not send its whole body within SURFR_BODY_TIMEOUT_S."""
+
+    status, code = 408, "body_timeout"
+
+
+class RateLimited(ApiError):
+    """This key (or client address) sent more requests than SURFR_RATE_LIMIT_PER_MINUTE."""
+
+    status, code = 429, "rate_limited"
+
+    def __init__(self, limit_per_minute: int, retry_after_s: int):
+        super().__init__(f"more than {limit_per_minute} requests a minute; retry in "
+                         f"{retry_after_s} s", headers={"Retry-After": str(retry_after_s)})
+
+
+class ClientClosedRequest(ApiError):
+    """The client went away before its answer (nginx's 499): nobody reads the body."""
+
+    status, code = 499, "client_closed_request"
 
 
 def error_response(status: int, code: str, message: str, detail: list[FieldError] | None = None,
@@ -73,11 +106,18 @@ def error_response(status: int, code: str, message: str, detail: list[FieldError
 
 
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+    if isinstance(exc, ClientClosedRequest):
+        log.info("client went away during %s %s: %s", request.method, request.url.path,
+                 exc.message)
     return error_response(exc.status, exc.code, exc.message, headers=exc.headers)
 
 
 async def _input_error(request: Request, exc: InputError) -> JSONResponse:
     return error_response(422, "invalid_input", str(exc))
+
+
+async def _no_surface(request: Request, exc: NoSurfaceError) -> JSONResponse:
+    return error_response(422, "no_surface", str(exc))
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -87,8 +127,9 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
     return error_response(422, "invalid_parameters", message or "invalid request", detail)
 
 
-_HTTP_CODES = {400: "bad_request", 404: "not_found", 405: "method_not_allowed",
-               413: "too_large", 415: "unsupported_format"}
+_HTTP_CODES = {400: "bad_request", 401: "unauthorized", 404: "not_found",
+               405: "method_not_allowed", 413: "too_large", 415: "unsupported_format",
+               429: "rate_limited"}
 
 
 async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -104,6 +145,7 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(InputError, _input_error)
+    app.add_exception_handler(NoSurfaceError, _no_surface)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -62,7 +62,14 @@ class SdfResponse(BaseModel):
     """Signed distances in the upload's units, negative inside, one per query point."""
 
     count: int
-    sdf: list[float]
+    sdf: list[float] = Field(description="Inside ``distance_box``: the network's signed "
+                                         "distance. Outside: the distance to the cloud's "
+                                         "bounding box, a lower bound (positive, outside).")
+    lower_bounds: int = Field(0, description="How many queries lie outside ``distance_box`` "
+                                             "(their value is the lower bound).")
+    distance_box: Bounds | None = Field(None, description="The model's cube around the cloud "
+                                                          "(upload units), where the SDF is "
+                                                          "the network's distance.")
 
 
 class Health(BaseModel):

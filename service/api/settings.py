@@ -48,3 +48,41 @@ class Settings(BaseSettings):
         10.0, ge=0, description="Seconds a request waits for a free job slot before 503.")
     retry_after_s: int = Field(
         5, ge=1, description="Retry-After header (seconds) sent with a 503.")
+    body_timeout_s: float = Field(
+        60.0, gt=0, description="Seconds a client has to send its whole request body (408 "
+                                "after), so slow senders cannot hold memory and sockets.")
+    max_body_bytes_in_flight: int = Field(
+        256 * 2**20, ge=1, description="Bytes of request bodies this process holds at once "
+                                       "(being received or parsed); a request that would "
+                                       "exceed it gets 503 + Retry-After.")
+    encode_lock_s: float = Field(
+        120.0, gt=0, description="With Redis: how long one replica's claim to encode a cloud "
+                                 "lasts; the others wait for its encoding that long at most.")
+    api_keys: str | None = Field(
+        None, description="Comma-separated API keys; set: every /v1 request needs one "
+                          "(Authorization: Bearer <key> or X-API-Key: <key>), else 401, and a "
+                          "cloud belongs to the keys that uploaded it. None: no keys.")
+    metrics_need_key: bool = Field(
+        True, description="With API keys on, /metrics needs a key too.")
+    docs_need_key: bool = Field(
+        False, description="With API keys on, /docs, /redoc and /openapi.json need a key too.")
+    cors_origins: str | None = Field(
+        None, description="Comma-separated origins allowed to call the API from a browser "
+                          "(CORS), or *; None: no CORS headers.")
+    rate_limit_per_minute: int = Field(
+        0, ge=0, description="Requests a minute allowed per API key (per client address "
+                             "without keys), per replica, with bursts of as many; 0: no limit. "
+                             "429 + Retry-After above.")
+
+    @property
+    def api_key_list(self) -> tuple[str, ...]:
+        """The configured API keys (empty: keys are off)."""
+        return _split(self.api_keys)
+
+    @property
+    def cors_origin_list(self) -> tuple[str, ...]:
+        return _split(self.cors_origins)
+
+
+def _split(text: str | None) -> tuple[str, ...]:
+    return tuple(part.strip() for part in (text or "").split(",") if part.strip())

@@ -1,27 +1,39 @@
-"""Request bodies: read within the byte limit, take the file out of a multipart form, parse it.
+"""Request bodies: received within the limits, the file taken out of a multipart form, parsed
+off the event loop.
 
-Bodies are read here rather than by FastAPI so that the byte limit holds however the client
-sends them (Content-Length or chunked), and so that a raw body with any Content-Type (curl's
-``--data-binary`` says form-urlencoded) is taken as the file it is.
+Bodies are read here rather than by FastAPI so that every limit holds however the client sends
+them (Content-Length or chunked, fast or slow), and so that a raw body with any Content-Type
+(curl's ``--data-binary`` says form-urlencoded) is taken as the file it is. While a body arrives:
+its bytes count against SURFR_MAX_UPLOAD_BYTES and against the process-wide
+:class:`BodyBudget`; the whole body must arrive within SURFR_BODY_TIMEOUT_S; and as soon as a PLY
+or NPY header is in, a cloud declaring more than the point limit is refused (413) without
+reading the rest. Parsing (numpy, chunked) and hashing run in a worker thread.
 """
 from __future__ import annotations
 
+import asyncio
 import hashlib
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from typing import Annotated
 
 import numpy as np
 from fastapi import Query, Request
 from pydantic import TypeAdapter, ValidationError
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.formparsers import MultiPartException
+from starlette.requests import ClientDisconnect
 
-from service.api.errors import MalformedFile, PayloadTooLarge, UnsupportedFormat
+from service.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
+                                PayloadTooLarge, Saturated, UnsupportedFormat)
 from service.api.schemas import SdfRequest
 from service.api.settings import Settings
 from service.engine import check_points
 from service.errors import InputError
-from service.formats import CLOUD_FORMATS, format_from_name, read_cloud
+from service.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
+                             declared_point_count, format_from_name, read_cloud)
 
 UPLOAD_FIELD = "file"
 """Name of the multipart field that carries the cloud."""
@@ -33,30 +45,98 @@ CloudFormat = Annotated[str | None, Query(
 
 NPY_MEDIA_TYPES = ("application/octet-stream", "application/x-npy")
 
+MULTIPART_HEADROOM = 4096
+"""Bytes of multipart boundary and part headers allowed before the file's own header."""
+
 _SDF_REQUEST = TypeAdapter(SdfRequest)
 
 
-async def read_body(request: Request, max_bytes: int) -> bytes:
-    """The whole body, or PayloadTooLarge as soon as it exceeds ``max_bytes``."""
+class BodyBudget:
+    """Bytes of request bodies this process holds at once, being received or parsed
+    (SURFR_MAX_BODY_BYTES_IN_FLIGHT). Used from the event loop only, so it needs no lock."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = max_bytes
+        self.held = 0
+
+    def take(self, size: int) -> bool:
+        """Count ``size`` more bytes, or False (nothing counted) when that would pass the cap."""
+        if self.held + size > self.max_bytes:
+            return False
+        self.held += size
+        return True
+
+    def give_back(self, size: int) -> None:
+        self.held -= size
+
+
+def _is_multipart(request: Request) -> bool:
+    return request.headers.get("content-type", "").startswith("multipart/form-data")
+
+
+def _refuse_declared_excess(prefix: bytearray, multipart: bool, limit: int, setting: str
+                            ) -> None:
+    """PayloadTooLarge when the PLY/NPY header at the start of the file (after the multipart
+    part headers, for a form) declares more than ``limit`` points."""
+    start = 0
+    if multipart:
+        field = prefix.find(f'name="{UPLOAD_FIELD}"'.encode())
+        start = prefix.find(b"\r\n\r\n", field) + 4 if field >= 0 else -1
+        if start < 4:
+            return
+    declared = declared_point_count(bytes(prefix[start:start + MAX_HEADER_BYTES]))
+    if declared is not None and declared > limit:
+        raise PayloadTooLarge(f"the cloud declares {declared} points; the limit is {limit} "
+                              f"({setting}); the rest of the body was not read")
+
+
+@asynccontextmanager
+async def received_body(request: Request, settings: Settings, budget: BodyBudget, limit: int,
+                        setting: str) -> AsyncIterator[bytearray]:
+    """The whole body while the ``with`` block runs (its bytes stay counted in ``budget`` until
+    the block ends). 413 over SURFR_MAX_UPLOAD_BYTES or when the file's header declares more
+    than ``limit`` points (``setting`` names the limit), 408 when it takes longer than
+    SURFR_BODY_TIMEOUT_S, 503 when the budget is full, 499 when the client goes away."""
+    max_bytes = settings.max_upload_bytes
     declared = request.headers.get("content-length", "")
     if declared.isdigit() and int(declared) > max_bytes:
         raise PayloadTooLarge(f"the body is {int(declared)} bytes; the limit is {max_bytes} "
                               "(SURFR_MAX_UPLOAD_BYTES)")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > max_bytes:
-            raise PayloadTooLarge(f"the body exceeds the limit of {max_bytes} bytes "
-                                  "(SURFR_MAX_UPLOAD_BYTES)")
-        chunks.append(chunk)
-    return b"".join(chunks)
+    multipart = _is_multipart(request)
+    prefix_bytes = MAX_HEADER_BYTES + MULTIPART_HEADROOM
+    body, held, header_checked = bytearray(), 0, False
+    try:
+        try:
+            async with asyncio.timeout(settings.body_timeout_s):
+                async for chunk in request.stream():
+                    if len(body) + len(chunk) > max_bytes:
+                        raise PayloadTooLarge(f"the body exceeds the limit of {max_bytes} bytes "
+                                              "(SURFR_MAX_UPLOAD_BYTES)")
+                    if not budget.take(len(chunk)):
+                        raise Saturated(settings.retry_after_s,
+                                        "too many request bodies are being received at once")
+                    held += len(chunk)
+                    body += chunk
+                    if not header_checked:
+                        _refuse_declared_excess(body, multipart, limit, setting)
+                        header_checked = len(body) >= prefix_bytes
+        except TimeoutError:
+            raise BodyTimeout(f"the body did not arrive within {settings.body_timeout_s:g} s "
+                              "(SURFR_BODY_TIMEOUT_S): send it faster or in smaller "
+                              "pieces") from None
+        except ClientDisconnect:
+            raise ClientClosedRequest("the client disconnected while sending its body") from None
+        yield body
+    finally:
+        budget.give_back(held)
 
 
-async def _multipart_file(request: Request, body: bytes) -> tuple[bytes, str]:
+async def _multipart_file(request: Request, body: bytearray) -> tuple[bytes, str]:
     """The bytes and file name of the form's ``file`` field."""
+    data = bytes(body)
 
     async def replay() -> dict:
-        return {"type": "http.request", "body": body, "more_body": False}
+        return {"type": "http.request", "body": data, "more_body": False}
 
     form_request = Request(request.scope, replay)
     try:
@@ -93,31 +173,37 @@ def _cloud_format(stated: str | None, filename: str) -> str:
                             f"{UPLOAD_FIELD!r} field has a file name with that extension")
 
 
-async def read_cloud_upload(request: Request, settings: Settings, stated_format: str | None
-                            ) -> np.ndarray:
-    """The uploaded cloud [P, 3] in its own coordinates.
+def parse_cloud(data: bytes | bytearray, fmt: str, max_points: int) -> tuple[np.ndarray, str]:
+    """The cloud [P, 3] of a file's bytes and its id (runs in a worker thread).
 
-    400 when it cannot be parsed, 413 over the byte or point limit, 415 for an unknown format.
-    422 (the engine's check, made here before any job slot is taken) when the model cannot use
-    it: NaN/inf, fewer than 16 points, all points equal, collinear.
+    400 when it cannot be parsed, 413 over the point limit, 422 (the engine's check, made here
+    before any job slot is taken) when the model cannot use it: NaN/inf, fewer than 16 points,
+    all points equal, collinear.
     """
-    body = await read_body(request, settings.max_upload_bytes)
-    if request.headers.get("content-type", "").startswith("multipart/form-data"):
-        data, filename = await _multipart_file(request, body)
-    else:
-        data, filename = body, ""
-    fmt = _cloud_format(stated_format, filename)
-    if not data:
-        raise MalformedFile("the upload is empty")
     try:
-        points = read_cloud(data, fmt)
+        points = read_cloud(data, fmt, max_points)
+    except TooManyPoints as error:
+        raise PayloadTooLarge(f"{error} (SURFR_MAX_POINTS)") from None
     except InputError as error:
         raise MalformedFile(f"could not read the {fmt} file: {error}") from None
-    if len(points) > settings.max_points:
-        raise PayloadTooLarge(f"the cloud has {len(points)} points; the limit is "
-                              f"{settings.max_points} (SURFR_MAX_POINTS)")
     check_points(points)
-    return points
+    return points, content_id(points)
+
+
+async def read_cloud_upload(request: Request, settings: Settings, budget: BodyBudget,
+                            stated_format: str | None) -> tuple[np.ndarray, str]:
+    """The uploaded cloud [P, 3] in its own coordinates, and its id (see :func:`parse_cloud`
+    for the errors; 415 for an unknown format)."""
+    async with received_body(request, settings, budget, settings.max_points,
+                             "SURFR_MAX_POINTS") as body:
+        if _is_multipart(request):
+            data, filename = await _multipart_file(request, body)
+        else:
+            data, filename = body, ""
+        fmt = _cloud_format(stated_format, filename)
+        if not data:
+            raise MalformedFile("the upload is empty")
+        return await run_in_threadpool(parse_cloud, data, fmt, settings.max_points)
 
 
 def content_id(points: np.ndarray) -> str:
@@ -127,16 +213,16 @@ def content_id(points: np.ndarray) -> str:
     return hashlib.sha256(canonical.tobytes()).hexdigest()
 
 
-async def read_sdf_queries(request: Request, settings: Settings) -> np.ndarray:
-    """Query points [Q, 3] from a JSON body ``{"points": [[x, y, z], ...]}`` or an NPY array."""
-    body = await read_body(request, settings.max_upload_bytes)
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+def _parse_queries(body: bytearray, content_type: str, max_queries: int) -> np.ndarray:
+    """Query points [Q, 3] of a JSON or NPY body (runs in a worker thread)."""
     if content_type in NPY_MEDIA_TYPES:
         try:
-            queries = read_cloud(body, "npy")
+            queries = read_cloud(body, "npy", max_queries)
+        except TooManyPoints as error:
+            raise PayloadTooLarge(f"{error} (SURFR_MAX_QUERIES)") from None
         except InputError as error:
             raise MalformedFile(f"not a readable NPY array of query points: {error}") from None
-    elif content_type in ("application/json", ""):
+    else:
         try:
             queries = np.asarray(_SDF_REQUEST.validate_json(body).points, dtype=np.float64)
         except ValidationError as error:
@@ -145,12 +231,23 @@ async def read_sdf_queries(request: Request, settings: Settings) -> np.ndarray:
                 raise MalformedFile(f"the body is not valid JSON: {problems[0]['msg']}") from None
             raise InputError("; ".join(f"{'.'.join(str(p) for p in problem['loc'])}: "
                                        f"{problem['msg']}" for problem in problems[:5])) from None
-    else:
-        raise UnsupportedFormat(f"send the queries as application/json or as NPY "
-                                f"(application/octet-stream), not {content_type!r}")
     if len(queries) == 0:
         raise InputError("no query points")
-    if len(queries) > settings.max_queries:
-        raise PayloadTooLarge(f"{len(queries)} query points; the limit is {settings.max_queries} "
+    if not np.isfinite(queries).all():
+        raise InputError("the queries contain NaN or infinite coordinates: remove them")
+    if len(queries) > max_queries:
+        raise PayloadTooLarge(f"{len(queries)} query points; the limit is {max_queries} "
                               "(SURFR_MAX_QUERIES)")
     return queries
+
+
+async def read_sdf_queries(request: Request, settings: Settings, budget: BodyBudget
+                           ) -> np.ndarray:
+    """Query points [Q, 3] from a JSON body ``{"points": [[x, y, z], ...]}`` or an NPY array."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type not in NPY_MEDIA_TYPES + ("application/json", ""):
+        raise UnsupportedFormat(f"send the queries as application/json or as NPY "
+                                f"(application/octet-stream), not {content_type!r}")
+    async with received_body(request, settings, budget, settings.max_queries,
+                             "SURFR_MAX_QUERIES") as body:
+        return await run_in_threadpool(_parse_queries, body, content_type, settings.max_queries)

@@ -3,33 +3,51 @@ from __future__ import annotations
 
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.dependencies import get_cache, get_engine, get_jobs, get_metrics, get_settings
+from service.api.dependencies import (get_body_budget, get_cache, get_engine, get_flights,
+                                      get_jobs, get_metrics, get_owner, get_ownership,
+                                      get_settings)
+from service.api.encodings import encoding_for
 from service.api.errors import UnknownCloud
-from service.api.jobs import JobRunner
+from service.api.jobs import RequestJobs
 from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Region,
-                                        Resolution, bounds_of, cached_encoding, encode,
+                                        Resolution, bounds_of, cached_encoding,
                                         encoding_bounds, mesh_format, mesh_response,
                                         parse_region)
 from service.api.metrics import Metrics
-from service.api.schemas import (CloudCreated, CloudInfo, SdfRequest, SdfResponse,
+from service.api.ownership import Ownership
+from service.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
                                  error_responses)
 from service.api.settings import Settings
-from service.api.uploads import (UPLOAD_FIELD, CloudFormat, content_id, read_cloud_upload,
+from service.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud_upload,
                                  read_sdf_queries)
 from service.cache import EncodingCache
 from service.engine import Engine
+from service.far_field import box_distance, in_model_cube, model_cube_bounds
+from service.singleflight import SingleFlight
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 EngineDep = Annotated[Engine, Depends(get_engine)]
 CacheDep = Annotated[EncodingCache, Depends(get_cache)]
-JobsDep = Annotated[JobRunner, Depends(get_jobs)]
+JobsDep = Annotated[RequestJobs, Depends(get_jobs)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+BudgetDep = Annotated[BodyBudget, Depends(get_body_budget)]
+FlightsDep = Annotated[SingleFlight, Depends(get_flights)]
+OwnershipDep = Annotated[Ownership, Depends(get_ownership)]
+OwnerDep = Annotated[str | None, Depends(get_owner)]
+
+
+async def check_owner(ownership: Ownership, owner: str | None, cloud_id: str) -> None:
+    """UnknownCloud (404, as for any id it cannot see) unless keys are off or ``owner``
+    uploaded the cloud."""
+    if owner is not None and not await run_in_threadpool(ownership.owns, cloud_id, owner):
+        raise UnknownCloud(cloud_id)
 
 CLOUD_BODY = {
     "required": True,
@@ -48,58 +66,68 @@ CLOUD_BODY = {
 
 @router.post("", status_code=201, response_model=CloudCreated,
              openapi_extra={"requestBody": CLOUD_BODY},
-             responses=error_responses(400, 413, 415, 422, 503))
+             responses=error_responses(400, 401, 408, 413, 415, 422, 429, 503))
 async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDep,
-                       cache: CacheDep, jobs: JobsDep, metrics: MetricsDep,
+                       cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
+                       flights: FlightsDep, ownership: OwnershipDep, owner: OwnerDep,
                        format: CloudFormat = None) -> CloudCreated:
     """Parse, validate and encode a cloud once, and cache its encoding.
 
     The id is the content hash of the parsed points: uploading the same cloud again returns the
-    same id at once (``cached: true``) without encoding it again.
+    same id at once (``cached: true``) without encoding it again; so do uploads of it that
+    arrive while it is being encoded, here or on another replica sharing Redis.
     """
-    points = await read_cloud_upload(request, settings, format)
-    cloud_id = content_id(points)
-    cached = await run_in_threadpool(cache.contains, cloud_id)
-    metrics.cache_lookup("upload", cached)
-    encode_s = 0.0
-    if not cached:
-        encoding, encode_s = await encode(jobs, engine, metrics, points)
-        await run_in_threadpool(cache.put, cloud_id, encoding)
+    points, cloud_id = await read_cloud_upload(request, settings, budget, format)
+    _, encode_s, cached = await encoding_for(cloud_id, points, cache, flights, jobs, engine,
+                                             metrics, settings.encode_lock_s, "upload")
+    if owner is not None:
+        await run_in_threadpool(ownership.claim, cloud_id, owner)
     return CloudCreated(id=cloud_id, points=len(points), bounds=bounds_of(points),
                         model_version=engine.model_version, encode_ms=encode_s * 1000,
                         cached=cached)
 
 
-@router.get("/{cloud_id}", response_model=CloudInfo, responses=error_responses(404, 422))
-async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep,
-                     metrics: MetricsDep) -> CloudInfo:
+@router.get("/{cloud_id}", response_model=CloudInfo, responses=error_responses(401, 404, 422))
+async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep, metrics: MetricsDep,
+                     ownership: OwnershipDep, owner: OwnerDep) -> CloudInfo:
     """What is cached under this id: point count, bounds (upload units), model version."""
+    await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "info")
     return CloudInfo(id=cloud_id, points=len(encoding.points), bounds=encoding_bounds(encoding),
                      model_version=encoding.model_version)
 
 
 @router.delete("/{cloud_id}", status_code=204, response_class=Response,
-               responses=error_responses(404, 422))
-async def delete_cloud(cloud_id: str, cache: CacheDep) -> Response:
-    """Forget a cloud's encoding (on every replica sharing the cache)."""
-    removed = CLOUD_ID.match(cloud_id) and await run_in_threadpool(cache.delete, cloud_id)
-    if not removed:
+               responses=error_responses(401, 404, 422))
+async def delete_cloud(cloud_id: str, cache: CacheDep, ownership: OwnershipDep,
+                       owner: OwnerDep) -> Response:
+    """Forget a cloud's encoding (on every replica sharing the cache). With API keys on, only
+    an uploader's key may, and it forgets only its own claim until the last owner deletes."""
+    if not CLOUD_ID.match(cloud_id):
+        raise UnknownCloud(cloud_id)
+    if owner is not None:
+        await check_owner(ownership, owner, cloud_id)
+        if await run_in_threadpool(ownership.release, cloud_id, owner) > 0:
+            return Response(status_code=204)  # other keys still own it
+    if not await run_in_threadpool(cache.delete, cloud_id):
         raise UnknownCloud(cloud_id)
     return Response(status_code=204)
 
 
 @router.get("/{cloud_id}/mesh", response_class=Response, responses={
-    **MESH_RESPONSES, **error_responses(404, 415, 422, 503)})
+    **MESH_RESPONSES, **error_responses(401, 404, 415, 422, 429, 503)})
 async def mesh_cloud(cloud_id: str, engine: EngineDep, cache: CacheDep, jobs: JobsDep,
-                     metrics: MetricsDep, resolution: Resolution = 128,
-                     format: MeshFormat = "glb", region: Region = None) -> Response:
+                     metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
+                     resolution: Resolution = 128, format: MeshFormat = "glb",
+                     region: Region = None) -> Response:
     """A watertight mesh from the cached encoding, in the upload's coordinates.
 
-    Re-meshing at another resolution or region reuses the encoding: no encoder run.
+    Re-meshing at another resolution or region reuses the encoding: no encoder run. 422
+    ``no_surface`` when the cloud (or the region) has no surface to mesh.
     """
     fmt = mesh_format(format)
     box = parse_region(region)
+    await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box)
 
@@ -116,11 +144,27 @@ SDF_BODY = {
 
 
 @router.post("/{cloud_id}/sdf", response_model=SdfResponse, openapi_extra={"requestBody": SDF_BODY},
-             responses=error_responses(400, 404, 413, 415, 422, 503))
+             responses=error_responses(400, 401, 404, 408, 413, 415, 422, 429, 503))
 async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engine: EngineDep,
-                    cache: CacheDep, jobs: JobsDep, metrics: MetricsDep) -> SdfResponse:
-    """Signed distances (upload units, negative inside) at the posted query points."""
-    queries = await read_sdf_queries(request, settings)
+                    cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
+                    ownership: OwnershipDep, owner: OwnerDep) -> SdfResponse:
+    """Signed distances (upload units, negative inside) at the posted query points.
+
+    Inside ``distance_box`` (the model's cube around the cloud) they are the network's; outside
+    it, the distance to the cloud's bounding box: a lower bound, positive (outside).
+    """
+    queries = await read_sdf_queries(request, settings, budget)
+    await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "sdf")
-    sdf = await jobs.run(engine.sdf, encoding, queries)
-    return SdfResponse(count=len(sdf), sdf=sdf.astype(float).tolist())
+    normalisation = encoding.normalisation
+    inside = in_model_cube(normalisation, queries)
+    sdf = np.empty(len(queries), dtype=np.float64)
+    if inside.any():
+        sdf[inside] = await jobs.run(engine.sdf, encoding, queries[inside])
+    if not inside.all():
+        points = encoding.points
+        lo, hi = normalisation.to_input(np.stack([points.min(axis=0), points.max(axis=0)]))
+        sdf[~inside] = box_distance(lo, hi, queries[~inside])
+    cube_lo, cube_hi = model_cube_bounds(normalisation)
+    return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=int((~inside).sum()),
+                       distance_box=Bounds(min=cube_lo.tolist(), max=cube_hi.tolist()))

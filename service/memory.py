@@ -1,0 +1,32 @@
+"""Give freed heap memory back to the operating system after large requests.
+
+glibc keeps freed small-block arenas (and the top of the main heap) mapped for reuse, so a
+process that once parsed and encoded a 500k-point cloud keeps its peak resident size long after.
+``malloc_trim(0)`` returns those pages; bench/NOTES.md has what it measured. Elsewhere than
+glibc (musl, macOS) it does nothing.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+
+log = logging.getLogger("surfr.memory")
+
+
+def _load_malloc_trim():
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError):
+        return None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return trim
+
+
+_MALLOC_TRIM = _load_malloc_trim()
+
+
+def release_memory() -> bool:
+    """Ask glibc to return free heap pages to the system; True when it released some."""
+    return bool(_MALLOC_TRIM(0)) if _MALLOC_TRIM is not None else False
