@@ -56,7 +56,9 @@ function fillRegion({ min, max }, values = null) {
   // Default: the central half of the cloud along every axis.
   const defaults = [0, 1, 2].map((a) => lo[a] + (hi[a] - lo[a]) / 4)
     .concat([0, 1, 2].map((a) => hi[a] - (hi[a] - lo[a]) / 4));
-  regionInputs.forEach((input, i) => { input.value = Number((values || defaults)[i].toPrecision(4)); });
+  regionInputs.forEach((input, i) => {
+    input.value = values ? values[i] : Number(defaults[i].toPrecision(4));  // a link's box as given
+  });
 }
 
 function enableControls(enabled) {
@@ -140,7 +142,7 @@ async function remesh() {
     $("#mesh-vertices").textContent = drawn.vertices.toLocaleString("en");
     // A mesh request never runs the encoder: the encoding comes from the service's cache.
     $("#mesh-cache").textContent = state.encodeMs
-      ? `cache: hit (encoding reused: ${Math.round(state.encodeMs)} ms of encoder saved)`
+      ? `cache: hit (${Math.round(state.encodeMs)} ms encode saved)`
       : "cache: hit (encoding reused)";
     $("#mesh-stats").hidden = false;
     Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution });
