@@ -28,23 +28,30 @@ class DecoderFlops:
     nodes: list[dict]                    # per node: name, op, flops per query
 
 
-def _random_feed(model: onnx.ModelProto, queries: int, points: int,
+def _random_feed(model: onnx.ModelProto, queries: int, points: int, cells: int,
                  rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Inputs of the right shapes and dtypes: Q and P dims take ``queries``/``points``; integer
-    inputs (neighbour indices) index into the points. Values do not change any shape."""
-    sizes = {"Q": queries, "P": points}
+    """Inputs of the right shapes and dtypes: Q, P and C_s dims take ``queries``/``points``/
+    ``cells``; integer inputs index what they index (neighbour indices the points, cell rows
+    the compact cell arrays). Values do not change any shape."""
+    def size(dim) -> int:
+        if dim.dim_value:
+            return dim.dim_value
+        return {"Q": queries, "P": points}.get(dim.dim_param, cells)
+
     feed = {}
     for graph_input in model.graph.input:
         tensor = graph_input.type.tensor_type
-        shape = [d.dim_value if d.dim_value else sizes[d.dim_param] for d in tensor.shape.dim]
+        shape = [size(d) for d in tensor.shape.dim]
         if tensor.elem_type == onnx.TensorProto.INT64:
-            feed[graph_input.name] = rng.integers(0, points, size=shape, dtype=np.int64)
+            bound = cells if graph_input.name.startswith("cell_rows") else points
+            feed[graph_input.name] = rng.integers(0, bound, size=shape, dtype=np.int64)
         else:
             feed[graph_input.name] = rng.uniform(-0.9, 0.9, size=shape).astype(np.float32)
     return feed
 
 
-def decoder_flops(decoder: bytes, queries: int = 256, points: int = 1024) -> DecoderFlops:
+def decoder_flops(decoder: bytes, queries: int = 256, points: int = 1024,
+                  cells: int = 64) -> DecoderFlops:
     """FLOPs per query of the MatMul/Gemm nodes of the ``decoder`` graph's bytes (see the module
     docstring)."""
     model = onnx.load_from_string(decoder)
@@ -57,7 +64,7 @@ def decoder_flops(decoder: bytes, queries: int = 256, points: int = 1024) -> Dec
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
     session = ort.InferenceSession(model.SerializeToString(), options,
                                    providers=["CPUExecutionProvider"])
-    feed = _random_feed(model, queries, points, np.random.default_rng(0))
+    feed = _random_feed(model, queries, points, cells, np.random.default_rng(0))
     values = dict(zip(exposed, session.run(exposed, feed)))
     nodes = []
     for node in counted:

@@ -1,12 +1,13 @@
-"""Export a training checkpoint to the two ONNX graphs and the model card.
+"""Export a training checkpoint to the three ONNX graphs, the int8 decoder and the model card.
 
     python -m export --checkpoint runs/shipped/checkpoint.pt --out model_artifacts
+
+Graph names and tensor names come from ``service.contract``; the card (``export.card``) records
+the architecture, whose scales and K the engine reads.
 """
 from __future__ import annotations
 
 import argparse
-import datetime
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -15,18 +16,22 @@ import numpy as np
 import onnx
 import torch
 
+from export.card import write_model_card
 from export.quantize import INT8_FILE, INT8_GRAPH, quantize_decoder
-from export.wrappers import (DecoderGraph, EncoderGraph, decoder_input_names,
-                             encoder_output_names, fold_batchnorm)
-from service.features import MODEL_EXTENT, InCellKNN
+from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
+from service import contract
+from service.encoding import cell_ids
+from service.features import InCellKNN
 from training.model import SurfR, SurfRConfig
 
 OPSET = 18
+GRAPH_FILES = {"encoder": "encoder.onnx", "cells": "cells.onnx", "decoder": "decoder.onnx"}
 log = logging.getLogger("surfr.export")
 
 
 def load_checkpoint(path: Path) -> tuple[SurfR, dict]:
-    """The trained model (eval mode) and the checkpoint's metadata."""
+    """The trained model (eval mode), built from the checkpoint's own config, and the
+    checkpoint's metadata."""
     ckpt = torch.load(path, weights_only=False, map_location="cpu")
     cfg = dict(ckpt["model_config"])
     cfg["scales"], cfg["head_dims"] = tuple(cfg["scales"]), tuple(cfg["head_dims"])
@@ -36,7 +41,7 @@ def load_checkpoint(path: Path) -> tuple[SurfR, dict]:
 
 
 def example_inputs(model: SurfR, num_points: int = 2000, num_queries: int = 500, seed: int = 0):
-    """Random model-frame cloud and queries with their in-cell kNN, as numpy and torch."""
+    """Random model-frame cloud and queries with their in-cell kNN, as numpy."""
     rng = np.random.default_rng(seed)
     points = rng.uniform(-0.9, 0.9, (num_points, 3)).astype(np.float32)
     queries = rng.uniform(-1.0, 1.0, (num_queries, 3)).astype(np.float32)
@@ -44,70 +49,77 @@ def example_inputs(model: SurfR, num_points: int = 2000, num_queries: int = 500,
     return points, queries, neighbours
 
 
-def sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+def compact_cells(model: SurfR, points: torch.Tensor, cell_point_features: list[torch.Tensor]):
+    """Per scale (cell_rows [s³] int64, occupied cell features [C, F2]): the per-cell max the
+    engine takes outside the graphs (``service.encoding.CellMaxima``), in torch for the export's
+    example inputs and the parity tests."""
+    out = []
+    for s, features in zip(model.cfg.scales, cell_point_features):
+        ids = torch.from_numpy(cell_ids(points.numpy(), s))
+        maxima = features.new_zeros(s ** 3, features.shape[1]).scatter_reduce(
+            0, ids[:, None].expand_as(features), features, "amax", include_self=True)
+        occupied = torch.zeros(s ** 3, dtype=torch.bool)
+        occupied[ids] = True
+        rows = torch.zeros(s ** 3, dtype=torch.int64)
+        rows[occupied] = torch.arange(1, int(occupied.sum()) + 1)
+        out.append((rows, maxima[occupied]))
+    return out
+
+
+def decoder_feed(model: SurfR, folded: SurfR, points: np.ndarray, queries: np.ndarray,
+                 neighbours) -> tuple[torch.Tensor, ...]:
+    """The decoder graph's inputs, in ``contract.decoder_inputs`` order, for a cloud and queries
+    (the encoder and cells graphs' torch modules run on the way)."""
+    p_t, q_t = torch.from_numpy(points), torch.from_numpy(queries)
+    with torch.no_grad():
+        encoded = EncoderGraph(folded)(p_t)
+        compact = compact_cells(model, p_t, list(encoded[1::2]))
+        projections = CellGraph(folded)(*[cells for _, cells in compact])
+    per_scale = []
+    for i in range(len(model.cfg.scales)):
+        rows, cells = compact[i]
+        zero_cell = cells.new_zeros(1, cells.shape[1])
+        zero_projection = projections[i].new_zeros(1, projections[i].shape[1])
+        per_scale += [encoded[2 * i], rows, torch.cat([zero_cell, cells]),
+                      torch.cat([zero_projection, projections[i]])]
+    knn = [t for n in neighbours for t in (torch.from_numpy(n.index), torch.from_numpy(n.weight))]
+    return (q_t, p_t, *per_scale, *knn)
 
 
 def export_graphs(model: SurfR, out: Path) -> dict[str, Path]:
+    """Write the encoder, cells and decoder graphs of ``model`` to ``out``; their paths."""
     folded = fold_batchnorm(model)
     scales = model.cfg.scales
     points, queries, neighbours = example_inputs(model)
-    p_t, q_t = torch.from_numpy(points), torch.from_numpy(queries)
-    encoder, decoder = EncoderGraph(folded), DecoderGraph(folded)
+    feed = decoder_feed(model, folded, points, queries, neighbours)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"encoder": out / "encoder.onnx", "decoder": out / "decoder.onnx"}
-    features = encoder(p_t)
-    knn = [t for n in neighbours for t in (torch.from_numpy(n.index), torch.from_numpy(n.weight))]
-    point_axes = {name: {0: "P"} for name in encoder_output_names(scales) if "point" in name}
-    torch.onnx.export(encoder, (p_t,), paths["encoder"], input_names=["points"],
-                      output_names=encoder_output_names(scales), opset_version=OPSET,
-                      dynamic_axes={"points": {0: "P"}, **point_axes}, dynamo=False)
-    names = decoder_input_names(scales)
-    axes = {"queries": {0: "Q"}, "points": {0: "P"}, **point_axes,
-            **{n: {0: "Q"} for n in names if n.startswith("knn_")},
-            "sdf": {0: "Q"}, "sign_logit": {0: "Q"}}
-    torch.onnx.export(decoder, (q_t, p_t, *features, *knn), paths["decoder"], input_names=names,
-                      output_names=["sdf", "sign_logit"], opset_version=OPSET,
+    paths = {role: out / name for role, name in GRAPH_FILES.items()}
+    per_point = {name: {0: "P"} for name in contract.encoder_outputs(scales)}
+    torch.onnx.export(EncoderGraph(folded), (torch.from_numpy(points),), paths["encoder"],
+                      input_names=contract.encoder_inputs(scales),
+                      output_names=contract.encoder_outputs(scales), opset_version=OPSET,
+                      dynamic_axes={contract.POINTS: {0: "P"}, **per_point}, dynamo=False)
+    cell_inputs = tuple(feed[2 + 4 * i + 2][1:] for i in range(len(scales)))
+    cell_axes = {name: {0: f"C_{s}"} for s in scales
+                 for name in (contract.cell_features(s), contract.cell_projections(s))}
+    torch.onnx.export(CellGraph(folded), cell_inputs, paths["cells"],
+                      input_names=contract.cells_inputs(scales),
+                      output_names=contract.cells_outputs(scales), opset_version=OPSET,
+                      dynamic_axes=cell_axes, dynamo=False)
+    names = contract.decoder_inputs(scales)
+    axes = {contract.QUERIES: {0: "Q"}, contract.POINTS: {0: "P"},
+            **{contract.point_features(s): {0: "P"} for s in scales},
+            **{name: {0: f"C_{s}"} for s in scales
+               for name in (contract.cell_features(s), contract.cell_projections(s))},
+            **{name: {0: "Q"} for s in scales
+               for name in (contract.knn_index(s), contract.knn_weight(s))},
+            contract.SDF: {0: "Q"}, contract.SIGN_LOGIT: {0: "Q"}}
+    torch.onnx.export(DecoderGraph(folded), feed, paths["decoder"], input_names=names,
+                      output_names=list(contract.DECODER_OUTPUTS), opset_version=OPSET,
                       dynamic_axes=axes, dynamo=False)
     for path in paths.values():
         onnx.checker.check_model(onnx.load(path))
     return paths
-
-
-def last_validation(log_path: Path | None) -> dict | None:
-    """The last validation row of the training log beside the checkpoint (val-abc scans,
-    near-surface queries; |sdf error| in model-frame units)."""
-    if log_path is None or not Path(log_path).exists():
-        return None
-    rows = [json.loads(line) for line in Path(log_path).read_text().splitlines()]
-    rows = [r for r in rows if "val_sign_accuracy" in r]
-    return {"set": "val-abc scans, near-surface queries", **rows[-1]} if rows else None
-
-
-def write_model_card(out: Path, model: SurfR, ckpt: dict, paths: dict[str, Path],
-                     extra: dict | None = None) -> Path:
-    """model.json: what the graphs are, how they were trained, and their sha256 hashes."""
-    state = ckpt.get("state", {})
-    card = {
-        "name": "surfr",
-        "version": f"{datetime.date.today():%Y.%m.%d}-{state.get('samples_seen', 0)}",
-        "architecture": model.cfg.to_dict(),
-        "parameters": sum(p.numel() for p in model.parameters()),
-        "k": model.cfg.k,
-        "normalisation": {"centre": "bounding-box centre", "largest_side": MODEL_EXTENT},
-        "sdf_sign": "negative inside",
-        "opset": OPSET,
-        "training": {"samples_seen": state.get("samples_seen"),
-                     "minutes": round(state.get("elapsed_s", 0.0) / 60, 1),
-                     "config": ckpt.get("train_config")},
-        "graphs": {name: {"file": path.name, "sha256": sha256(path)}
-                   for name, path in paths.items()},
-    }
-    card["validation"] = last_validation(ckpt.get("log_path"))
-    card.update(extra or {})
-    path = out / "model.json"
-    path.write_text(json.dumps(card, indent=1))
-    return path
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -123,8 +135,9 @@ def main(argv: list[str] | None = None) -> None:
     paths = export_graphs(model, args.out)
     paths[INT8_GRAPH] = quantize_decoder(paths["decoder"], args.out / INT8_FILE)
     extra = json.loads(args.validation.read_text()) if args.validation else None
-    card = write_model_card(args.out, model, ckpt, paths, extra)
-    log.info("wrote %s, %s and %s", paths["encoder"], paths["decoder"], card)
+    card = write_model_card(args.out, model.cfg.to_dict(),
+                            sum(p.numel() for p in model.parameters()), ckpt, paths, OPSET, extra)
+    log.info("wrote %s and %s", ", ".join(str(p) for p in paths.values()), card)
 
 
 if __name__ == "__main__":

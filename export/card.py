@@ -1,15 +1,76 @@
-"""Put benchmark figures on the model card without touching the graphs (their hashes stay valid).
+"""The model card ``model.json``: this module is its one writer.
+
+``python -m export`` writes it with the graphs (``write_model_card``), ``python -m
+export.quantize`` records the int8 decoder on it (``record_graph``), and
 
     python -m export.card --benchmark bench/results/quality.json
+
+puts benchmark figures on it without touching the graphs (their hashes stay valid).
 """
 from __future__ import annotations
 
 import argparse
+import datetime
+import hashlib
 import json
 from pathlib import Path
 
-CARD = Path(__file__).resolve().parents[1] / "model_artifacts" / "model.json"
+from service.artifacts import CARD_FILE
+from service.features import MODEL_EXTENT
+
+CARD = Path(__file__).resolve().parents[1] / "model_artifacts" / CARD_FILE
 FIGURES = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def graph_entry(path: Path) -> dict:
+    """What the card records of a graph: its file name (beside the card) and sha256."""
+    return {"file": Path(path).name, "sha256": sha256(path)}
+
+
+def last_validation(log_path: Path | None) -> dict | None:
+    """The last validation row of the training log beside the checkpoint (val-abc scans,
+    near-surface queries; |sdf error| in model-frame units)."""
+    if log_path is None or not Path(log_path).exists():
+        return None
+    rows = [json.loads(line) for line in Path(log_path).read_text().splitlines()]
+    rows = [r for r in rows if "val_sign_accuracy" in r]
+    return {"set": "val-abc scans, near-surface queries", **rows[-1]} if rows else None
+
+
+def write_model_card(out: Path, architecture: dict, parameters: int, ckpt: dict,
+                     paths: dict[str, Path], opset: int, extra: dict | None = None) -> Path:
+    """model.json: what the graphs are (the architecture holds the scales and K the engine
+    reads), how they were trained, and their sha256 hashes."""
+    state = ckpt.get("state", {})
+    card = {
+        "name": "surfr",
+        "version": f"{datetime.date.today():%Y.%m.%d}-{state.get('samples_seen', 0)}",
+        "architecture": architecture,
+        "parameters": parameters,
+        "normalisation": {"centre": "bounding-box centre", "largest_side": MODEL_EXTENT},
+        "sdf_sign": "negative inside",
+        "opset": opset,
+        "training": {"samples_seen": state.get("samples_seen"),
+                     "minutes": round(state.get("elapsed_s", 0.0) / 60, 1),
+                     "config": ckpt.get("train_config")},
+        "graphs": {name: graph_entry(path) for name, path in paths.items()},
+    }
+    card["validation"] = last_validation(ckpt.get("log_path"))
+    card.update(extra or {})
+    path = Path(out) / CARD_FILE
+    path.write_text(json.dumps(card, indent=1))
+    return path
+
+
+def record_graph(card_path: Path, name: str, graph: Path) -> None:
+    """Add (or replace) graph ``name`` on the card at ``card_path``."""
+    card = json.loads(Path(card_path).read_text())
+    card["graphs"][name] = graph_entry(graph)
+    Path(card_path).write_text(json.dumps(card, indent=1))
 
 
 def benchmark_summary(quality: dict) -> dict:

@@ -22,6 +22,9 @@ import onnx
 from onnx import helper, numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
+from export.card import record_graph
+from service.artifacts import CARD_FILE
+
 log = logging.getLogger("surfr.export.quantize")
 
 INT8_FILE = "decoder.int8.onnx"
@@ -91,19 +94,16 @@ def quantize_decoder(decoder: Path, out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from export.__main__ import sha256
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--artifacts", type=Path,
                         default=Path(__file__).resolve().parents[1] / "model_artifacts")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    card_path = args.artifacts / "model.json"
+    card_path = args.artifacts / CARD_FILE
     card = json.loads(card_path.read_text())
     path = quantize_decoder(args.artifacts / card["graphs"]["decoder"]["file"],
                             args.artifacts / INT8_FILE)
-    card["graphs"][INT8_GRAPH] = {"file": path.name, "sha256": sha256(path)}
-    card_path.write_text(json.dumps(card, indent=1))
+    record_graph(card_path, INT8_GRAPH, path)
     log.info("wrote %s and its sha256 to %s", path, card_path)
 
 

@@ -20,7 +20,8 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from service.engine import Encoding
+from service.encoding import Encoding
+from service.lattice import ValueLattice
 from service.errors import InputError
 
 log = logging.getLogger("surfr.cache")
@@ -43,6 +44,10 @@ class EncodingCache(Protocol):
 
     def put(self, cloud_id: str, encoding: Encoding) -> None:
         """Store an encoding; never raises for a backend failure (it logs and keeps serving)."""
+
+    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
+        """Store the decoded values that meshing added to ``encoding.values`` (counted in the
+        byte budget, kept under the model version); never raises for a backend failure."""
 
     def contains(self, cloud_id: str) -> bool:
         """Whether ``get`` would find the id now, without transferring the encoding."""
@@ -87,11 +92,14 @@ def check_cached_encoding(encoding: Encoding, scales: tuple[int, ...] | None) ->
 
 
 class MemoryCache:
-    """In-process LRU bounded by the encodings' total size in bytes (``Encoding.nbytes``)."""
+    """In-process LRU bounded by the encodings' total size in bytes (``Encoding.nbytes``: the
+    arrays and the decoded values beside them, which grow with each mesh: ``put_values``
+    counts them again)."""
 
     def __init__(self, max_bytes: int):
         self.max_bytes = max_bytes
         self._entries: OrderedDict[str, Encoding] = OrderedDict()
+        self._sizes: dict[str, int] = {}
         self._bytes = 0
         self._lock = threading.Lock()
 
@@ -117,15 +125,22 @@ class MemoryCache:
                         "not cached", cloud_id, size, self.max_bytes)
             return
         with self._lock:
-            previous = self._entries.pop(cloud_id, None)
-            if previous is not None:
-                self._bytes -= previous.nbytes
+            if self._entries.pop(cloud_id, None) is not None:
+                self._bytes -= self._sizes.pop(cloud_id)
             while self._entries and self._bytes + size > self.max_bytes:
-                evicted_id, evicted = self._entries.popitem(last=False)
-                self._bytes -= evicted.nbytes
-                log.info("evicted encoding %s (%d bytes)", evicted_id, evicted.nbytes)
+                evicted_id, _ = self._entries.popitem(last=False)
+                evicted_size = self._sizes.pop(evicted_id)
+                self._bytes -= evicted_size
+                log.info("evicted encoding %s (%d bytes)", evicted_id, evicted_size)
             self._entries[cloud_id] = encoding
+            self._sizes[cloud_id] = size
             self._bytes += size
+
+    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
+        """Count the grown value lattice of a held encoding (evicting others if it no longer
+        fits); an encoding no longer held is not stored again."""
+        if self.contains(cloud_id):
+            self.put(cloud_id, encoding)
 
     def contains(self, cloud_id: str) -> bool:
         with self._lock:
@@ -136,7 +151,7 @@ class MemoryCache:
             encoding = self._entries.pop(cloud_id, None)
             if encoding is None:
                 return False
-            self._bytes -= encoding.nbytes
+            self._bytes -= self._sizes.pop(cloud_id)
             return True
 
     def health(self) -> CacheHealth:
@@ -188,6 +203,22 @@ class RedisCache:
 
     def key(self, cloud_id: str) -> str:
         return f"surfr:encoding:{self.model_version}:{cloud_id}"
+
+    def values_key(self, cloud_id: str) -> str:
+        """Where the cloud's decoded values (``ValueLattice.to_bytes``) live, beside its
+        encoding, under the same model version and TTL."""
+        return f"surfr:values:{self.model_version}:{cloud_id}"
+
+    def _attach_values(self, cloud_id: str, encoding: Encoding | None,
+                       data: bytes | None) -> Encoding | None:
+        """``encoding`` with the value lattice read from Redis (none, or unreadable: empty)."""
+        if encoding is not None and data is not None:
+            try:
+                encoding.values = ValueLattice.from_bytes(data)
+            except InputError as error:
+                log.error("unreadable decoded values of %s in Redis ignored: %s", cloud_id,
+                          error)
+        return encoding
 
     def _available(self) -> bool:
         return time.monotonic() >= self._retry_at
@@ -243,14 +274,17 @@ class RedisCache:
         if self._available():
             try:
                 self._write_back()
-                data = self._client.getex(self.key(cloud_id), ex=self.ttl_s)
+                pipeline = self._client.pipeline(transaction=False)
+                pipeline.getex(self.key(cloud_id), ex=self.ttl_s)
+                pipeline.getex(self.values_key(cloud_id), ex=self.ttl_s)
+                data, values = pipeline.execute()
             except redis.RedisError as error:
                 self._failed("get", error)
             else:
                 if data is None:  # Redis is the truth for every replica: no stale memory copy
                     self.fallback.delete(cloud_id)
                     return None
-                return self._decode(cloud_id, data)
+                return self._attach_values(cloud_id, self._decode(cloud_id, data), values)
         return self.fallback.get(cloud_id)
 
     def put(self, cloud_id: str, encoding: Encoding) -> None:
@@ -264,6 +298,16 @@ class RedisCache:
                 self._failed("set", error)
         self.fallback.put(cloud_id, encoding)
         self._pend(cloud_id, "put")
+
+    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
+        if self._available():
+            try:
+                self._client.set(self.values_key(cloud_id), encoding.values.to_bytes(),
+                                 ex=self.ttl_s)
+                return
+            except redis.RedisError as error:
+                self._failed("set values", error)
+        self.fallback.put_values(cloud_id, encoding)
 
     def contains(self, cloud_id: str) -> bool:
         if self._available():
@@ -280,7 +324,8 @@ class RedisCache:
             self._pending.pop(cloud_id, None)
         if self._available():
             try:
-                removed = bool(self._client.delete(self.key(cloud_id)))
+                removed = bool(self._client.delete(self.key(cloud_id),
+                                                   self.values_key(cloud_id)))
             except redis.RedisError as error:
                 self._failed("delete", error)
                 self._pend(cloud_id, "delete")

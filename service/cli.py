@@ -14,19 +14,17 @@ import time
 from pathlib import Path
 
 from service.errors import InputError
+from service.region import Region
 
 log = logging.getLogger("surfr.cli")
 
 
-def _region(text: str) -> tuple[float, ...]:
+def _region(text: str) -> Region:
+    """``--region``: parsed once into the engine's Region; argparse reports what is wrong."""
     try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not six numbers: {text!r}") from None
-    if len(values) != 6:
-        raise argparse.ArgumentTypeError(
-            f"need six numbers xmin,ymin,zmin,xmax,ymax,zmax, got {len(values)}")
-    return values
+        return Region.parse(text)
+    except InputError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,11 +18,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-SCALES: tuple[int, ...] = (1, 4, 16)
-"""Grid scales s: the unit cube [-1, 1]^3 is split into s^3 cells at each (paper §4.2)."""
-
-DEFAULT_K: int = 8
-"""Neighbours per query in the InterpNN feature (the paper gives no value)."""
+from service.contract import K as DEFAULT_K  # the model contract's K, under its old name
+from service.contract import SCALES  # noqa: F401  (re-exported for training/)
 
 MODEL_EXTENT: float = 1.8
 """Largest side of the cloud's bounding box in the model frame."""

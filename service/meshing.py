@@ -23,6 +23,14 @@ from scipy import ndimage
 from skimage import measure
 
 from service.errors import InputError
+from service.features import MODEL_EXTENT
+from service.lattice import KEY_RESOLUTION, key_resolution, pack_keys
+from service.timing import StageTimer
+
+Evaluate = Callable[["Grid", np.ndarray], np.ndarray]
+"""What meshing asks of the decoder: the SDF (model units, negative inside) of a grid's voxels
+given by row-major flat indices. ``service.lattice.CachedEvaluator`` answers from the cloud's
+value cache first; ``at_positions`` adapts a plain function of model-frame positions."""
 
 MIN_RESOLUTION = 32
 MAX_RESOLUTION = 512
@@ -42,9 +50,9 @@ SIGN_FILTER_THRESHOLD = 13
 around it when that sum's magnitude is at least 13 (of 125)."""
 
 BASE_SAMPLES = 32
-"""Coarse-to-fine halves the grid while the coarser one keeps at least this many samples along
-its longest axis; the coarsest grid is meshed with the band and sign propagation of
-``sign_grid``. Measured on examples/example.ply at 128 (bench/NOTES.md, speed log): a base of
+"""Coarse-to-fine halves the grid while the coarser one keeps at least this lattice resolution
+(voxels along the model frame's largest side, ``lattice_resolution``); the coarsest grid is
+meshed with the band and sign propagation of ``sign_grid``. Measured on examples/example.ply at 128 (bench/NOTES.md, speed log): a base of
 32 asks the decoder 22 % fewer queries than a base of 64, at the same Chamfer distance."""
 
 FINE_REACH = 1
@@ -57,7 +65,7 @@ examples/example.ply at 128 with exact distances CD 0.0120 instead of 0.0122 (ba
 spurious sign changes the closure passes then follow."""
 
 COARSE_TO_FINE_SAMPLES = 2 * BASE_SAMPLES
-"""Grids with fewer samples along their longest axis (resolution 32 to ~57) cannot be halved
+"""Grids of a lower lattice resolution (32 to 63) cannot be halved
 down to ``BASE_SAMPLES`` and keep the band of ``sign_grid``. From 64 up coarse to fine pays:
 examples/example.ply at 64 asks 18 % fewer queries (53k → 43.6k) at a lower Chamfer distance
 (0.064 → 0.053, interim model)."""
@@ -78,20 +86,51 @@ class Grid:
     """A regular grid of sample points in the model frame.
 
     Voxel ``(i, j, k)`` sits at ``origin + (i, j, k) * voxel``; ``shape`` counts samples per axis.
+    A grid on the value lattice (``service.lattice``; every grid this module makes) also has
+    ``family`` (its key resolution), ``start`` (lattice coordinates of voxel 0) and ``step``
+    (lattice units per voxel): voxel ``ijk`` is lattice point ``start + ijk · step``, at
+    ``(start + ijk · step) · MODEL_EXTENT / family`` exactly.
     """
 
     origin: np.ndarray
     voxel: float
     shape: tuple[int, int, int]
+    family: int | None = None
+    start: tuple[int, int, int] | None = None
+    step: int = 0
 
     @property
     def size(self) -> int:
         return int(np.prod(self.shape))
 
+    def _lattice_coordinates(self, flat_index: np.ndarray) -> np.ndarray:
+        ijk = np.stack(np.unravel_index(flat_index, self.shape), axis=1).astype(np.int64)
+        return np.asarray(self.start, dtype=np.int64) + ijk * self.step
+
     def positions(self, flat_index: np.ndarray) -> np.ndarray:
         """Model-frame float32 positions [M, 3] of voxels given by row-major flat indices."""
+        if self.family is not None:
+            unit = MODEL_EXTENT / self.family
+            return (self._lattice_coordinates(flat_index) * unit).astype(np.float32)
         ijk = np.stack(np.unravel_index(flat_index, self.shape), axis=1)
         return (self.origin + ijk * self.voxel).astype(np.float32)
+
+    def keys(self, flat_index: np.ndarray) -> np.ndarray:
+        """int64 value-lattice keys of voxels given by flat indices (lattice grids only)."""
+        if self.family is None:
+            raise ValueError("this grid is not on the value lattice")
+        return pack_keys(self._lattice_coordinates(flat_index))
+
+    def index_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lattice indices (in voxels of this grid) of its first and last sample per axis."""
+        first = np.asarray(self.start, dtype=np.int64) // self.step
+        return first, first + np.asarray(self.shape) - 1
+
+
+def at_positions(sdf: Callable[[np.ndarray], np.ndarray]) -> Evaluate:
+    """An ``Evaluate`` that calls ``sdf`` on the model-frame positions of the voxels."""
+    return lambda grid, flat_index: np.asarray(sdf(grid.positions(flat_index)),
+                                               dtype=np.float32)
 
 
 def check_resolution(resolution: object) -> int:
@@ -105,37 +144,91 @@ def check_resolution(resolution: object) -> int:
     return int(resolution)
 
 
-def _centred_grid(lo: np.ndarray, hi: np.ndarray, resolution: int, padding: int,
-                  cover: bool) -> Grid:
-    """A grid of voxel size largest-side/resolution centred on the box [lo, hi].
+def lattice_grid(family: int, step: int, first: np.ndarray, last: np.ndarray) -> Grid:
+    """The grid of lattice indices ``first``..``last`` (inclusive, per axis, in voxels of
+    ``step`` lattice units) on the lattice of key resolution ``family``."""
+    first = np.asarray(first, dtype=np.int64)
+    last = np.maximum(np.asarray(last, dtype=np.int64), first + 1)
+    voxel = step * MODEL_EXTENT / family
+    return Grid(origin=first * voxel, voxel=voxel, shape=tuple(int(n) for n in last - first + 1),
+                family=family, start=tuple(int(i) for i in first * step), step=step)
 
-    ``cover`` rounds the sample count up (the grid covers the box) instead of down (the grid stays
-    inside it); the 1e-6 tolerance keeps an exact multiple of the voxel from gaining a sample
-    through float rounding, so that clouds equal up to scale and shift get the same grid.
+
+def _covering_indices(lo: np.ndarray, hi: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lattice indices of the samples just covering [lo, hi]; the 1e-6 tolerance keeps an exact
+    multiple of the voxel from gaining a sample through float rounding."""
+    return (np.floor(lo / voxel + 1e-6).astype(np.int64),
+            np.ceil(hi / voxel - 1e-6).astype(np.int64))
+
+
+def lattice_resolution(grid: Grid) -> float:
+    """Voxels of ``grid`` along the model frame's largest side (MODEL_EXTENT / voxel)."""
+    return grid.family / grid.step
+
+
+def _coarser_levels(grid: Grid, coarser) -> list[Grid]:
+    """``grid`` and its coarse-to-fine levels (each ``coarser(previous)``), finest first.
+
+    By lattice resolution, the same for a whole cloud and a region: none below ``grid`` under
+    COARSE_TO_FINE_SAMPLES, else down to the last level of at least BASE_SAMPLES. So a region
+    on the lattice of a whole-cloud mesh runs the same levels, and the signs its base level
+    propagates match the whole cloud's away from the region's border.
     """
-    extent = hi - lo
-    voxel = float(extent.max()) / resolution
-    steps = extent / voxel
-    steps = np.ceil(steps - 1e-6) if cover else np.floor(steps + 1e-6)
-    counts = np.maximum(steps.astype(np.int64), 1) + 1 + 2 * padding
-    origin = (lo + hi) / 2.0 - (counts - 1) / 2.0 * voxel
-    return Grid(origin=origin, voxel=voxel, shape=tuple(int(c) for c in counts))
+    levels = [grid]
+    if lattice_resolution(grid) < COARSE_TO_FINE_SAMPLES:
+        return levels
+    while lattice_resolution(coarse := coarser(levels[-1])) >= BASE_SAMPLES:
+        levels.append(coarse)
+    return levels
+
+
+def cloud_levels(points: np.ndarray, resolution: int) -> list[Grid]:
+    """The grids that mesh the whole cloud at ``resolution``, finest first (``cloud_grid`` and
+    its coarse-to-fine levels).
+
+    The grid for resolution N has voxel MODEL_EXTENT / N (the model frame's largest side is
+    MODEL_EXTENT) and covers the points' bounding box plus ``PADDING`` voxels on every side, on
+    the lattice through the model frame's origin. Each coarser level is the grid for N/2 by the
+    same rule (it covers the finer one), so a level depends on its resolution alone: meshing at
+    2N evaluates N's levels exactly as meshing at N does, and reuses their cached values.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    family = key_resolution(resolution)
+
+    def level(step: int) -> Grid:
+        first, last = _covering_indices(lo, hi, step * MODEL_EXTENT / family)
+        return lattice_grid(family, step, first - PADDING, last + PADDING)
+
+    return _coarser_levels(level(family // resolution), lambda grid: level(2 * grid.step))
 
 
 def cloud_grid(points: np.ndarray, resolution: int) -> Grid:
-    """The grid over the whole cloud: ``resolution`` voxels along the largest side of its bounding
-    box plus ``PADDING`` voxels on every side. ``points`` are model-frame [P, 3]."""
-    points = np.asarray(points, dtype=np.float64)
-    return _centred_grid(points.min(axis=0), points.max(axis=0), resolution, PADDING, cover=True)
+    """The grid over the whole cloud (model-frame points [P, 3]) at ``resolution``: voxel
+    MODEL_EXTENT / resolution, ``PADDING`` voxels beyond the bounding box (``cloud_levels``)."""
+    return cloud_levels(points, resolution)[0]
 
 
-def region_grid(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray,
-                resolution: int) -> Grid:
-    """The grid of a region (model frame), ``resolution`` voxels along its largest side.
+def region_lattice_resolution(extent: float, resolution: int) -> int:
+    """The lattice a region of largest side ``extent`` (model units) asked at ``resolution`` is
+    meshed on: resolution · 2^k, the member of the cloud's lattice family nearest (in log scale)
+    to ``resolution`` voxels along the region, never coarser than the whole cloud's and at most
+    KEY_RESOLUTION. A region inside a mesh already made at that lattice reuses its values."""
+    doublings = max(0, int(np.round(np.log2(MODEL_EXTENT / extent))))
+    lattice = resolution * 2 ** doublings
+    while lattice > KEY_RESOLUTION and lattice % 2 == 0:
+        lattice //= 2
+    return lattice
 
-    The region is first clipped to the cloud's bounding box grown by ``REGION_MARGIN``; the grid
-    stays inside the clipped region (no padding). Raises InputError when the region does not
-    overlap the cloud or contains none of its points.
+
+def region_levels(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray,
+                  resolution: int) -> list[Grid]:
+    """The grids that mesh a region (model frame), finest first.
+
+    The region is first clipped to the cloud's bounding box grown by ``REGION_MARGIN``; the
+    finest grid is on the lattice of ``region_lattice_resolution`` and stays inside the clipped
+    region (no padding); each coarser level is the grid of twice the voxel covering the finer.
+    Raises InputError when the region does not overlap the cloud or contains none of its points.
     """
     points = np.asarray(points, dtype=np.float64)
     lo_cloud, hi_cloud = points.min(axis=0), points.max(axis=0)
@@ -149,7 +242,24 @@ def region_grid(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray
     if not inside.any():
         raise InputError("the region contains none of the cloud's points, so it has no surface "
                          "to mesh: give a box around part of the cloud")
-    return _centred_grid(lo, hi, resolution, 0, cover=False)
+    lattice = region_lattice_resolution(float((hi - lo).max()), resolution)
+    family = key_resolution(lattice)
+    step = family // lattice
+    voxel = step * MODEL_EXTENT / family
+    first = np.ceil(lo / voxel - 1e-6).astype(np.int64)
+    last = np.floor(hi / voxel + 1e-6).astype(np.int64)
+
+    def coarser(grid: Grid) -> Grid:
+        fine_first, fine_last = grid.index_range()
+        return lattice_grid(family, 2 * grid.step, fine_first // 2, -(-fine_last // 2))
+
+    return _coarser_levels(lattice_grid(family, step, first, last), coarser)
+
+
+def region_grid(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray,
+                resolution: int) -> Grid:
+    """The finest grid of ``region_levels``."""
+    return region_levels(points, region_lo, region_hi, resolution)[0]
 
 
 def near_voxels(grid: Grid, points: np.ndarray, reach: int = 1) -> np.ndarray:
@@ -233,14 +343,14 @@ def fill_by_nearest_front(sign: np.ndarray) -> np.ndarray:
     return np.where(sign == 0, far, sign).astype(np.int8)
 
 
-def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], np.ndarray],
-              border_outside: bool, timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside: bool,
+              timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
     """The float32 grid marching cubes runs on, and the boolean grid of the voxels evaluated.
 
     Values are the decoder's SDF (model units) at the voxels near ``points`` (model frame) and
     at the undecided voxels of the box filter, ±one voxel (the propagated sign) elsewhere.
-    ``evaluate`` maps model-frame float32 queries [M, 3] to their SDF [M] (negative inside) and
-    accounts for its own time; this adds "grid" and "sign_propagation" to ``timings``.
+    ``evaluate`` (``Evaluate``) gives the SDF of voxels of ``grid`` and accounts for its own
+    time; this adds "grid" and "sign_propagation" to ``timer``.
 
     Sign propagation. Points2Surf repeats its 5³ box filter (assign the sign where |sum| ≥ 13)
     until nothing changes: fronts start at the evaluated band and the border and advance two
@@ -261,44 +371,41 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Callable[[np.ndarray], n
     inside to the outside so that the whole interior turns outside. Nearest-front signs, like
     Points2Surf's, close such a hole where the two fronts meet.
     """
-    start = time.perf_counter()
-    known = near_voxels(grid, points)
-    if border_outside:
-        known &= ~border_mask(grid.shape)
-    known_index = np.flatnonzero(known)
-    timings["grid"] = timings.get("grid", 0.0) + time.perf_counter() - start
+    with timer.stage("grid"):
+        known = near_voxels(grid, points)
+        if border_outside:
+            known &= ~border_mask(grid.shape)
+        known_index = np.flatnonzero(known)
 
     values = np.full(grid.shape, np.nan, dtype=np.float32)
-    values.flat[known_index] = evaluate(grid.positions(known_index))
+    values.flat[known_index] = evaluate(grid, known_index)
 
-    start = time.perf_counter()
-    known_sign = np.where(values < 0, -1, 1).astype(np.int8)
-    sign, undecided = box_filter_pass(known, known_sign, border_outside)
-    undecided_index = np.flatnonzero(undecided)
-    timings["sign_propagation"] = time.perf_counter() - start
+    with timer.stage("sign_propagation"):
+        known_sign = np.where(values < 0, -1, 1).astype(np.int8)
+        sign, undecided = box_filter_pass(known, known_sign, border_outside)
+        undecided_index = np.flatnonzero(undecided)
     if len(undecided_index):
-        undecided_sdf = np.asarray(evaluate(grid.positions(undecided_index)), dtype=np.float32)
+        undecided_sdf = np.asarray(evaluate(grid, undecided_index), dtype=np.float32)
         values.flat[undecided_index] = undecided_sdf
         sign.flat[undecided_index] = np.where(undecided_sdf < 0, -1, 1)
 
-    start = time.perf_counter()
-    sign = fill_by_nearest_front(sign)
-    unknown = np.isnan(values)
-    values[unknown] = sign[unknown] * np.float32(grid.voxel)
-    timings["sign_propagation"] += time.perf_counter() - start
+    with timer.stage("sign_propagation"):
+        sign = fill_by_nearest_front(sign)
+        unknown = np.isnan(values)
+        values[unknown] = sign[unknown] * np.float32(grid.voxel)
     return values, ~unknown
 
 
-def coarser_grid(grid: Grid) -> Grid:
-    """The grid of every second voxel of ``grid`` (same origin, twice the voxel), one sample
-    longer where needed so that its cells cover all of ``grid``: fine voxel 2·i is coarse i."""
-    return Grid(origin=grid.origin, voxel=2.0 * grid.voxel,
-                shape=tuple(n // 2 + 1 for n in grid.shape))
+def coarse_offset(grid: Grid, coarse: Grid) -> np.ndarray:
+    """Per axis, how many fine voxels ``coarse``'s voxel 0 lies before ``grid``'s voxel 0 (both
+    on one lattice, ``coarse`` of twice the voxel and covering ``grid``)."""
+    return (np.asarray(grid.start) - np.asarray(coarse.start)) // grid.step
 
 
-def upsample(values: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
-    """``values`` of a coarser grid (``coarser_grid``) interpolated trilinearly onto the fine
-    grid of ``shape``: fine voxel 2·i is coarse voxel i, odd voxels are midpoints."""
+def upsample(values: np.ndarray, offset: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """``values`` of a coarse grid interpolated trilinearly onto the fine grid of ``shape`` whose
+    voxel 0 is ``offset`` fine voxels past the coarse voxel 0 (``coarse_offset``): coarse voxel
+    i is fine voxel 2·i − offset, the fine voxels between two coarse ones are midpoints."""
     fine = values
     for axis in range(3):
         moved = np.moveaxis(fine, axis, 0)
@@ -306,7 +413,7 @@ def upsample(values: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
         grown[0::2] = moved
         grown[1::2] = (moved[:-1] + moved[1:]) / 2
         fine = np.moveaxis(grown, 0, axis)
-    return np.ascontiguousarray(fine[:shape[0], :shape[1], :shape[2]])
+    return np.ascontiguousarray(fine[tuple(slice(o, o + n) for o, n in zip(offset, shape))])
 
 
 def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) -> np.ndarray:
@@ -323,14 +430,15 @@ def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) 
     return wanted
 
 
-def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
-                        evaluate: Callable[[np.ndarray], np.ndarray], border_outside: bool,
-                        timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
+                        border_outside: bool,
+                        timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
     """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels), asking the
     decoder only about the fine voxels next to the surface a coarser grid predicts.
 
-    The grid of every second voxel (``coarser_grid``) is meshed first, recursively down to
-    ``BASE_SAMPLES`` samples, where ``sign_grid`` evaluates the band near the points and
+    ``levels`` are the grid and its coarser levels, finest first (``cloud_levels``,
+    ``region_levels``). The coarser level is meshed first, recursively down to the last level,
+    where ``sign_grid`` evaluates the band near the points and
     propagates signs. At each finer level the coarse values are interpolated (``upsample``);
     every fine voxel takes the interpolated sign with a magnitude of one fine voxel, coarse
     samples are reused at the even fine voxels, and the decoder is asked about the ends of the
@@ -344,18 +452,22 @@ def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
     Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
     201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
     """
-    coarse = coarser_grid(grid)
-    if max(coarse.shape) < BASE_SAMPLES:
-        return sign_grid(grid, points, evaluate, border_outside, timings)
-    coarse_values, coarse_evaluated = coarse_to_fine_grid(coarse, points, evaluate,
-                                                          border_outside, timings)
+    grid = levels[0]
+    if len(levels) == 1:
+        return sign_grid(grid, points, evaluate, border_outside, timer)
+    coarse_values, coarse_evaluated = coarse_to_fine_grid(levels[1:], points, evaluate,
+                                                          border_outside, timer)
     start = time.perf_counter()
     voxel = np.float32(grid.voxel)
-    predicted = upsample(coarse_values, grid.shape)
+    offset = coarse_offset(grid, levels[1])
+    predicted = upsample(coarse_values, offset, grid.shape)
     values = np.where(predicted < 0, -voxel, voxel)
     evaluated = np.zeros(grid.shape, dtype=bool)
-    even = tuple(slice(0, n, 2) for n in grid.shape)
-    reused = coarse_evaluated[tuple(slice(0, (n + 1) // 2) for n in grid.shape)]
+    # The fine voxels on coarse samples: from the first fine voxel of even lattice offset.
+    parity = offset % 2
+    even = tuple(slice(p, n, 2) for p, n in zip(parity, grid.shape))
+    reused = coarse_evaluated[tuple(slice((o + p) // 2, (o + p) // 2 + len(range(p, n, 2)))
+                                    for o, p, n in zip(offset, parity, grid.shape))]
     evaluated[even] = reused
     values[even] = np.where(reused, predicted[even], values[even])
     allowed = near_voxels(grid, points, reach=FINE_REACH)
@@ -365,11 +477,10 @@ def coarse_to_fine_grid(grid: Grid, points: np.ndarray,
         values[border & ~evaluated] = voxel
     wanted_index = np.flatnonzero(unevaluated_ends_of_sign_changes(values, evaluated) & allowed)
     for _ in range(MAX_CLOSURE_PASSES + 1):
-        timings["sign_propagation"] = (timings.get("sign_propagation", 0.0)
-                                       + time.perf_counter() - start)
+        timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
             break
-        values.flat[wanted_index] = evaluate(grid.positions(wanted_index))
+        values.flat[wanted_index] = evaluate(grid, wanted_index)
         evaluated.flat[wanted_index] = True
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
@@ -416,23 +527,20 @@ def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return vertices.astype(np.float64) + grid.origin, faces.astype(np.int64)
 
 
-def mesh_near_points(grid: Grid, points: np.ndarray,
-                     evaluate: Callable[[np.ndarray], np.ndarray], border_outside: bool,
-                     timings: dict[str, float]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The whole meshing of DESIGN §5 on ``grid`` (see ``coarse_to_fine_grid``): model-frame
-    vertices, faces, and the number of decoder queries; adds "marching_cubes" to ``timings``."""
+def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
+                     border_outside: bool,
+                     timer: StageTimer) -> tuple[np.ndarray, np.ndarray, int]:
+    """The whole meshing of DESIGN §5 on ``levels`` (the grid and its coarse-to-fine levels,
+    finest first; see ``coarse_to_fine_grid``): model-frame vertices, faces, and the number of
+    voxels evaluated; adds "marching_cubes" to ``timer``."""
     num_queries = 0
 
-    def counted(queries: np.ndarray) -> np.ndarray:
+    def counted(grid: Grid, flat_index: np.ndarray) -> np.ndarray:
         nonlocal num_queries
-        num_queries += len(queries)
-        return evaluate(queries)
+        num_queries += len(flat_index)
+        return evaluate(grid, flat_index)
 
-    if max(grid.shape) < COARSE_TO_FINE_SAMPLES:
-        values, _ = sign_grid(grid, points, counted, border_outside, timings)
-    else:
-        values, _ = coarse_to_fine_grid(grid, points, counted, border_outside, timings)
-    start = time.perf_counter()
-    vertices, faces = marching_cubes(grid, values)
-    timings["marching_cubes"] = time.perf_counter() - start
+    values, _ = coarse_to_fine_grid(levels, points, counted, border_outside, timer)
+    with timer.stage("marching_cubes"):
+        vertices, faces = marching_cubes(levels[0], values)
     return vertices, faces, num_queries

@@ -9,19 +9,21 @@ import pytest
 
 from api_support import free_port
 from service.cache import MemoryCache, RedisCache
-from service.engine import Encoding
+from service.encoding import Encoding
 from service.features import Normalisation
 
 
 def make_encoding(num_points: int, seed: int = 0) -> Encoding:
     """A real Encoding object with arbitrary contents (the cache never looks inside)."""
     rng = np.random.default_rng(seed)
+    rows = [np.arange(s ** 3, dtype=np.int64) % 2 for s in (1, 4, 16)]
     return Encoding(
         points=rng.uniform(-0.9, 0.9, (num_points, 3)).astype(np.float32),
         normalisation=Normalisation(centre=np.zeros(3), scale=1.0),
         point_features=[rng.normal(size=(num_points, 64)).astype(np.float32) for _ in range(3)],
-        cell_features=[rng.normal(size=(s ** 3, 128)).astype(np.float32) for s in (1, 4)] +
-                      [np.zeros((8, 128), np.float32)],
+        cell_rows=rows,
+        cell_features=[rng.normal(size=(2, 128)).astype(np.float32) for _ in range(3)],
+        cell_projections=[rng.normal(size=(2, 594)).astype(np.float32) for _ in range(3)],
         model_version="test")
 
 

@@ -2,14 +2,23 @@
 units, resolution, regions, encodings as bytes, every refused input, refused graphs."""
 from __future__ import annotations
 
+import dataclasses
+import json
 import shutil
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from conftest import REPO, chamfer_distance, largest_component
 
-from service.engine import Encoding, Engine, ModelIntegrityError
+from service import engine as engine_module
+from service.artifacts import ModelIntegrityError
+from service.encoding import Encoding
+from service.engine import Engine
 from service.errors import InputError
+from service.region import Region
+
+GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx")
 
 QUALITY_RESOLUTION = 64
 
@@ -95,7 +104,7 @@ def test_higher_resolution_gives_more_detail(engine, sphere_encoding, sphere_mes
 def test_region_meshes_only_that_region_at_its_own_resolution(engine, sphere_encoding,
                                                               sphere_mesh_32):
     lo, hi = np.array([-0.3, -0.3, 0.2]), np.array([0.3, 0.3, 0.6])
-    region = engine.mesh(sphere_encoding, 32, region=(*lo, *hi))
+    region = engine.mesh(sphere_encoding, 32, region=Region.parse((*lo, *hi)))
     assert len(region.faces) > 0
     clipped_hi = np.minimum(hi, 0.5 + 0.05)  # the cloud's box grown by 5%
     voxel = (clipped_hi - lo).max() / 32
@@ -142,8 +151,7 @@ def test_corrupt_encoding_bytes_are_refused(sphere_encoding, corrupt):
 
 
 def test_encoding_of_another_model_version_is_refused(engine, sphere_encoding):
-    stale = Encoding(sphere_encoding.points, sphere_encoding.normalisation,
-                     sphere_encoding.point_features, sphere_encoding.cell_features, "0-old")
+    stale = dataclasses.replace(sphere_encoding, model_version="0-old")
     with pytest.raises(InputError, match="encode the cloud again"):
         engine.mesh(stale, 32)
 
@@ -189,7 +197,7 @@ def test_resolution_out_of_range_is_refused(engine, sphere_encoding, resolution)
 ])
 def test_bad_regions_are_refused(engine, sphere_encoding, region):
     with pytest.raises(InputError, match="region"):
-        engine.mesh(sphere_encoding, 32, region=region)
+        engine.mesh(sphere_encoding, 32, region=Region.parse(region))
 
 
 def test_bad_sdf_queries_are_refused(engine, sphere_encoding):
@@ -201,7 +209,7 @@ def test_bad_sdf_queries_are_refused(engine, sphere_encoding):
 
 @pytest.fixture
 def artifacts_copy(tmp_path):
-    for name in ("encoder.onnx", "decoder.onnx", "model.json"):
+    for name in (*GRAPH_FILES, "model.json"):
         shutil.copy(REPO / "model_artifacts" / name, tmp_path / name)
     return tmp_path
 
@@ -210,7 +218,7 @@ def test_copied_artifacts_load(artifacts_copy):
     assert Engine(artifacts=artifacts_copy).model_version == Engine().model_version
 
 
-@pytest.mark.parametrize("graph", ["encoder.onnx", "decoder.onnx"])
+@pytest.mark.parametrize("graph", GRAPH_FILES)
 def test_tampered_graph_is_refused(artifacts_copy, graph):
     path = artifacts_copy / graph
     data = bytearray(path.read_bytes())
@@ -240,7 +248,7 @@ def int8_artifacts(tmp_path_factory):
     from export.quantize import main as quantize
 
     folder = tmp_path_factory.mktemp("int8")
-    for name in ("encoder.onnx", "decoder.onnx", "model.json"):
+    for name in (*GRAPH_FILES, "model.json"):
         shutil.copy(REPO / "model_artifacts" / name, folder / name)
     quantize(["--artifacts", str(folder)])
     return folder
@@ -267,7 +275,7 @@ def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
 def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts):
     with pytest.raises(ModelIntegrityError, match="decoder_int8"):
         Engine(artifacts=artifacts_copy, decoder_precision="int8")
-    for name in ("encoder.onnx", "decoder.onnx", "decoder.int8.onnx", "model.json"):
+    for name in (*GRAPH_FILES, "decoder.int8.onnx", "model.json"):
         shutil.copy(int8_artifacts / name, artifacts_copy / name)
     path = artifacts_copy / "decoder.int8.onnx"
     data = bytearray(path.read_bytes())
@@ -277,3 +285,87 @@ def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_ar
         Engine(artifacts=artifacts_copy, decoder_precision="int8")
     with pytest.raises(ValueError, match="decoder_precision"):
         Engine(artifacts=artifacts_copy, decoder_precision="fp16")
+
+
+def test_card_without_scales_and_k_is_refused(artifacts_copy):
+    """The engine reads the model contract from the card: no fallback values."""
+    card_path = artifacts_copy / "model.json"
+    card = json.loads(card_path.read_text())
+    del card["architecture"]["k"]
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ModelIntegrityError, match="scales and k"):
+        Engine(artifacts=artifacts_copy)
+
+
+def test_graphs_of_other_scales_are_refused(artifacts_copy):
+    card_path = artifacts_copy / "model.json"
+    card = json.loads(card_path.read_text())
+    card["architecture"]["scales"] = [1, 4, 8]
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ModelIntegrityError, match="model contract"):
+        Engine(artifacts=artifacts_copy)
+
+
+# ------------------------------------------------------------------- chunked encoding, caching
+
+def test_chunked_encoding_equals_one_chunk(engine, sphere, monkeypatch):
+    """The per-cell max is taken outside the graph, chunk by chunk: the same encoding whatever
+    the chunk size (point features may differ in the last float bit between batch sizes)."""
+    whole = engine.encode(sphere.points)
+    monkeypatch.setattr(engine_module, "ENCODE_CHUNK", 1000)
+    chunked = engine.encode(sphere.points)
+    for a, b in zip(whole.cell_rows, chunked.cell_rows):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(whole.point_features + whole.cell_features + whole.cell_projections,
+                    chunked.point_features + chunked.cell_features + chunked.cell_projections):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert len(whole.cell_features[-1]) - 1 == np.count_nonzero(whole.cell_rows[-1]) > 1
+
+
+@pytest.fixture
+def fresh_encoding(engine, sphere) -> Encoding:
+    return engine.encode(sphere.points)
+
+
+def test_same_mesh_again_runs_no_decoder_query(engine, fresh_encoding):
+    first = engine.mesh(fresh_encoding, 64)
+    again = engine.mesh(fresh_encoding, 64)
+    assert first.decoder_queries == first.num_queries > 0
+    assert again.decoder_queries == 0 and again.num_queries == first.num_queries
+    np.testing.assert_array_equal(again.vertices, first.vertices)
+    np.testing.assert_array_equal(again.faces, first.faces)
+    assert len(fresh_encoding.values) == first.num_queries
+    assert fresh_encoding.nbytes > sum(a.nbytes for a in fresh_encoding.arrays())
+
+
+def test_finer_mesh_decodes_only_new_voxels_and_equals_a_cold_one(engine, fresh_encoding):
+    coarse = engine.mesh(fresh_encoding, 32)
+    fine = engine.mesh(fresh_encoding, 64)
+    cold = engine.mesh(fresh_encoding, 64, use_cache=False)
+    assert cold.decoder_queries == cold.num_queries == fine.num_queries
+    assert fine.decoder_queries == cold.num_queries - coarse.num_queries
+    np.testing.assert_array_equal(fine.vertices, cold.vertices)
+    np.testing.assert_array_equal(fine.faces, cold.faces)
+
+
+def test_region_inside_a_cached_mesh_decodes_little(engine, fresh_encoding):
+    """A region at the same lattice as a mesh already made reuses its values: only voxels near
+    the region's own border (where its sign propagation differs) are new."""
+    engine.mesh(fresh_encoding, 64)
+    region = Region.parse((-0.5, -0.5, -0.5, 0.0, 0.0, 0.0))  # half the cloud: lattice 64
+    cached = engine.mesh(fresh_encoding, 32, region=region)
+    cold = engine.mesh(fresh_encoding, 32, region=region, use_cache=False)
+    assert cached.decoder_queries < 0.2 * cold.decoder_queries
+    # Cached values were decoded in other batches, which may change their last float bit
+    # (onnxruntime's kernels are not bitwise batch-invariant): the same surface, not the same
+    # bytes. Whole-cloud meshes evaluate in the same batches with or without the cache (above).
+    assert abs(len(cached.faces) - len(cold.faces)) <= 0.01 * len(cold.faces)
+    distance, _ = cKDTree(cold.vertices).query(cached.vertices)
+    assert distance.max() < 1e-4
+
+
+def test_values_of_another_decoder_are_not_used(engine, fresh_encoding):
+    engine.mesh(fresh_encoding, 32)
+    other = Engine(threads=2)
+    other.decoder_id = f"{other.model_version}/another-precision"
+    assert other.mesh(fresh_encoding, 32).decoder_queries > 0

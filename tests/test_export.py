@@ -1,4 +1,5 @@
-"""The ONNX split: the shipped graphs match the shipped checkpoint, and the export command works."""
+"""The ONNX split: the shipped graphs match the shipped checkpoint (through the engine's own
+encode, per-cell max and decode), the exact algebra is exact, and the export command works."""
 import json
 from pathlib import Path
 
@@ -10,9 +11,15 @@ onnx = pytest.importorskip("onnx")
 import onnxruntime as ort  # noqa: E402
 import trimesh  # noqa: E402
 
-from export.__main__ import OPSET, example_inputs, export_graphs, load_checkpoint, sha256  # noqa: E402
-from export.wrappers import decoder_input_names, encoder_output_names  # noqa: E402
-from service.features import InCellKNN, Normalisation  # noqa: E402
+from export.__main__ import (GRAPH_FILES, OPSET, decoder_feed, example_inputs,  # noqa: E402
+                             export_graphs, load_checkpoint)
+from export.card import sha256  # noqa: E402
+from export.wrappers import DecoderGraph, fold_batchnorm  # noqa: E402
+from service import contract  # noqa: E402
+from service.encoding import CellMaxima, cell_ids  # noqa: E402
+from service.engine import Engine  # noqa: E402
+from service.features import InCellKNN  # noqa: E402
+from training.model import cell_max  # noqa: E402
 from training.scanner import scan  # noqa: E402
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "model_artifacts"
@@ -24,27 +31,19 @@ def model():
     return load_checkpoint(CHECKPOINT)[0]
 
 
-def scanned_torus(num_points=5000, seed=0):
-    """A time-of-flight scan of a torus with 1% noise, in the model frame."""
+def scanned_torus(num_points=5000, seed=0) -> tuple[np.ndarray, np.ndarray]:
+    """A time-of-flight scan of a torus with 1% noise and queries near it (input frame)."""
     mesh = trimesh.creation.torus(0.35, 0.12)
     rng = np.random.default_rng(seed)
     cloud = scan(mesh, 8, 0.01, rng)
     cloud = cloud[rng.choice(len(cloud), min(num_points, len(cloud)), replace=False)]
-    points = Normalisation.fit(cloud).to_model(cloud)
-    queries = (points[rng.integers(0, len(points), 3000)] +
-               rng.normal(0, 0.03, (3000, 3))).astype(np.float32)
-    return points, queries, InCellKNN(points).query(queries)
+    queries = cloud[rng.integers(0, len(cloud), 3000)] + rng.normal(0, 0.017, (3000, 3))
+    return cloud, queries
 
 
-def ort_sdf(folder: Path, scales, points, queries, neighbours):
-    encoder = ort.InferenceSession(str(folder / "encoder.onnx"), providers=["CPUExecutionProvider"])
-    decoder = ort.InferenceSession(str(folder / "decoder.onnx"), providers=["CPUExecutionProvider"])
-    features = encoder.run(None, {"points": points})
-    knn = [a for n in neighbours for a in (n.index, n.weight)]
-    return decoder.run(None, dict(zip(decoder_input_names(scales), [queries, points, *features, *knn])))
-
-
-def torch_sdf(model, points, queries, neighbours):
+def torch_sdf(model, points, queries):
+    """The checkpoint's own forward pass (model frame), with the serving kNN."""
+    neighbours = InCellKNN(points, k=model.cfg.k, scales=model.cfg.scales).query(queries)
     with torch.no_grad():
         sdf, logit, _ = model(torch.from_numpy(points)[None], torch.from_numpy(queries)[None],
                               [torch.from_numpy(n.index)[None] for n in neighbours],
@@ -54,34 +53,77 @@ def torch_sdf(model, points, queries, neighbours):
 
 @pytest.mark.parametrize("cloud", ["random", "scanned_torus"])
 def test_shipped_graphs_match_the_checkpoint(model, cloud):
-    points, queries, neighbours = (example_inputs(model, 4000, 3000, seed=7) if cloud == "random"
-                                   else scanned_torus())
-    sdf, logit = ort_sdf(ARTIFACTS, model.cfg.scales, points, queries, neighbours)
-    ref_sdf, ref_logit = torch_sdf(model, points, queries, neighbours)
+    """The engine (chunked encoder graph, per-cell max in numpy, cells graph, decoder graph) on
+    the shipped artifacts against PyTorch: max |Δsdf| ≤ 1e-4, no sign flips."""
+    if cloud == "random":
+        points, queries, _ = example_inputs(model, 4000, 3000, seed=7)
+    else:
+        points, queries = scanned_torus()
+    engine = Engine(threads=2)
+    encoding = engine.encode(points)
+    model_queries = encoding.normalisation.to_model(queries)
+    sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries))
+           * encoding.normalisation.scale)
+    ref_sdf, _ = torch_sdf(model, encoding.points, model_queries)
     assert np.abs(sdf - ref_sdf).max() <= 1e-4
     assert np.array_equal(sdf > 0, ref_sdf > 0)
-    assert np.array_equal(logit >= 0, ref_logit >= 0)
+
+
+def test_decoder_algebra_is_exact_in_torch(model):
+    """The fused projections and gathered cell projections give the checkpoint's decode (in
+    torch, before any export), sign logits included."""
+    folded = fold_batchnorm(model)
+    points, queries, neighbours = example_inputs(model, 1500, 800, seed=5)
+    with torch.no_grad():
+        sdf, logit = DecoderGraph(folded)(*decoder_feed(model, folded, points, queries,
+                                                        neighbours))
+    ref_sdf, ref_logit = torch_sdf(model, points, queries)
+    assert np.abs(sdf.numpy() - ref_sdf).max() <= 1e-5
+    assert np.array_equal(logit.numpy() >= 0, ref_logit >= 0)
+
+
+def test_cell_max_outside_the_graph_equals_the_models(model):
+    """``CellMaxima`` (sort + reduceat, chunk by chunk) equals training's scatter max."""
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-0.9, 0.9, (3000, 3)).astype(np.float32)
+    features = np.maximum(rng.normal(size=(3000, 16)), 0).astype(np.float32)
+    for s in model.cfg.scales:
+        ids = cell_ids(points, s)
+        maxima = CellMaxima(s, 16)
+        for begin in range(0, 3000, 700):
+            maxima.add(ids[begin:begin + 700], features[begin:begin + 700])
+        rows, compact = maxima.compact()
+        reference = cell_max(torch.from_numpy(features), torch.from_numpy(ids), s ** 3).numpy()
+        np.testing.assert_array_equal(compact[rows], reference)
+        assert (rows > 0).sum() == len(np.unique(ids)) == len(compact) - 1
 
 
 def test_model_card_hashes_match_the_shipped_graphs():
     card = json.loads((ARTIFACTS / "model.json").read_text())
+    assert set(GRAPH_FILES) <= set(card["graphs"])
     for graph in card["graphs"].values():
         assert sha256(ARTIFACTS / graph["file"]) == graph["sha256"]
 
 
 def test_export_writes_single_file_folded_graphs_with_dynamic_sizes(model, tmp_path):
     paths = export_graphs(model, tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["decoder.onnx", "encoder.onnx"]
-    for path in paths.values():
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(GRAPH_FILES.values())
+    scales = model.cfg.scales
+    for role, path in paths.items():
         graph = onnx.load(path)
         assert graph.opset_import[0].version >= OPSET
         assert not any(n.op_type == "BatchNormalization" for n in graph.graph.node)
+        assert not any(n.op_type == "ScatterElements" for n in graph.graph.node)
         assert all(not t.HasField("data_location") or t.data_location == 0
                    for t in graph.graph.initializer)
-    encoder = onnx.load(paths["encoder"])
-    assert [o.name for o in encoder.graph.output] == encoder_output_names(model.cfg.scales)
-    # dynamic P and Q: a different size than the export example runs and matches torch.
+        assert [i.name for i in graph.graph.input] == contract.GRAPH_INPUTS[role](scales)
+        assert [o.name for o in graph.graph.output] == contract.GRAPH_OUTPUTS[role](scales)
+    # Dynamic P, Q and cell counts: another size than the export example runs and matches torch.
+    folded = fold_batchnorm(model)
     points, queries, neighbours = example_inputs(model, 777, 123, seed=3)
-    sdf, _ = ort_sdf(tmp_path, model.cfg.scales, points, queries, neighbours)
-    ref_sdf, _ = torch_sdf(model, points, queries, neighbours)
+    feed = decoder_feed(model, folded, points, queries, neighbours)
+    decoder = ort.InferenceSession(str(paths["decoder"]), providers=["CPUExecutionProvider"])
+    sdf = decoder.run([contract.SDF], {name: t.numpy() for name, t in
+                                       zip(contract.decoder_inputs(scales), feed)})[0]
+    ref_sdf, _ = torch_sdf(model, points, queries)
     assert np.abs(sdf - ref_sdf).max() <= 1e-4

@@ -10,7 +10,9 @@ from scipy import ndimage
 
 from service import meshing
 from service.errors import InputError
-from service.features import Normalisation
+from service.features import MODEL_EXTENT, Normalisation
+from service.lattice import CachedEvaluator, ValueLattice
+from service.timing import StageTimer
 
 RADIUS = 0.5  # conftest's unit-frame sphere
 MAJOR, MINOR = 0.35, 0.15  # conftest's torus (around z; already of largest side 1)
@@ -40,9 +42,11 @@ def model_frame_sdf(unit_sdf, points: np.ndarray):
 
 def analytic_mesh(unit_sdf, points: np.ndarray, resolution: int):
     norm, model_points, evaluate = model_frame_sdf(unit_sdf, points)
-    grid = meshing.cloud_grid(model_points, resolution)
-    vertices, faces, _ = meshing.mesh_near_points(grid, model_points, evaluate, True, {})
-    return trimesh.Trimesh(norm.to_input(vertices), faces, process=False), grid, norm
+    levels = meshing.cloud_levels(model_points, resolution)
+    vertices, faces, _ = meshing.mesh_near_points(levels, model_points,
+                                                  meshing.at_positions(evaluate), True,
+                                                  StageTimer())
+    return trimesh.Trimesh(norm.to_input(vertices), faces, process=False), levels[0], norm
 
 
 def points2surf_signs(known: np.ndarray, known_sign: np.ndarray) -> np.ndarray:
@@ -70,9 +74,14 @@ def band(grid: meshing.Grid, model_points: np.ndarray, evaluate):
 @pytest.mark.parametrize("resolution", [32, 64, 128, 512])
 def test_cloud_grid_has_resolution_voxels_along_largest_side_plus_padding(resolution):
     rng = np.random.default_rng(0)
-    points = (rng.uniform(-1, 1, (500, 3)) * [0.9, 0.4, 0.2]).astype(np.float32)
+    raw = rng.uniform(-1, 1, (500, 3)) * [0.9, 0.4, 0.2] + 5.0
+    points = Normalisation.fit(raw).to_model(raw)
     grid = meshing.cloud_grid(points, resolution)
     assert grid.voxel == pytest.approx(np.ptp(points, axis=0).max() / resolution, rel=1e-6)
+    assert grid.voxel == MODEL_EXTENT / resolution
+    # On the lattice through the model frame's origin: every sample at an integer × voxel.
+    np.testing.assert_allclose(grid.origin / grid.voxel, np.rint(grid.origin / grid.voxel),
+                               atol=1e-9)
     assert grid.shape[0] == resolution + 1 + 2 * meshing.PADDING
     lo = grid.origin
     hi = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
@@ -115,7 +124,8 @@ def test_signs_equal_points2surf_box_filter(make_mesh, unit_sdf, genus):
     grid = meshing.cloud_grid(model_points, 48)
     known, known_sign = band(grid, model_points, evaluate)
     reference = points2surf_signs(known, known_sign)
-    values, _ = meshing.sign_grid(grid, model_points, evaluate, True, {})
+    values, _ = meshing.sign_grid(grid, model_points, meshing.at_positions(evaluate), True,
+                                  StageTimer())
     ours = np.where(values < 0, -1, 1)
     truth = np.where(evaluate(grid.positions(np.arange(grid.size))) < 0, -1, 1).reshape(grid.shape)
     assigned = reference != 0
@@ -135,7 +145,8 @@ def test_signs_survive_a_hole_in_the_band():
     points = points[points[:, 2] < 0.4]
     norm, model_points, evaluate = model_frame_sdf(sphere_sdf, points)
     grid = meshing.cloud_grid(model_points, 48)
-    values, _ = meshing.sign_grid(grid, model_points, evaluate, True, {})
+    values, _ = meshing.sign_grid(grid, model_points, meshing.at_positions(evaluate), True,
+                                  StageTimer())
     radius = np.linalg.norm(norm.to_input(grid.positions(np.arange(grid.size))), axis=1)
     inside = values.reshape(-1) < 0
     margin = 1.5 * grid.voxel / norm.scale
@@ -183,7 +194,11 @@ def test_region_grid_stays_inside_the_region():
     points = rng.uniform(-0.9, 0.9, (2000, 3))
     lo, hi = np.array([-0.5, -0.2, 0.0]), np.array([0.3, 0.4, 0.2])
     grid = meshing.region_grid(points, lo, hi, 40)
-    assert grid.voxel == pytest.approx(0.8 / 40)
+    # Snapped to the cloud's lattice for 40: 40 · 2^k voxels over the model extent, the member
+    # nearest to 40 voxels along the region's largest side (0.8), here 80.
+    assert meshing.region_lattice_resolution(0.8, 40) == 80
+    assert grid.voxel == pytest.approx(MODEL_EXTENT / 80)
+    assert 0.8 / 40 / np.sqrt(2) <= grid.voxel <= 0.8 / 40 * np.sqrt(2)
     top = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
     assert np.all(grid.origin >= lo - 1e-9) and np.all(top <= hi + 1e-9)
 
@@ -194,7 +209,9 @@ def test_region_is_clipped_to_the_cloud():
     grid = meshing.region_grid(points, np.array([0.0, 0.0, 0.0]), np.array([50.0, 50.0, 50.0]), 40)
     top = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
     assert np.all(top <= 0.9 + meshing.REGION_MARGIN * 1.8 + 1e-6)
-    assert grid.voxel == pytest.approx((0.9 + meshing.REGION_MARGIN * 1.8) / 40, rel=1e-3)
+    clipped = 0.9 + meshing.REGION_MARGIN * np.ptp(points, axis=0).max()
+    assert grid.voxel == pytest.approx(
+        MODEL_EXTENT / meshing.region_lattice_resolution(clipped, 40))
 
 
 def test_region_outside_the_cloud_or_without_points_is_refused():
@@ -214,9 +231,14 @@ def test_coarse_to_fine_gives_the_band_signs_with_fewer_queries(make_mesh, unit_
     every edge marching cubes puts a vertex on within the band."""
     points = sample_cloud(make_mesh(), 8000, seed=8)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
-    grid = meshing.cloud_grid(model_points, 96)
-    band_values, band_evaluated = meshing.sign_grid(grid, model_points, evaluate, True, {})
-    values, evaluated = meshing.coarse_to_fine_grid(grid, model_points, evaluate, True, {})
+    levels = meshing.cloud_levels(model_points, 96)
+    grid = levels[0]
+    band_values, band_evaluated = meshing.sign_grid(grid, model_points,
+                                                    meshing.at_positions(evaluate), True,
+                                                    StageTimer())
+    values, evaluated = meshing.coarse_to_fine_grid(levels, model_points,
+                                                    meshing.at_positions(evaluate), True,
+                                                    StageTimer())
     truth = (evaluate(grid.positions(np.arange(grid.size))) < 0).reshape(grid.shape)
     assert np.mean((values < 0) == (band_values < 0)) > 0.9995
     assert np.sum((values < 0) != truth) <= np.sum((band_values < 0) != truth)
@@ -225,15 +247,18 @@ def test_coarse_to_fine_gives_the_band_signs_with_fewer_queries(make_mesh, unit_
     assert not (guessed & meshing.near_voxels(grid, model_points, meshing.FINE_REACH)).any()
 
 
-def test_upsample_interpolates_linear_fields_exactly():
-    coarse = meshing.Grid(origin=np.array([0.1, -0.2, 0.3]), voxel=0.2, shape=(5, 4, 6))
-    fine = meshing.Grid(origin=coarse.origin, voxel=0.1, shape=(9, 7, 11))
-    assert meshing.coarser_grid(fine).shape == coarse.shape
+@pytest.mark.parametrize("first", [(0, 0, 0), (3, -5, 1)])
+def test_upsample_interpolates_linear_fields_exactly(first):
+    """Fine voxel 0 on a coarse sample (even lattice index) or between two (odd)."""
+    fine = meshing.lattice_grid(64, 1, np.array(first), np.array(first) + [8, 6, 10])
+    coarse = meshing.lattice_grid(64, 2, np.array(first) // 2, -(-(np.array(first) + [8, 6, 10]) // 2))
 
     def plane(grid):
         return (grid.positions(np.arange(grid.size)) @ [1.0, -2.0, 0.5]).reshape(grid.shape)
 
-    np.testing.assert_allclose(meshing.upsample(plane(coarse), fine.shape), plane(fine),
+    offset = meshing.coarse_offset(fine, coarse)
+    assert list(offset) == [f % 2 for f in first]
+    np.testing.assert_allclose(meshing.upsample(plane(coarse), offset, fine.shape), plane(fine),
                                atol=1e-5)
 
 
@@ -250,3 +275,75 @@ def test_exact_sdf_meshes_coarse_to_fine_watertight_and_close(make_mesh, unit_sd
     assert result.volume == pytest.approx(mesh.volume, rel=0.01)
     floor = chamfer_distance(mesh, mesh, seed=1)
     assert chamfer_distance(result, mesh) < floor + 0.25 * grid.voxel / norm.scale
+
+
+# ------------------------------------------------------------------ the lattice shared by meshes
+
+def on_lattice_of(grid: meshing.Grid, other: meshing.Grid) -> bool:
+    """Whether every sample of ``grid`` is a lattice point of ``other``'s lattice."""
+    return (grid.family == other.family and grid.step % other.step == 0
+            and bool(np.all((np.asarray(grid.start) - other.start) % other.step == 0)))
+
+
+def test_coarse_levels_of_2n_are_the_grids_of_n():
+    """A level depends on its resolution alone: meshing at 256 evaluates the grids of 128, 64 and
+    32 exactly as meshing at 128 does, so their values are reused; every voxel of N is one of
+    2N's."""
+    points = Normalisation.fit(sample_cloud(torus_mesh(), 3000, seed=3)).to_model(
+        sample_cloud(torus_mesh(), 3000, seed=3))
+    fine, coarse = meshing.cloud_levels(points, 256), meshing.cloud_levels(points, 128)
+    def identity(grid):
+        return grid.family, grid.start, grid.step, grid.shape
+
+    assert [identity(g) for g in fine[1:]] == [identity(g) for g in coarse]
+    assert [max(g.shape) for g in coarse] == [135, 71, 39]
+    # Every sample of N's grid is a lattice point of 2N's (its grid covers a little more).
+    assert coarse[0].step == 2 * fine[0].step and on_lattice_of(coarse[0], fine[0])
+    # A lattice point has one position (float32) whichever grid names it.
+    ijk = np.array([[7, 9, 11], [60, 3, 20]])
+    fine_ijk = (np.asarray(coarse[0].start) + ijk * coarse[0].step - fine[0].start) // fine[0].step
+    np.testing.assert_array_equal(
+        coarse[0].positions(np.ravel_multi_index(ijk.T, coarse[0].shape)),
+        fine[0].positions(np.ravel_multi_index(fine_ijk.T, fine[0].shape)))
+
+
+def test_a_region_snaps_to_the_clouds_lattice():
+    raw = sample_cloud(sphere_mesh(), 3000, seed=4)
+    points = Normalisation.fit(raw).to_model(raw)
+    whole = meshing.cloud_grid(points, 128)
+    # Half the cloud's extent at 64: the lattice of 128, the whole cloud's voxels inside it.
+    region = meshing.region_grid(points, np.full(3, -0.9), np.zeros(3), 64)
+    assert region.voxel == whole.voxel and on_lattice_of(region, whole)
+    inside = meshing.region_grid(points, np.array([-0.2, -0.2, 0.1]), np.array([0.7, 0.7, 1.0]),
+                                 128)
+    finer = meshing.cloud_grid(points, 256)
+    assert inside.voxel == finer.voxel and on_lattice_of(inside, finer)
+
+
+@pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
+def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_sdf, genus):
+    """The value lattice: the same resolution again decodes nothing, 128 after 64 decodes only
+    voxels 64 never evaluated, and each mesh equals the one made without a cache."""
+    points = sample_cloud(make_mesh(), 6000, seed=9)
+    _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
+    values = ValueLattice()
+
+    def mesh(resolution, cached=True):
+        evaluator = CachedEvaluator(values if cached else None, "exact", evaluate)
+        result = meshing.mesh_near_points(meshing.cloud_levels(model_points, resolution),
+                                          model_points, evaluator, True, StageTimer())
+        evaluator.commit()
+        return result, evaluator
+
+    (v64, f64, _), first = mesh(64)
+    assert first.decoded == first.voxels > 0 and len(values) == first.decoded
+    (v64b, f64b, _), again = mesh(64)
+    assert again.decoded == 0 and again.voxels == first.voxels
+    np.testing.assert_array_equal(v64b, v64)
+    np.testing.assert_array_equal(f64b, f64)
+    (v128, f128, _), finer = mesh(128)
+    (v128_cold, f128_cold, _), cold = mesh(128, cached=False)
+    assert finer.voxels == cold.voxels
+    assert finer.decoded == cold.decoded - first.voxels  # every value of 64 reused
+    np.testing.assert_array_equal(v128, v128_cold)
+    np.testing.assert_array_equal(f128, f128_cold)

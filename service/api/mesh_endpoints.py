@@ -1,12 +1,14 @@
 """What the mesh endpoints share: query parameters, the cached-encoding lookup, mesh responses."""
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 import time
 from typing import Annotated
 
 import numpy as np
-from fastapi import Query
+from fastapi import Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
@@ -14,11 +16,11 @@ from service.api.errors import UnknownCloud, UnsupportedFormat
 from service.api.jobs import JobRunner
 from service.api.metrics import Metrics
 from service.cache import EncodingCache
-from service.engine import Encoding, Engine
-from service.engine import parse_region as check_region
-from service.errors import InputError
+from service.encoding import Encoding
+from service.engine import Engine
 from service.formats import MESH_MEDIA_TYPES, write_mesh
 from service.meshing import MAX_RESOLUTION, MIN_RESOLUTION
+from service.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
 
@@ -33,18 +35,49 @@ Region = Annotated[str | None, Query(
                 "must overlap the cloud.", examples=["-0.5,-0.5,-0.5,0.5,0.5,0.5"])]
 
 
-def parse_region(text: str | None) -> tuple[float, ...] | None:
-    """``"xmin,ymin,zmin,xmax,ymax,zmax"`` to six floats; InputError (422) when it is not a box.
-    Whether it overlaps the cloud is the engine's check, when it meshes."""
-    if text is None:
+MESH_CACHE_CONTROL = "public, no-cache"
+"""A mesh is a pure function of (cloud id, model version, decoder precision, parameters), named
+by its ETag: caches may keep it but ask again each time (a cheap 304 while the cloud is cached;
+404 once it is deleted or expired, and a new ETag when the model changes)."""
+
+
+def parse_region(text: str | None) -> MeshRegion | None:
+    """The ``region`` parameter as a Region; InputError (422) when it is not a box. Whether it
+    overlaps the cloud is the engine's check, when it meshes."""
+    return None if text is None else MeshRegion.parse(text)
+
+
+def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
+              region: MeshRegion | None) -> str:
+    """The ETag of a mesh: a hash of everything it is a function of (the engine's
+    ``decoder_id`` names the model version and decoder precision). Weak (``W/``): values cached
+    by an earlier region request may differ from fresh ones in their last float bit (the
+    decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
+    same bytes."""
+    named = json.dumps([cloud_id, engine.decoder_id, resolution,
+                        fmt, None if region is None else str(region)])
+    return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'
+
+
+def etag_matches(request: Request, etag: str) -> bool:
+    """Whether the request's ``If-None-Match`` names ``etag`` (or is ``*``)."""
+    header = request.headers.get("if-none-match")
+    if header is None:
+        return False
+    tags = {tag.strip().removeprefix("W/") for tag in header.split(",")}
+    return "*" in tags or etag.removeprefix("W/") in tags
+
+
+async def not_modified(request: Request, cache: EncodingCache, cloud_id: str,
+                       etag: str) -> Response | None:
+    """304 Not Modified when the client holds this mesh (``If-None-Match``) and the cloud is
+    still cached; None otherwise (mesh it, or answer 404 for a cloud no longer cached)."""
+    if not etag_matches(request, etag) or not CLOUD_ID.match(cloud_id):
         return None
-    try:
-        values = tuple(float(part) for part in text.split(","))
-    except ValueError:
-        raise InputError(f"region {text!r} is not six comma-separated numbers "
-                         "xmin,ymin,zmin,xmax,ymax,zmax") from None
-    check_region(values)
-    return values
+    if not await run_in_threadpool(cache.contains, cloud_id):
+        return None
+    return Response(status_code=304, headers={"ETag": etag,
+                                              "Cache-Control": MESH_CACHE_CONTROL})
 
 
 def mesh_format(text: str) -> str:
@@ -91,10 +124,12 @@ async def encode(jobs: JobRunner, engine: Engine, metrics: Metrics, points: np.n
 
 
 async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encoding: Encoding,
-                        cloud_id: str, resolution: int, fmt: str,
-                        region: tuple[float, ...] | None) -> Response:
+                        cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
+                        cache: EncodingCache | None = None) -> Response:
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
-    ``Server-Timing`` header (milliseconds)."""
+    ``Server-Timing`` header (milliseconds), the decoder queries that ran to
+    ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
+    values are stored in ``cache`` beside the encoding."""
 
     def job():
         result = engine.mesh(encoding, resolution=resolution, region=region)
@@ -103,6 +138,8 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         return result, data, time.perf_counter() - start
 
     result, data, write_s = await jobs.run(job)
+    if cache is not None and result.decoder_queries:
+        await run_in_threadpool(cache.put_values, cloud_id, encoding)
     timings = {**result.timings, "write": write_s}
     metrics.stages(timings)
     headers = {
@@ -110,6 +147,9 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         "X-Cloud-Id": cloud_id,
         "X-Mesh-Vertices": str(len(result.vertices)),
         "X-Mesh-Faces": str(len(result.faces)),
+        "X-Decoder-Queries": str(result.decoder_queries),
+        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region),
+        "Cache-Control": MESH_CACHE_CONTROL,
         "Server-Timing": ", ".join(f"{stage};dur={seconds * 1000:.1f}"
                                    for stage, seconds in timings.items()),
     }

@@ -16,8 +16,8 @@ from service.api.errors import UnknownCloud
 from service.api.jobs import RequestJobs
 from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Region,
                                         Resolution, bounds_of, cached_encoding,
-                                        encoding_bounds, mesh_format, mesh_response,
-                                        parse_region)
+                                        encoding_bounds, mesh_etag, mesh_format, mesh_response,
+                                        not_modified, parse_region)
 from service.api.metrics import Metrics
 from service.api.ownership import Ownership
 from service.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
@@ -116,20 +116,28 @@ async def delete_cloud(cloud_id: str, cache: CacheDep, ownership: OwnershipDep,
 
 @router.get("/{cloud_id}/mesh", response_class=Response, responses={
     **MESH_RESPONSES, **error_responses(401, 404, 415, 422, 429, 503)})
-async def mesh_cloud(cloud_id: str, engine: EngineDep, cache: CacheDep, jobs: JobsDep,
+async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: CacheDep,
+                     jobs: JobsDep,
                      metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
                      resolution: Resolution = 128, format: MeshFormat = "glb",
                      region: Region = None) -> Response:
     """A watertight mesh from the cached encoding, in the upload's coordinates.
 
-    Re-meshing at another resolution or region reuses the encoding: no encoder run. 422
-    ``no_surface`` when the cloud (or the region) has no surface to mesh.
+    Re-meshing at another resolution or region reuses the encoding: no encoder run, and the
+    decoder runs only where the cloud's value cache lacks a value (``X-Decoder-Queries``). 422
+    ``no_surface`` when the cloud (or the region) has no surface to mesh. 304 when
+    ``If-None-Match`` names the mesh's ``ETag`` and the cloud is still cached.
     """
     fmt = mesh_format(format)
     box = parse_region(region)
     await check_owner(ownership, owner, cloud_id)
+    unchanged = await not_modified(request, cache, cloud_id,
+                                   mesh_etag(engine, cloud_id, resolution, fmt, box))
+    if unchanged is not None:
+        return unchanged
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
-    return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box)
+    return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
+                               cache=cache)
 
 
 SDF_BODY = {

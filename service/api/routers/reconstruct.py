@@ -35,4 +35,5 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
                                         settings.encode_lock_s, "reconstruct")
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
-    return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box)
+    return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
+                               cache=cache)

@@ -1,0 +1,158 @@
+"""What the encoder made of one cloud (:class:`Encoding`), its bytes, and the per-cell max.
+
+Pure numpy (no onnxruntime): the cache stores and reads encodings without loading a model.
+"""
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.errors import InputError
+from service.features import Normalisation, cell_index, flat_cell_id
+from service.lattice import ValueLattice
+
+ENCODING_FORMAT = 3
+"""Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other (format 3:
+compact cell rows and the cell projections of the exact decoder algebra)."""
+
+
+def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
+    """int64 row-major cell id [P] of model-frame float32 ``points`` at scale ``s``: the same
+    float32 arithmetic the graphs run (``service.features.cell_index``)."""
+    return flat_cell_id(cell_index(np.asarray(points, dtype=np.float32), s), s).astype(np.int64)
+
+
+class CellMaxima:
+    """The channel-wise max of per-point features over each cell of one scale, accumulated
+    chunk by chunk: a sort and ``np.maximum.reduceat`` per chunk, so the cost is the sort plus
+    one pass over the features (onnxruntime's ScatterElements max cost ~8× its arithmetic).
+
+    Features are ReLU outputs (≥ 0), so starting from zeros is exact.
+    """
+
+    def __init__(self, s: int, channels: int):
+        self.s = s
+        self.maxima = np.zeros((s ** 3, channels), dtype=np.float32)
+        self.occupied = np.zeros(s ** 3, dtype=bool)
+
+    def add(self, ids: np.ndarray, features: np.ndarray) -> None:
+        """Fold ``features`` [M, C] of points in cells ``ids`` [M] into the maxima."""
+        order = np.argsort(ids, kind="stable")
+        sorted_ids = ids[order]
+        starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
+        cells = sorted_ids[starts]
+        chunk_max = np.maximum.reduceat(features[order], starts, axis=0)
+        self.maxima[cells] = np.maximum(self.maxima[cells], chunk_max)
+        self.occupied[cells] = True
+
+    def compact(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows [s³] int64: each cell's row, 0 for an empty cell; features [1 + C, channels]:
+        row 0 zeros, then the occupied cells in id order)."""
+        occupied = np.flatnonzero(self.occupied)
+        rows = np.zeros(self.s ** 3, dtype=np.int64)
+        rows[occupied] = np.arange(1, len(occupied) + 1)
+        features = np.concatenate([np.zeros((1, self.maxima.shape[1]), np.float32),
+                                   self.maxima[occupied]])
+        return rows, features
+
+
+@dataclass(eq=False)
+class Encoding:
+    """What the encoder made of one cloud: all a re-mesh or SDF query needs (what the cache holds).
+
+    ``points`` are the cloud in the model frame (float32 [P, 3]). Per scale of the model card:
+    ``point_features[i]`` [P, 64]; ``cell_rows[i]`` [s³] int64, each cell's row in the compact
+    per-cell arrays (0: an empty cell, whose row is zeros); ``cell_features[i]`` [1 + C, 128] and
+    ``cell_projections[i]`` [1 + C, 594] (the cell share of the decoder's token projections).
+    ``values`` are the SDF values decoded so far on the meshing lattice (``service.lattice``),
+    stored beside the encoding by the caches. ``timings`` is informative, not serialised.
+    """
+
+    points: np.ndarray
+    normalisation: Normalisation
+    point_features: list[np.ndarray]
+    cell_rows: list[np.ndarray]
+    cell_features: list[np.ndarray]
+    cell_projections: list[np.ndarray]
+    model_version: str
+    values: ValueLattice = field(default_factory=ValueLattice, compare=False)
+    timings: dict[str, float] = field(default_factory=dict, compare=False)
+
+    def arrays(self) -> list[np.ndarray]:
+        """Every array of the encoding proper (not the value lattice)."""
+        return [self.points, self.normalisation.centre, *self.point_features, *self.cell_rows,
+                *self.cell_features, *self.cell_projections]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the arrays and the decoded values (what a byte-bounded cache counts)."""
+        return int(sum(a.nbytes for a in self.arrays())) + self.values.nbytes
+
+    def to_bytes(self) -> bytes:
+        """An uncompressed ``.npz`` archive (numpy's own format, no pickles) with a JSON header.
+
+        Lossless and compact (the per-cell arrays hold occupied cells only), so a replica
+        reading it from Redis meshes exactly what the replica that encoded it would. The value
+        lattice is stored on its own (``ValueLattice.to_bytes``): it grows with every mesh.
+        """
+        header = {"format": ENCODING_FORMAT, "model_version": self.model_version,
+                  "scale": self.normalisation.scale, "scales": len(self.point_features)}
+        arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+                  "centre": np.asarray(self.normalisation.centre, dtype=np.float64),
+                  "points": self.points}
+        for i in range(len(self.point_features)):
+            arrays[f"point_features_{i}"] = self.point_features[i]
+            arrays[f"cell_rows_{i}"] = self.cell_rows[i]
+            arrays[f"cell_features_{i}"] = self.cell_features[i]
+            arrays[f"cell_projections_{i}"] = self.cell_projections[i]
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Encoding:
+        """The encoding ``to_bytes`` wrote; InputError for anything else."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+                header = json.loads(archive["header"].tobytes().decode())
+                if header.get("format") != ENCODING_FORMAT:
+                    raise InputError(f"encoding format {header.get('format')!r} is not "
+                                     f"{ENCODING_FORMAT}: encode the cloud again")
+                scales = range(int(header["scales"]))
+                encoding = cls(
+                    points=archive["points"],
+                    normalisation=Normalisation(centre=archive["centre"],
+                                                scale=float(header["scale"])),
+                    point_features=[archive[f"point_features_{i}"] for i in scales],
+                    cell_rows=[archive[f"cell_rows_{i}"] for i in scales],
+                    cell_features=[archive[f"cell_features_{i}"] for i in scales],
+                    cell_projections=[archive[f"cell_projections_{i}"] for i in scales],
+                    model_version=str(header["model_version"]))
+        except InputError:
+            raise
+        except Exception as error:  # zip, npy, JSON and key errors all mean the same to a caller
+            raise InputError(f"not a SurfR encoding ({type(error).__name__}: {error})") from error
+        encoding.check()
+        return encoding
+
+    def check(self) -> None:
+        """InputError unless the arrays have the shapes and dtypes an encoding has."""
+        num_points = len(self.points)
+        per_scale = (self.point_features, self.cell_rows, self.cell_features,
+                     self.cell_projections)
+        ok = (self.points.dtype == np.float32 and self.points.shape == (num_points, 3)
+              and self.normalisation.centre.shape == (3,)
+              and np.isfinite(self.normalisation.scale) and self.normalisation.scale > 0
+              and len({len(arrays) for arrays in per_scale}) == 1)
+        for point, rows, cell, projection in zip(*per_scale):
+            ok = ok and point.dtype == np.float32 and point.ndim == 2 and len(point) == num_points
+            ok = ok and rows.dtype == np.int64 and rows.ndim == 1
+            ok = ok and cell.dtype == np.float32 and cell.ndim == 2
+            ok = ok and projection.dtype == np.float32 and projection.ndim == 2
+            ok = ok and len(cell) == len(projection) >= 1
+            ok = ok and bool(rows.size) and 0 <= rows.min() and rows.max() < len(cell)
+        if not ok:
+            raise InputError("corrupt SurfR encoding: array shapes or types do not match")

@@ -1,0 +1,82 @@
+"""The cache pays off over HTTP: X-Decoder-Queries, decoded values kept beside the encoding
+(counted in the byte budget), ETag / If-None-Match 304 / Cache-Control on meshes."""
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from api_support import ply_bytes, sphere_cloud
+from service.api.app import create_app
+from service.api.settings import Settings
+
+CLOUD = sphere_cloud(800, seed=5)
+
+
+@pytest.fixture(scope="module")
+def client():
+    with TestClient(create_app(Settings(threads=1))) as client:
+        yield client
+
+
+@pytest.fixture
+def cloud_id(client):
+    response = client.post("/v1/clouds", files={"file": ("sphere.ply", ply_bytes(CLOUD))})
+    assert response.status_code in (200, 201), response.text
+    yield response.json()["id"]
+    client.delete(f"/v1/clouds/{response.json()['id']}")
+
+
+def mesh(client, cloud_id, **params):
+    return client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, **params})
+
+
+def test_repeat_in_another_format_runs_no_decoder_query(client, cloud_id):
+    cache = client.app.state.cache
+    before = cache.nbytes
+    first = mesh(client, cloud_id, format="ply")
+    assert first.status_code == 200
+    decoded = int(first.headers["x-decoder-queries"])
+    assert decoded > 0
+    assert cache.nbytes >= before + 12 * decoded  # int64 key + float32 value per voxel, counted
+    again = mesh(client, cloud_id, format="ply")
+    other = mesh(client, cloud_id, format="stl")
+    assert again.headers["x-decoder-queries"] == other.headers["x-decoder-queries"] == "0"
+    assert again.content == first.content  # bytes with and without the cache are identical
+    assert other.status_code == 200 and other.headers["x-mesh-faces"] == first.headers[
+        "x-mesh-faces"]
+
+
+def test_finer_mesh_runs_only_the_new_queries(client, cloud_id):
+    coarse = mesh(client, cloud_id, resolution=32)
+    fine = mesh(client, cloud_id, resolution=64)
+    assert 0 < int(fine.headers["x-decoder-queries"])
+    client.delete(f"/v1/clouds/{cloud_id}")
+    client.post("/v1/clouds", files={"file": ("sphere.ply", ply_bytes(CLOUD))})
+    cold = mesh(client, cloud_id, resolution=64)
+    assert (int(fine.headers["x-decoder-queries"]) ==
+            int(cold.headers["x-decoder-queries"]) - int(coarse.headers["x-decoder-queries"]))
+    assert fine.content == cold.content
+
+
+def test_etag_answers_if_none_match_with_304(client, cloud_id):
+    first = mesh(client, cloud_id, format="glb")
+    etag = first.headers["etag"]
+    assert etag.startswith('W/"') and first.headers["cache-control"] == "public, no-cache"
+    unchanged = client.get(f"/v1/clouds/{cloud_id}/mesh",
+                           params={"resolution": 48, "format": "glb"},
+                           headers={"If-None-Match": etag})
+    assert unchanged.status_code == 304 and unchanged.content == b""
+    assert unchanged.headers["etag"] == etag
+    # Another parameter is another mesh: another ETag, a full answer.
+    other = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "ply"},
+                       headers={"If-None-Match": etag})
+    assert other.status_code == 200 and other.headers["etag"] != etag
+    region = client.get(f"/v1/clouds/{cloud_id}/mesh",
+                        params={"resolution": 48, "region": "8,-7,3,12,-3,5"},
+                        headers={"If-None-Match": etag})
+    assert region.status_code == 200 and region.headers["etag"] != etag
+    # A deleted cloud is gone, whatever the client holds.
+    client.delete(f"/v1/clouds/{cloud_id}")
+    gone = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
+                      headers={"If-None-Match": etag})
+    assert gone.status_code == 404
