@@ -1,17 +1,24 @@
-"""Where SurfR's time goes, per resolution: cold (encode + mesh) and from an Encoding (re-mesh).
+"""Where SurfR's time goes, cold and from the caches, against Poisson on the same clouds.
 
     python -m bench.speed [--data ../shared/data] [--resolutions 64,128,256] [--limit 4]
-                          [--repeats 3] [--out bench/results/speed.json]
+                          [--repeats 3] [--precisions fp32,int8] [--big-clouds 200000,500000]
+                          [--peak-resolutions 512] [--out bench/results/speed.json]
 
-On the first ``--limit`` famous no-noise clouds, ``--repeats`` times each: encode the cloud, mesh it
-(cold = encode + mesh), then mesh the same Encoding again (re-mesh, what a cached request costs).
-Every figure is the median over clouds × repeats. Stages: encode (timed here) and the engine's
-own stage timings (kNN, decode, sign propagation, marching cubes, the rest as "other").
+On the first ``--limit`` famous no-noise clouds, ``--repeats`` times each, for each decoder
+precision: encode the cloud, then per resolution R with an empty value cache: mesh (cold =
+encode + mesh), mesh the same again (the same-resolution re-mesh: values from the cache), and
+with the cache emptied again mesh R/2 then time R (R after R/2: only the new values decoded).
+Open3D screened Poisson at depth 8 (``bench.poisson``) runs on the same clouds in the same run.
+Every figure is the median over clouds × repeats; ratios are of medians in the same run.
 
-Decoder efficiency: queries/s is decoder queries ÷ decode seconds; achieved GFLOP/s multiplies it
-by the decoder graph's FLOPs per query (``bench.flops``), and is divided by the float32 matmul peak
-measured in the same run. One untimed encode + mesh first takes the sessions' first-run costs
-(allocation, kernel selection) out of the figures.
+``--big-clouds`` encodes clouds of that many points (the first cloud resampled with jitter) and
+``--peak-resolutions`` meshes the first cloud at those resolutions, each in a fresh process, to
+report its seconds and peak resident memory (``ru_maxrss``).
+
+Decoder efficiency: queries/s is decoder queries ÷ decode seconds over the cold meshes; achieved
+GFLOP/s multiplies it by the decoder graph's FLOPs per query (``bench.flops``), divided by the
+float32 matmul peak measured in the same run. One untimed encode + mesh per engine first takes
+the sessions' first-run costs out of the figures.
 """
 from __future__ import annotations
 
@@ -19,8 +26,10 @@ import argparse
 import datetime
 import json
 import logging
+import multiprocessing
 import os
 import platform
+import resource
 import time
 from pathlib import Path
 
@@ -35,79 +44,128 @@ log = logging.getLogger("surfr.bench.speed")
 STAGES: tuple[str, ...] = ("knn", "decode", "sign_propagation", "marching_cubes")
 """The engine's stage timings shown in their own columns; any other stage is summed as "other"."""
 
-TARGETS: dict[int, dict[str, float]] = {64: {"cold": 0.2}, 128: {"cold": 1.0, "remesh": 0.6},
-                                        256: {"cold": 5.0}}
-"""DESIGN.md §7, seconds on 2 CPU cores."""
+TARGETS: dict[str, float] = {"remesh / cold": 0.15, "after half / cold": 0.6,
+                             "cold 128 / poisson": 0.8}
+"""Issue 8 / DESIGN.md §7: same-run ratios on 2 CPU cores."""
 
 
-def mesh_figures(result, seconds: float) -> dict:
-    """Stage seconds of one mesh call (its total measured here) and its decoder query count."""
+def timed_mesh(engine, encoding, resolution: int) -> dict:
+    """One mesh call: its seconds, stage seconds, voxels used and decoder queries run."""
+    start = time.perf_counter()
+    result = engine.mesh(encoding, resolution)
+    seconds = time.perf_counter() - start
     stages = {stage: float(result.timings.get(stage, 0.0)) for stage in STAGES}
     stages["other"] = max(seconds - sum(stages.values()), 0.0)
-    return {"seconds": seconds, "stages": stages, "queries": int(result.num_queries)}
+    return {"seconds": seconds, "stages": stages, "voxels": int(result.num_queries),
+            "decoder_queries": int(result.decoder_queries), "faces": len(result.faces)}
 
 
-def time_resolution(engine, clouds: dict[str, np.ndarray], resolution: int, repeats: int,
-                    progress: tqdm) -> list[dict]:
-    runs = []
-    for shape, points in clouds.items():
-        for repeat in range(repeats):
-            start = time.perf_counter()
-            encoding = engine.encode(points)
-            encode_seconds = time.perf_counter() - start
-            start = time.perf_counter()
-            cold = engine.mesh(encoding, resolution)
-            cold_mesh = mesh_figures(cold, time.perf_counter() - start)
-            start = time.perf_counter()
-            remesh = engine.mesh(encoding, resolution)
-            remesh_mesh = mesh_figures(remesh, time.perf_counter() - start)
-            runs.append({"shape": shape, "repeat": repeat, "points": len(points),
-                         "encode": encode_seconds, "cold": encode_seconds + cold_mesh["seconds"],
-                         "cold_mesh": cold_mesh, "remesh": remesh_mesh,
-                         "faces": len(remesh.faces)})
-            progress.update()
-    return runs
+def time_cloud(engine, points: np.ndarray, resolutions: list[int]) -> dict:
+    """Encode once; per resolution the cold, re-mesh and after-half cases (see module doc)."""
+    from service.lattice import ValueLattice
+
+    start = time.perf_counter()
+    encoding = engine.encode(points)
+    run = {"encode": time.perf_counter() - start, "resolutions": {}}
+    for resolution in resolutions:
+        encoding.values = ValueLattice()
+        cold = timed_mesh(engine, encoding, resolution)
+        remesh = timed_mesh(engine, encoding, resolution)
+        encoding.values = ValueLattice()
+        engine.mesh(encoding, max(resolution // 2, 32))
+        after_half = timed_mesh(engine, encoding, resolution)
+        run["resolutions"][str(resolution)] = {"cold_mesh": cold, "remesh": remesh,
+                                               "after_half": after_half}
+    return run
 
 
-def summarise(resolution: int, runs: list[dict], flops_per_query: float,
-              peak_gflops: float) -> dict:
-    """Medians over clouds × repeats; decoder rates over every mesh call (cold and re-mesh)."""
-    meshes = [run[key] for run in runs for key in ("cold_mesh", "remesh")]
-    queries = sum(m["queries"] for m in meshes)
-    decode_seconds = sum(m["stages"]["decode"] for m in meshes)
-    queries_per_s = queries / decode_seconds if decode_seconds > 0 else float("nan")
-    achieved = flops_per_query * queries_per_s / 1e9
-    return {
-        "resolution": resolution,
-        "cold": float(np.median([run["cold"] for run in runs])),
-        "remesh": float(np.median([run["remesh"]["seconds"] for run in runs])),
-        "stages": {"encode": float(np.median([run["encode"] for run in runs])),
-                   **{stage: float(np.median([m["stages"][stage] for m in meshes]))
-                      for stage in (*STAGES, "other")}},
-        "queries": float(np.median([m["queries"] for m in meshes])),
-        "faces": float(np.median([run["faces"] for run in runs])),
-        "decoder_queries_per_s": queries_per_s,
-        "decoder_gflops": achieved,
-        "decoder_share_of_peak": achieved / peak_gflops,
-        "targets": TARGETS.get(resolution, {}),
-    }
+def summarise(precision: str, runs: list[dict], poisson_seconds: list[float],
+              flops_per_query: float, peak_gflops: float) -> list[dict]:
+    rows = []
+    encode = float(np.median([run["encode"] for run in runs]))
+    for resolution in runs[0]["resolutions"]:
+        cases = [run["resolutions"][resolution] for run in runs]
+        cold_meshes = [case["cold_mesh"] for case in cases]
+        queries = sum(m["decoder_queries"] for m in cold_meshes)
+        decode_s = sum(m["stages"]["decode"] for m in cold_meshes)
+        queries_per_s = queries / decode_s if decode_s > 0 else float("nan")
+        achieved = flops_per_query * queries_per_s / 1e9
+        cold = float(np.median([run["encode"] + c["cold_mesh"]["seconds"]
+                                for run, c in zip(runs, cases)]))
+        remesh = float(np.median([c["remesh"]["seconds"] for c in cases]))
+        after_half = float(np.median([c["after_half"]["seconds"] for c in cases]))
+        poisson = float(np.median(poisson_seconds)) if poisson_seconds else float("nan")
+        rows.append({
+            "precision": precision, "resolution": int(resolution), "encode": encode,
+            "cold": cold, "remesh": remesh, "after_half": after_half, "poisson": poisson,
+            "remesh_over_cold": remesh / cold, "after_half_over_cold": after_half / cold,
+            "cold_over_poisson": cold / poisson,
+            "stages": {stage: float(np.median([m["stages"][stage] for m in cold_meshes]))
+                       for stage in (*STAGES, "other")},
+            "voxels": float(np.median([m["voxels"] for m in cold_meshes])),
+            "remesh_decoder_queries": float(np.median([c["remesh"]["decoder_queries"]
+                                                       for c in cases])),
+            "after_half_decoder_queries": float(np.median([c["after_half"]["decoder_queries"]
+                                                           for c in cases])),
+            "faces": float(np.median([m["faces"] for m in cold_meshes])),
+            "decoder_queries_per_s": queries_per_s, "decoder_gflops": achieved,
+            "decoder_share_of_peak": achieved / peak_gflops})
+    return rows
 
 
-def format_table(rows: list[dict], peak_gflops: float, flops_per_query: float) -> str:
-    header = (f"{'res':>4} {'encode':>7} {'knn':>6} {'decode':>7} {'signs':>6} {'mcubes':>7} "
-              f"{'other':>6} {'cold':>6} {'remesh':>7} {'queries':>8} {'q/s':>8} {'GFLOP/s':>8} "
-              f"{'%peak':>6}  targets")
-    lines = [f"medians, seconds; decoder {flops_per_query / 1e6:.2f} MFLOP/query; "
-             f"float32 matmul peak {peak_gflops:.1f} GFLOP/s", header, "-" * len(header)]
+def format_table(rows: list[dict], peak_gflops: float, flops: dict[str, float]) -> str:
+    header = (f"{'prec':>5} {'res':>4} {'encode':>7} {'knn':>6} {'decode':>7} {'signs':>6} "
+              f"{'mcubes':>7} {'cold':>6} {'remesh':>7} {'r/c':>5} {'after½':>7} {'a/c':>5} "
+              f"{'poisson':>8} {'c/p':>5} {'voxels':>7} {'q/s':>7} {'%peak':>6}")
+    lines = [f"medians, seconds; float32 matmul peak {peak_gflops:.1f} GFLOP/s; decoder "
+             + ", ".join(f"{p} {f / 1e6:.2f} MFLOP/query" for p, f in flops.items()),
+             "targets: " + ", ".join(f"{k} ≤ {v:g}" for k, v in TARGETS.items()),
+             header, "-" * len(header)]
     for row in rows:
         s = row["stages"]
-        targets = ", ".join(f"{k} ≤ {v:g} s" for k, v in row["targets"].items())
-        lines.append(f"{row['resolution']:>4} {s['encode']:7.3f} {s['knn']:6.3f} {s['decode']:7.3f} "
-                     f"{s['sign_propagation']:6.3f} {s['marching_cubes']:7.3f} {s['other']:6.3f} "
-                     f"{row['cold']:6.3f} {row['remesh']:7.3f} {row['queries']:8.0f} "
-                     f"{row['decoder_queries_per_s']:8.0f} {row['decoder_gflops']:8.1f} "
-                     f"{100 * row['decoder_share_of_peak']:5.1f}%  {targets}")
+        lines.append(
+            f"{row['precision']:>5} {row['resolution']:>4} {row['encode']:7.3f} {s['knn']:6.3f} "
+            f"{s['decode']:7.3f} {s['sign_propagation']:6.3f} {s['marching_cubes']:7.3f} "
+            f"{row['cold']:6.3f} {row['remesh']:7.3f} {row['remesh_over_cold']:5.2f} "
+            f"{row['after_half']:7.3f} {row['after_half_over_cold']:5.2f} {row['poisson']:8.3f} "
+            f"{row['cold_over_poisson']:5.2f} {row['voxels']:7.0f} "
+            f"{row['decoder_queries_per_s']:7.0f} {100 * row['decoder_share_of_peak']:5.1f}%")
     return "\n".join(lines)
+
+
+def _peak_child(task: tuple, queue) -> None:
+    """In a fresh process: encode a resampled cloud of ``n`` points, or mesh at a resolution;
+    puts (seconds, peak RSS in MB, extra figures)."""
+    from service.engine import Engine
+
+    kind, n, points, threads = task
+    engine = Engine(threads=threads)
+    if kind == "encode":
+        rng = np.random.default_rng(0)
+        jitter = 1e-4 * float(np.ptp(points, axis=0).max())
+        points = points[rng.integers(0, len(points), n)] + rng.normal(0.0, jitter, (n, 3))
+        start = time.perf_counter()
+        engine.encode(points)
+        extra = {}
+    else:
+        encoding = engine.encode(points)
+        start = time.perf_counter()
+        result = engine.mesh(encoding, n)
+        extra = {"voxels": int(result.num_queries), "faces": len(result.faces)}
+    seconds = time.perf_counter() - start
+    queue.put((seconds, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, extra))
+
+
+def peak_run(kind: str, n: int, points: np.ndarray, threads: int | None) -> dict:
+    """Seconds and peak resident MB of one encode or mesh in a fresh (spawned) process; the
+    peak includes the engine's sessions and, for a mesh, the cloud's encode."""
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    child = context.Process(target=_peak_child, args=((kind, n, points, threads), queue))
+    child.start()
+    seconds, peak_mb, extra = queue.get()
+    child.join()
+    return {"kind": kind, "n": n, "seconds": seconds, "peak_mb": peak_mb, **extra}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -120,50 +178,84 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", type=Path, default=None,
                         help="a folder of exported graphs and model.json to time instead of the "
                              "shipped model_artifacts (e.g. a candidate export)")
-    parser.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
-                        help="decoder graph")
+    parser.add_argument("--precisions", default="fp32",
+                        help="decoder graphs to time in the same run: fp32, int8 or fp32,int8")
+    parser.add_argument("--no-poisson", action="store_true", help="skip the Poisson baseline")
+    parser.add_argument("--big-clouds", default="",
+                        help="point counts to encode in fresh processes (seconds, peak MB)")
+    parser.add_argument("--peak-resolutions", default="",
+                        help="resolutions to mesh in fresh processes (seconds, peak MB)")
+    parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    try:
-        resolutions = [int(r) for r in args.resolutions.split(",")]
-    except ValueError:
-        raise SystemExit(f"--resolutions takes comma-separated integers, not {args.resolutions!r}")
 
-    from service.engine import Engine, load_artifacts
-    engine = Engine(args.artifacts, decoder_precision=args.precision)
+    def integers(text: str, what: str) -> list[int]:
+        try:
+            return [int(v) for v in text.split(",") if v]
+        except ValueError:
+            raise SystemExit(f"--{what} takes comma-separated integers, not {text!r}")
+
+    resolutions = integers(args.resolutions, "resolutions")
+    precisions = [p for p in args.precisions.split(",") if p]
+
+    from service.artifacts import DECODER_GRAPHS, load_artifacts
+    from service.engine import Engine
+    unknown = sorted(set(precisions) - set(DECODER_GRAPHS))
+    if unknown:
+        raise SystemExit(f"--precisions: unknown {unknown}; use {sorted(DECODER_GRAPHS)}")
+    engines = {p: Engine(args.artifacts, threads=args.threads, decoder_precision=p)
+               for p in precisions}
+    _, graphs = load_artifacts(args.artifacts, tuple(DECODER_GRAPHS[p] for p in precisions))
+    flops = {p: decoder_flops(graphs[DECODER_GRAPHS[p]]).per_query for p in precisions}
     clouds = {shape: load_cloud(cloud_path(args.data, "famous", "no-noise", shape))
               for shape in shape_names(args.data, "famous", args.limit)}
-    flops = decoder_flops(load_artifacts(args.artifacts)[1]["decoder"])
     peak = matmul_peak_gflops()
-    log.info("decoder: %.2f MFLOP/query; float32 matmul peak %.1f GFLOP/s",
-             flops.per_query / 1e6, peak)
 
-    engine.mesh(engine.encode(next(iter(clouds.values()))), min(resolutions))
-    progress = tqdm(total=len(resolutions) * len(clouds) * args.repeats, desc="runs", unit="run")
-    rows, runs = [], {}
-    for resolution in resolutions:
-        runs[resolution] = time_resolution(engine, clouds, resolution, args.repeats, progress)
-        rows.append(summarise(resolution, runs[resolution], flops.per_query, peak))
+    for engine in engines.values():
+        engine.mesh(engine.encode(next(iter(clouds.values()))), min(resolutions))
+    progress = tqdm(total=len(clouds) * args.repeats * (len(engines) + (not args.no_poisson)),
+                    desc="runs", unit="run")
+    runs: dict[str, list[dict]] = {p: [] for p in precisions}
+    poisson_seconds: list[float] = []
+    for shape, points in clouds.items():
+        for repeat in range(args.repeats):
+            for precision, engine in engines.items():
+                runs[precision].append({"shape": shape, "repeat": repeat,
+                                        **time_cloud(engine, points, resolutions)})
+                progress.update()
+            if not args.no_poisson:
+                from bench import poisson
+                poisson_seconds.append(poisson.reconstruct(points).seconds)
+                progress.update()
     progress.close()
-    peak_after = matmul_peak_gflops()
+    rows = [row for p in precisions
+            for row in summarise(p, runs[p], poisson_seconds, flops[p], peak)]
+    first_cloud = next(iter(clouds.values()))
+    peaks = ([peak_run("encode", n, first_cloud, args.threads)
+              for n in integers(args.big_clouds, "big-clouds")]
+             + [peak_run("mesh", r, first_cloud, args.threads)
+                for r in integers(args.peak_resolutions, "peak-resolutions")])
 
-    print(format_table(rows, peak, flops.per_query))
+    print(format_table(rows, peak, flops))
+    for entry in peaks:
+        print(f"{entry['kind']} {entry['n']}: {entry['seconds']:.2f} s, peak {entry['peak_mb']:.0f}"
+              f" MB (fresh process)")
+    engine = next(iter(engines.values()))
     result = {
         "meta": {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                  "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                             "processor": platform.processor()},
+                             "processor": platform.processor(),
+                             "load_average": os.getloadavg()},
                  "model": {"version": engine.model_version,
                            "artifacts": str(args.artifacts or "model_artifacts"),
                            "training": engine.model_card.get("training", {})},
                  "clouds": {shape: len(points) for shape, points in clouds.items()},
-                 "repeats": args.repeats,
+                 "repeats": args.repeats, "precisions": precisions,
                  "float32_matmul_peak_gflops": peak,
-                 "float32_matmul_peak_gflops_after": peak_after,
-                 "decoder_flops_per_query": flops.per_query,
-                 "decoder_flops_nodes": flops.nodes},
-        "resolutions": rows,
-        "runs": {str(r): v for r, v in runs.items()},
+                 "float32_matmul_peak_gflops_after": matmul_peak_gflops(),
+                 "decoder_flops_per_query": flops, "targets": TARGETS},
+        "rows": rows, "peaks": peaks, "poisson_seconds": poisson_seconds, "runs": runs,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

@@ -459,23 +459,15 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
                                                           border_outside, timer)
     start = time.perf_counter()
     voxel = np.float32(grid.voxel)
-    offset = coarse_offset(grid, levels[1])
-    predicted = upsample(coarse_values, offset, grid.shape)
-    values = np.where(predicted < 0, -voxel, voxel)
-    evaluated = np.zeros(grid.shape, dtype=bool)
-    # The fine voxels on coarse samples: from the first fine voxel of even lattice offset.
-    parity = offset % 2
-    even = tuple(slice(p, n, 2) for p, n in zip(parity, grid.shape))
-    reused = coarse_evaluated[tuple(slice((o + p) // 2, (o + p) // 2 + len(range(p, n, 2)))
-                                    for o, p, n in zip(offset, parity, grid.shape))]
-    evaluated[even] = reused
-    values[even] = np.where(reused, predicted[even], values[even])
-    allowed = near_voxels(grid, points, reach=FINE_REACH)
+    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated,
+                                            coarse_offset(grid, levels[1]), grid.shape, voxel)
+    del coarse_values, coarse_evaluated
+    allowed = near_voxel_index(grid, points, reach=FINE_REACH, skip_border=border_outside)
     if border_outside:
-        border = border_mask(grid.shape)
-        allowed &= ~border
-        values[border & ~evaluated] = voxel
-    wanted_index = np.flatnonzero(unevaluated_ends_of_sign_changes(values, evaluated) & allowed)
+        for face in border_faces(grid.shape):
+            values[face][~evaluated[face]] = voxel
+    candidates = allowed[~evaluated.flat[allowed]]
+    wanted_index = candidates[has_neighbour_of_other_sign(values, candidates)]
     for _ in range(MAX_CLOSURE_PASSES + 1):
         timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
@@ -491,10 +483,10 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
 def unevaluated_neighbours_across_sign_changes(values: np.ndarray, evaluated: np.ndarray,
                                                allowed: np.ndarray,
                                                index: np.ndarray) -> np.ndarray:
-    """Flat indices of the allowed, unevaluated grid neighbours (6-connected) of the voxels
-    ``index`` whose sign differs from theirs: after evaluating ``index``, the only new ends of
-    sign changes ``unevaluated_ends_of_sign_changes`` could find, at the cost of ``index``'s
-    size instead of the grid's."""
+    """Flat indices of the allowed (sorted flat indices), unevaluated grid neighbours
+    (6-connected) of the voxels ``index`` whose sign differs from theirs: after evaluating
+    ``index``, the only new ends of sign changes ``unevaluated_ends_of_sign_changes`` could
+    find, at the cost of ``index``'s size instead of the grid's."""
     shape = values.shape
     ijk = np.stack(np.unravel_index(index, shape), axis=1)
     inside = values.flat[index] < 0
@@ -506,7 +498,99 @@ def unevaluated_neighbours_across_sign_changes(values: np.ndarray, evaluated: np
             ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
             flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
             flat = flat[(values.flat[flat] < 0) != inside[ok]]
-            found.append(flat[~evaluated.flat[flat] & allowed.flat[flat]])
+            found.append(flat[~evaluated.flat[flat] & is_member(allowed, flat)])
+    return np.unique(np.concatenate(found))
+
+
+def is_member(sorted_index: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """Boolean [M]: whether each of ``flat`` is in the sorted array ``sorted_index``."""
+    if not len(sorted_index):
+        return np.zeros(len(flat), dtype=bool)
+    position = np.minimum(np.searchsorted(sorted_index, flat), len(sorted_index) - 1)
+    return sorted_index[position] == flat
+
+
+def has_neighbour_of_other_sign(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Boolean [M]: whether voxel ``index[m]`` has a 6-connected neighbour of the other sign
+    (an end of an edge marching cubes puts a vertex on)."""
+    shape = values.shape
+    ijk = np.stack(np.unravel_index(index, shape), axis=1)
+    inside = values.flat[index] < 0
+    found = np.zeros(len(index), dtype=bool)
+    for axis in range(3):
+        for step in (-1, 1):
+            neighbour = ijk.copy()
+            neighbour[:, axis] += step
+            ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
+            flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
+            found[ok] |= (values.flat[flat] < 0) != inside[ok]
+    return found
+
+
+def border_faces(shape: tuple[int, ...]) -> list[tuple[slice | int, ...]]:
+    """Index expressions of the six faces of a grid of ``shape`` (the border, without a
+    full-size mask)."""
+    faces = []
+    for axis in range(3):
+        for end in (0, -1):
+            faces.append(tuple(end if a == axis else slice(None) for a in range(3)))
+    return faces
+
+
+def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
+                        offset: np.ndarray, shape: tuple[int, int, int], voxel: np.float32,
+                        slab: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """The fine level's starting values and evaluated voxels from the coarse level: every fine
+    voxel takes the sign of the trilinear interpolation of the coarse values with a magnitude of
+    one fine voxel, and the fine voxels on coarse samples the coarse level evaluated keep their
+    values (and count as evaluated).
+
+    Computed ``slab`` fine planes at a time, so that no interpolated full-size grid is ever held:
+    the fine level's memory is its float32 values and boolean evaluated grid alone.
+    """
+    values = np.empty(shape, dtype=np.float32)
+    evaluated = np.zeros(shape, dtype=bool)
+    parity = offset % 2
+    for first in range(0, shape[0], slab):
+        last = min(first + slab, shape[0])
+        lattice_first = first + offset[0]  # fine index counted from coarse voxel 0
+        coarse_first = lattice_first // 2
+        coarse_last = -(-(last - 1 + offset[0]) // 2)
+        slab_offset = np.array([lattice_first - 2 * coarse_first, offset[1], offset[2]])
+        slab_shape = (last - first, shape[1], shape[2])
+        predicted = upsample(coarse_values[coarse_first:coarse_last + 1], slab_offset,
+                             slab_shape)
+        slab_values = np.where(predicted < 0, -voxel, voxel).astype(np.float32)
+        slab_parity = (int(parity[0] ^ (first % 2)), int(parity[1]), int(parity[2]))
+        even = tuple(slice(p, n, 2) for p, n in zip(slab_parity, slab_shape))
+        reused = coarse_evaluated[tuple(
+            slice(start, start + len(range(p, n, 2)))
+            for start, p, n in zip(((lattice_first + slab_parity[0]) // 2,
+                                    (offset[1] + parity[1]) // 2, (offset[2] + parity[2]) // 2),
+                                   slab_parity, slab_shape))]
+        slab_values[even] = np.where(reused, predicted[even], slab_values[even])
+        values[first:last] = slab_values
+        evaluated[first:last][even] = reused
+    return values, evaluated
+
+
+def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
+                     skip_border: bool = False) -> np.ndarray:
+    """Sorted flat indices of ``near_voxels`` (each point's nearest voxel dilated by a
+    (2·reach + 1)³ box), without the grid's outermost layer when ``skip_border``: the same set
+    as the boolean grid, at the cost of the points instead of the grid."""
+    shape = np.array(grid.shape)
+    low = 1 if skip_border else 0
+    high = shape - 1 if skip_border else shape
+    nearest = np.rint((np.asarray(points, dtype=np.float64) - grid.origin) / grid.voxel)
+    nearest = nearest[np.all((nearest >= low - reach) & (nearest < high + reach), axis=1)]
+    nearest = np.unique(nearest.astype(np.int64), axis=0)
+    offsets = range(-reach, reach + 1)
+    found = []
+    for offset in np.stack(np.meshgrid(*[offsets] * 3, indexing="ij"), -1).reshape(-1, 3):
+        voxel = nearest + offset
+        voxel = voxel[np.all((voxel >= low) & (voxel < high), axis=1)]
+        found.append(np.ravel_multi_index(tuple(voxel.T), grid.shape))
     return np.unique(np.concatenate(found))
 
 
