@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from api_support import free_port
+from api_support import RedisServer, free_port
 from service.cache import MemoryCache, RedisCache
 from service.encoding import Encoding
 from service.features import Normalisation
@@ -109,3 +109,46 @@ def test_redis_cache_health_reports_degraded(unreachable_redis_cache):
 def test_memory_cache_health_is_ok():
     health = MemoryCache(100).health()
     assert (health.backend, health.ok) == ("memory", True)
+
+
+def with_values(encoding: Encoding) -> Encoding:
+    """``encoding`` with a few decoded values on its lattice, as a mesh leaves them."""
+    encoding.values.add("test/fp32", 4096, np.array([5, 1, 9], np.int64),
+                        np.array([0.5, -0.25, 0.125], np.float32))
+    return encoding
+
+
+def test_lru_counts_decoded_values_in_its_budget():
+    encoding = make_encoding(50)
+    cache = MemoryCache(max_bytes=10 * encoding.nbytes)
+    cache.put("a", encoding)
+    before = cache.nbytes
+    with_values(encoding)
+    cache.put_values("a", encoding)
+    assert cache.nbytes == before + 3 * (8 + 4) == encoding.nbytes
+    cache.delete("a")
+    cache.put_values("a", encoding)  # no longer held: not stored again
+    assert cache.nbytes == 0 and not cache.contains("a")
+
+
+@pytest.mark.skipif(RedisServer.binary is None, reason="redis-server is not installed")
+def test_redis_keeps_decoded_values_beside_the_encoding_under_the_model_version():
+    server = RedisServer().start()
+    try:
+        url = f"redis://127.0.0.1:{server.port}/0"
+        cache = RedisCache(url, model_version="v1", ttl_s=60, fallback=MemoryCache(2**30))
+        encoding = make_encoding(40)
+        cache.put("a", encoding)
+        assert len(cache.get("a").values) == 0
+        cache.put_values("a", with_values(encoding))
+        found, values = cache.get("a").values.lookup("test/fp32", 4096,
+                                                     np.array([1, 9, 7], np.int64))
+        assert found.tolist() == [True, True, False] and values[:2].tolist() == [-0.25, 0.125]
+        assert server.client().ttl(cache.values_key("a")) > 0
+        other_model = RedisCache(url, model_version="v2", ttl_s=60, fallback=MemoryCache(2**30))
+        assert other_model.get("a") is None
+        assert cache.delete("a") and not server.client().exists(cache.values_key("a"))
+        cache.close()
+        other_model.close()
+    finally:
+        server.close()
