@@ -42,9 +42,10 @@ MAX_HEADER_BYTES = 64 * 1024
 """A PLY header must end (``end_header``) within this many bytes; an NPY header is far shorter.
 It is also how much of an upload the API looks at to refuse an over-limit cloud early."""
 
-TEXT_CHUNK_LINES = 16_384
-"""Lines of text parsed per ``np.loadtxt`` call (~20 ms on this machine): numpy holds the GIL
-during one call, so slices keep other threads (the event loop) answering."""
+TEXT_CHUNK_LINES = 4096
+"""Lines of text parsed per ``np.loadtxt`` call: numpy holds the GIL during one call, so slices
+keep other threads (the event loop) answering. Measured on this (loaded) machine, 500k lines:
+another thread waited at most 14–16 ms with 4096 (38 ms with 16384), same total parse time."""
 
 NPY_MAGIC = b"\x93NUMPY"
 _NON_SPACE = re.compile(rb"\S")
@@ -257,7 +258,7 @@ def _parse_lines(data: bytes, bounds: np.ndarray, columns: list[int], out: np.nd
         chunk = data[bounds[first] + 1:bounds[last]].replace(b",", b" ")
         try:
             rows = np.loadtxt(io.BytesIO(chunk), dtype=np.float64, usecols=columns, ndmin=2,
-                              comments="#", max_rows=len(out) - written + 1)
+                              comments="#")
         except (ValueError, UnicodeDecodeError) as error:
             raise InputError(f"{what} lines must hold numbers, x y z first: "
                              f"{str(error)[:200]}") from None

@@ -24,6 +24,8 @@ OCTET = {"content-type": "application/octet-stream"}
 CLOUD = sphere_cloud(300, seed=91)
 FLAT_GRID = np.array([[x, y, 0.0] for x in np.linspace(-1, 1, 4) for y in np.linspace(-1, 1, 4)])
 """16 coplanar points on a 4 × 4 grid: a cloud the model finds no surface in."""
+ASGI_TIMEOUT_S = 30
+"""How long :func:`asgi_request` waits for the app (a stalled app is a failure, not a hang)."""
 
 
 def huge_npy_header(rows: int = 2**40, columns: int = 3) -> bytes:
@@ -91,7 +93,10 @@ async def asgi_request(app, method: str, path: str, query: str = "",
              "query_string": query.encode(), "root_path": "", "client": ("127.0.0.1", 5000),
              "server": ("testserver", 80),
              "headers": [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]}
-    await app(scope, receive, send)
+    try:
+        await asyncio.wait_for(app(scope, receive, send), timeout=ASGI_TIMEOUT_S)
+    except TimeoutError:
+        return 0, {}, b"the app did not answer", asked  # what a stalled app fails with
     response_headers = {k.decode(): v.decode() for k, v in start.get("headers", [])}
     return start.get("status", 0), response_headers, bytes(body), asked
 

@@ -5,7 +5,8 @@ event loop keeps answering (health checks, cache hits), and at most ``max_concur
 once so the cores are not oversubscribed. A request that finds every slot busy waits up to
 ``queue_timeout_s`` and is then refused with :class:`Saturated` (503 + Retry-After); one whose
 client goes away while it waits is dropped (499) before it takes a slot. After each job glibc is
-asked to return freed heap pages to the system (:func:`service.memory.release_memory`).
+asked to return freed heap pages to the system (:func:`service.memory.release_memory`,
+SURFR_TRIM_MEMORY).
 """
 from __future__ import annotations
 
@@ -28,8 +29,9 @@ CLIENT_POLL_S = 0.25
 
 class JobRunner:
     def __init__(self, max_concurrent: int, queue_timeout_s: float, retry_after_s: int,
-                 metrics: Metrics):
+                 metrics: Metrics, trim_memory: bool = True):
         self.queue_timeout_s = queue_timeout_s
+        self.trim_memory = trim_memory
         self.retry_after_s = retry_after_s
         self.metrics = metrics
         self._slots = asyncio.Semaphore(max_concurrent)
@@ -53,7 +55,8 @@ class JobRunner:
         finally:
             self.metrics.jobs_running.dec()
             self._slots.release()
-            await to_thread.run_sync(release_memory)
+            if self.trim_memory:
+                await to_thread.run_sync(release_memory)
 
     async def _acquire(self, client_gone: Callable[[], Awaitable[bool]] | None) -> None:
         if not self._slots.locked():

@@ -58,6 +58,9 @@ class Settings(BaseSettings):
     encode_lock_s: float = Field(
         120.0, gt=0, description="With Redis: how long one replica's claim to encode a cloud "
                                  "lasts; the others wait for its encoding that long at most.")
+    trim_memory: bool = Field(
+        True, description="After each engine job, ask glibc (malloc_trim) to return freed "
+                          "heap pages to the system (bench/NOTES.md: what it gives back).")
     api_keys: str | None = Field(
         None, description="Comma-separated API keys; set: every /v1 request needs one "
                           "(Authorization: Bearer <key> or X-API-Key: <key>), else 401, and a "
