@@ -81,3 +81,63 @@ def test_one_training_step_lowers_the_loss_on_a_fixed_batch():
     with torch.no_grad():
         after = loss_value()
     assert after.item() < before.item()
+
+
+def test_cell_max_gradient_matches_autograd_scatter_reduce():
+    """The hand-written backward of the per-cell max gives autograd's gradient at the input of
+    the ReLU that always precedes it (ties at 0 pass no gradient there)."""
+    from training.model import cell_max
+    torch.manual_seed(0)
+    x = torch.randn(500, 16, requires_grad=True)
+    cell = torch.randint(0, 40, (500,))
+    cell[:40] = torch.arange(40)
+    upstream = torch.randn(40, 16)
+    (cell_max(torch.relu(x), cell, 40) * upstream).sum().backward()
+    ours = x.grad.clone()
+    x.grad = None
+    features = torch.relu(x)
+    reference = features.new_zeros(40, 16).scatter_reduce(
+        0, cell[:, None].expand_as(features), features, "amax", include_self=True)
+    (reference * upstream).sum().backward()
+    torch.testing.assert_close(cell_max(torch.relu(x), cell, 40), reference)
+    torch.testing.assert_close(ours, x.grad)
+    assert (ours != 0).sum() > 100
+
+
+def test_cross_scale_attention_is_a_post_norm_transformer_layer():
+    """Same weights, same answers as torch's own one-head post-norm encoder layer."""
+    from training.model import CrossScaleAttention
+    torch.manual_seed(0)
+    ours = CrossScaleAttention(198, 512).eval()
+    layer = torch.nn.TransformerEncoderLayer(198, 1, 512, dropout=0.0, batch_first=True).eval()
+    with torch.no_grad():
+        layer.self_attn.in_proj_weight.copy_(ours.qkv.weight)
+        layer.self_attn.in_proj_bias.copy_(ours.qkv.bias)
+        layer.self_attn.out_proj.weight.copy_(ours.proj.weight)
+        layer.self_attn.out_proj.bias.copy_(ours.proj.bias)
+        layer.linear1.load_state_dict(ours.ffn[0].state_dict())
+        layer.linear2.load_state_dict(ours.ffn[2].state_dict())
+        layer.norm1.load_state_dict(ours.norm1.state_dict())
+        layer.norm2.load_state_dict(ours.norm2.state_dict())
+        tokens = torch.randn(64, 3, 198)
+        torch.testing.assert_close(ours(tokens), layer(tokens), atol=1e-5, rtol=1e-5)
+
+
+def test_training_forward_matches_the_reference_formulation():
+    """The training-speed rewrites (index_select gathers, bmm InterpNN sums) compute what plain
+    indexing and broadcast sums compute."""
+    points, queries, index, weight, _ = cloud_batch()
+    model = SurfR().eval()
+    with torch.no_grad():
+        sdf, _, _ = model(points, queries, index, weight)
+        encoding = model.encode(points)
+        b, q = queries.shape[:2]
+        p = points.shape[1]
+        s, (point_features, _) = model.cfg.scales[2], encoding[2]
+        neighbour = (index[2] + (torch.arange(b) * p)[:, None, None]).reshape(-1)
+        w = weight[2].reshape(b * q, -1, 1)
+        expected = (point_features.reshape(b * p, -1)[neighbour].view(b * q, -1, 64) * w).sum(1)
+        got = torch.bmm(w.transpose(1, 2), point_features.reshape(b * p, -1).index_select(
+            0, neighbour).view(b * q, -1, 64)).squeeze(1)
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+        assert torch.isfinite(sdf).all() and sdf.shape == (b, q)

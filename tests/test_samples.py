@@ -7,6 +7,9 @@ pytest.importorskip("manifold3d")
 import trimesh  # noqa: E402
 
 from service.features import InCellKNN  # noqa: E402
+from service.contract import K, SCALES  # noqa: E402
+from training.dataset import CUBE_SYMMETRIES, ShardSet, symmetry_transform  # noqa: E402
+from training.organic import FAMILIES  # noqa: E402
 from training.samples import SampleConfig, make_sample, write_shard  # noqa: E402
 from training.scanner import scan  # noqa: E402
 from training.shapes import procedural_solid, rotate_and_normalise  # noqa: E402
@@ -43,7 +46,8 @@ def test_sample_ground_truth_is_the_signed_distance_in_the_model_frame():
 
 
 def test_shards_are_deterministic_for_a_seed(tmp_path):
-    cfg = SampleConfig(num_points=1500, num_queries=200)
+    cfg = SampleConfig(point_counts=(1500,), point_count_weights=(1.0,), num_queries=200,
+                       family_weights=(("csg", 0.5), ("blob", 0.5)))
     for name in ("a", "b"):
         (tmp_path / name).mkdir()
     a, b, c = (write_shard(tmp_path / "a", "train", 7, 0, 2, cfg, []),
@@ -54,3 +58,87 @@ def test_shards_are_deterministic_for_a_seed(tmp_path):
         for key in x.files:
             np.testing.assert_array_equal(x[key], y[key])
         assert not np.array_equal(x["points"], z["points"])
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_organic_and_thin_families_are_watertight_solids(family):
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        mesh = rotate_and_normalise(FAMILIES[family](rng), rng)
+        assert mesh.is_watertight and mesh.volume > 0
+        assert (mesh.bounds[1] - mesh.bounds[0]).max() == pytest.approx(1.0)
+
+
+def test_thin_parts_are_thin():
+    """Thin parts must be 1-3% of the largest side thick somewhere: the smallest extent of a
+    plate or rod (before any crossing member) is its thickness."""
+    rng = np.random.default_rng(11)
+    thinnest = []
+    for _ in range(8):
+        mesh = rotate_and_normalise(FAMILIES["thin"](rng), None)
+        # half the mesh volume per unit area is the mean half-thickness of a thin solid
+        thinnest.append(2 * mesh.volume / mesh.area)
+    assert 0.005 < np.median(thinnest) < 0.04
+
+
+def test_shards_record_their_contract_and_vary_point_counts(tmp_path):
+    cfg = SampleConfig(point_counts=(800, 1600), point_count_weights=(0.5, 0.5), num_queries=100,
+                       family_weights=(("csg", 1.0),))
+    counts = set()
+    for shard in range(4):
+        with np.load(write_shard(tmp_path, "train", 5, shard, 1, cfg, [])) as x:
+            assert tuple(x["scales"][0]) == SCALES and int(x["k"][0]) == K
+            counts.add(x["points"].shape[1])
+    assert counts == {800, 1600}
+    assert len(ShardSet(tmp_path)) == 4
+
+
+def test_loader_refuses_shards_of_another_contract(tmp_path):
+    cfg = SampleConfig(point_counts=(800,), point_count_weights=(1.0,), num_queries=100,
+                       family_weights=(("csg", 1.0),))
+    path = write_shard(tmp_path, "train", 5, 0, 1, cfg, [])
+    arrays = dict(np.load(path))
+    arrays["k"] = arrays["k"] + 1
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match="regenerate"):
+        ShardSet(tmp_path)
+
+
+def test_cube_symmetries_keep_the_stored_knn_exact():
+    """Every one of the 48 signed axis permutations maps the stored in-cell kNN onto the kNN of
+    the transformed cloud: same neighbour sets, same InterpNN weights."""
+    assert len(CUBE_SYMMETRIES) == 48
+    assert len({m.tobytes() for m in CUBE_SYMMETRIES}) == 48
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-0.9, 0.9, (3000, 3)).astype(np.float32)
+    queries = rng.uniform(-1.0, 1.0, (400, 3)).astype(np.float32)
+    stored = InCellKNN(points).query(queries)
+    for symmetry in CUBE_SYMMETRIES:
+        moved = [symmetry_transform(x[None], symmetry[None])[0] for x in (points, queries)]
+        fresh = InCellKNN(moved[0]).query(moved[1])
+        for before, after in zip(stored, fresh):
+            order_b, order_a = np.argsort(before.index, 1), np.argsort(after.index, 1)
+            np.testing.assert_array_equal(np.take_along_axis(before.index, order_b, 1),
+                                          np.take_along_axis(after.index, order_a, 1))
+            np.testing.assert_allclose(np.take_along_axis(before.weight, order_b, 1),
+                                       np.take_along_axis(after.weight, order_a, 1), atol=1e-5)
+
+
+def test_augmented_batches_move_points_and_queries_together(tmp_path):
+    cfg = SampleConfig(point_counts=(800,), point_count_weights=(1.0,), num_queries=100,
+                       family_weights=(("csg", 1.0),))
+    write_shard(tmp_path, "train", 5, 0, 2, cfg, [])
+    data = ShardSet(tmp_path)
+    plain = data.sample_batch(np.random.default_rng(0), 2, augment=False)
+    moved = data.sample_batch(np.random.default_rng(0), 2, augment=True)
+    # distances between a query and its neighbours are unchanged, the coordinates are not
+    assert not np.allclose(plain.points.numpy(), moved.points.numpy())
+    for b in range(2):
+        for before, after in ((plain.points[b], moved.points[b]), (plain.queries[b], moved.queries[b])):
+            np.testing.assert_allclose(np.sort(np.abs(before.numpy()), 1),
+                                       np.sort(np.abs(after.numpy()), 1), atol=1e-6)
+        d_plain = np.linalg.norm(plain.points[b].numpy()[plain.knn_index[2][b].numpy()]
+                                 - plain.queries[b].numpy()[:, None], axis=2)
+        d_moved = np.linalg.norm(moved.points[b].numpy()[moved.knn_index[2][b].numpy()]
+                                 - moved.queries[b].numpy()[:, None], axis=2)
+        np.testing.assert_allclose(d_plain, d_moved, atol=1e-5)

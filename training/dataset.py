@@ -1,13 +1,30 @@
-"""Reads the precomputed shards of ``training.samples`` into memory and serves torch batches."""
+"""Reads the precomputed shards of ``training.samples`` into memory and serves augmented batches.
+
+Shards have one point count each; a batch is drawn from the samples of one point count. Every
+batch is augmented with random *signed axis permutations* (the 48 symmetries of the cube: axis
+swaps and flips). They map each scale's cell grid onto itself and keep distances, so the stored
+in-cell kNN indices and InterpNN weights stay exact for the transformed points and queries
+(``tests/test_samples.py`` checks this against a fresh kNN): stored samples can be reused over
+many epochs without becoming duplicates.
+"""
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from service.contract import K, SCALES
+
 ARRAYS = ("points", "queries", "sdf", "query_kind", "knn_index", "knn_weight")
+
+CUBE_SYMMETRIES = np.array([np.eye(3)[list(perm)] * np.array(signs)[:, None]
+                            for perm in itertools.permutations(range(3))
+                            for signs in itertools.product((1.0, -1.0), repeat=3)],
+                           dtype=np.float32)
+"""The 48 signed permutation matrices [48, 3, 3]; a row vector x maps to x @ M."""
 
 
 @dataclass
@@ -20,36 +37,74 @@ class Batch:
     knn_weight: list[torch.Tensor]  # per scale [B, Q, K]
 
 
-class ShardSet:
-    """All samples of the shards in a folder, held as numpy arrays."""
+def symmetry_transform(points: np.ndarray, symmetry: np.ndarray) -> np.ndarray:
+    """``points`` [B, N, 3] mapped by one cube symmetry per cloud (``symmetry`` [B, 3, 3])."""
+    return np.einsum("bnj,bjk->bnk", points, symmetry).astype(np.float32)
 
-    def __init__(self, folder: Path, split: str):
-        self.folder, self.split = Path(folder), split
+
+class ShardSet:
+    """All samples of the shards in one or more folders, grouped by point count."""
+
+    def __init__(self, folders: list[Path] | Path, split: str = "train"):
+        self.folders = [Path(f) for f in (folders if isinstance(folders, list) else [folders])]
+        self.split = split
         self.paths: list[Path] = []
-        self.arrays: dict[str, np.ndarray] = {}
+        self.groups: dict[int, dict[str, np.ndarray]] = {}
         self.refresh()
 
     def refresh(self) -> int:
         """Load shards written since the last call (generation may still be running)."""
-        new = [p for p in sorted(self.folder.glob(f"{self.split}-?????.npz")) if p not in self.paths]
+        new = [p for folder in self.folders
+               for p in sorted(folder.glob(f"{self.split}-?????.npz")) if p not in self.paths]
         for path in new:
             with np.load(path) as shard:
+                check_shard_contract(path, shard)
+                group = self.groups.setdefault(int(shard["points"].shape[1]), {})
                 for key in ARRAYS:
-                    parts = [self.arrays[key], shard[key]] if key in self.arrays else [shard[key]]
-                    self.arrays[key] = np.concatenate(parts)
+                    group[key] = (np.concatenate([group[key], shard[key]]) if key in group
+                                  else shard[key])
             self.paths.append(path)
         if not self.paths:
-            raise FileNotFoundError(f"no {self.split} shards in {self.folder}: run "
-                                    f"`python -m training.samples --split {self.split} --out {self.folder}`")
+            raise FileNotFoundError(
+                f"no {self.split} shards in {', '.join(map(str, self.folders))}: run "
+                f"`python -m training.samples --out {self.folders[0]}`")
         return len(new)
 
     def __len__(self) -> int:
-        return len(self.arrays["points"])
+        return sum(len(g["points"]) for g in self.groups.values())
 
-    def batch(self, index: np.ndarray) -> Batch:
-        a = {key: torch.from_numpy(self.arrays[key][index]) for key in ARRAYS}
-        knn_index = a["knn_index"].long()
-        return Batch(points=a["points"], queries=a["queries"], sdf=a["sdf"],
-                     query_kind=a["query_kind"],
-                     knn_index=[knn_index[:, s] for s in range(knn_index.shape[1])],
-                     knn_weight=[a["knn_weight"][:, s] for s in range(knn_index.shape[1])])
+    def sample_batch(self, rng: np.random.Generator, batch_size: int,
+                     augment: bool = True) -> Batch:
+        """``batch_size`` random samples of one point count (chosen in proportion to how many
+        samples have it), each under a random cube symmetry when ``augment``."""
+        counts = sorted(self.groups)
+        sizes = np.array([len(self.groups[c]["points"]) for c in counts], dtype=np.float64)
+        group = self.groups[counts[int(rng.choice(len(counts), p=sizes / sizes.sum()))]]
+        index = np.sort(rng.choice(len(group["points"]), batch_size,
+                                   replace=len(group["points"]) < batch_size))
+        arrays = {key: group[key][index] for key in ARRAYS}
+        if augment:
+            symmetry = CUBE_SYMMETRIES[rng.integers(0, len(CUBE_SYMMETRIES), batch_size)]
+            arrays["points"] = symmetry_transform(arrays["points"], symmetry)
+            arrays["queries"] = symmetry_transform(arrays["queries"], symmetry)
+        return to_batch(arrays)
+
+
+def check_shard_contract(path: Path, shard) -> None:
+    """Refuse a shard made with other scales or K than the network's contract."""
+    if "scales" not in shard or "k" not in shard:
+        raise ValueError(f"{path} does not record its scales and K: regenerate it")
+    scales, k = tuple(int(s) for s in shard["scales"][0]), int(shard["k"][0])
+    if scales != tuple(SCALES) or k != K:
+        raise ValueError(f"{path} was made with scales {scales} and K {k}, the network uses "
+                         f"{tuple(SCALES)} and K {K}: regenerate it")
+
+
+def to_batch(arrays: dict[str, np.ndarray]) -> Batch:
+    """Torch tensors of one batch of shard arrays (``knn_*`` [B, S, Q, K])."""
+    a = {key: torch.from_numpy(np.ascontiguousarray(arrays[key])) for key in ARRAYS}
+    knn_index = a["knn_index"].long()
+    return Batch(points=a["points"], queries=a["queries"], sdf=a["sdf"],
+                 query_kind=a["query_kind"],
+                 knn_index=[knn_index[:, s] for s in range(knn_index.shape[1])],
+                 knn_weight=[a["knn_weight"][:, s] for s in range(knn_index.shape[1])])

@@ -17,13 +17,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from service.features import DEFAULT_K, SCALES, cell_index, cell_local, flat_cell_id
+from service.contract import K, SCALES
+from service.features import cell_index, cell_local, flat_cell_id
 
 
 @dataclass
 class SurfRConfig:
     scales: tuple[int, ...] = SCALES
-    k: int = DEFAULT_K
+    k: int = K
     point_dim: int = 64            # F1: per-point feature size
     cell_dim: int = 128            # F2: per-cell feature size
     feature_transform: bool = False # per-cell PointNet feature T-Net after the local encoder
@@ -49,14 +50,33 @@ def mlp(dims: list[int], final_activation: bool = True) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+class _CellMax(torch.autograd.Function):
+    """scatter_reduce amax with a backward that sends the gradient to the maxima through one
+    gather and a mask, instead of autograd's tie counting (three scatters). Ties only happen
+    at 0, where the ReLU before the max passes no gradient anyway."""
+
+    @staticmethod
+    def forward(ctx, features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
+        out = features.new_zeros(num_cells, features.shape[1])
+        out = out.scatter_reduce(0, cell[:, None].expand_as(features), features, "amax",
+                                 include_self=True)
+        ctx.save_for_backward(features, cell, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        features, cell, out = ctx.saved_tensors
+        is_max = features == out.index_select(0, cell)
+        return grad_out.index_select(0, cell) * is_max, None, None
+
+
 def cell_max(features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
     """Channel-wise max of non-negative ``features`` [N, C] per cell id [N]; empty cells give 0.
 
-    ``include_self`` on zeros is exact after a ReLU and exports to one ScatterElements node.
+    ``include_self`` on zeros is exact after a ReLU. Training only: the encoder graph leaves the
+    max to the engine (``service.encoding``).
     """
-    out = features.new_zeros(num_cells, features.shape[1])
-    return out.scatter_reduce(0, cell[:, None].expand_as(features), features, "amax",
-                              include_self=True)
+    return _CellMax.apply(features, cell, num_cells)
 
 
 class FeatureTransform(nn.Module):
@@ -99,10 +119,9 @@ class ScaleEncoder(nn.Module):
 class CrossScaleAttention(nn.Module):
     """One post-norm transformer encoder layer with one head over the S scale tokens of a query.
 
-    Hand-written (same algebra as ``nn.TransformerEncoderLayer``, no dropout) because it exports to
-    a smaller, faster graph than the generic layer. With S = 3 tokens the score and mix products are
-    written as broadcast multiply-and-sum, which onnxruntime runs faster than a batched MatMul of
-    Q tiny 3×3 products.
+    Hand-written (same algebra as ``nn.TransformerEncoderLayer``, no dropout). The decoder graph
+    has its own exact rewrite of this layer (``export.wrappers``: per-cell projections, fused
+    value·output projection), so this form is chosen for training speed: batched matmuls.
     """
 
     def __init__(self, dim: int, ffn_dim: int):
@@ -117,8 +136,8 @@ class CrossScaleAttention(nn.Module):
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens [N, S, D] → [N, S, D]."""
         q, k, v = self.qkv(tokens).chunk(3, dim=-1)
-        scores = (q[:, :, None, :] * k[:, None, :, :]).sum(-1) * self.scale       # [N, S, S]
-        mixed = (torch.softmax(scores, dim=-1)[..., None] * v[:, None, :, :]).sum(2)  # [N, S, D]
+        scores = torch.matmul(q, k.transpose(1, 2)) * self.scale                  # [N, S, S]
+        mixed = torch.matmul(torch.softmax(scores, dim=-1), v)                    # [N, S, D]
         x = self.norm1(tokens + self.proj(mixed))
         return self.norm2(x + self.ffn(x))
 
@@ -163,14 +182,15 @@ class SurfR(nn.Module):
                 self.cfg.scales, encoding, knn_index, knn_weight):
             cell = cell_index(flat_q, s)
             cell_id = flat_cell_id(cell, s).long() + batch * s ** 3
-            cell_feature = cell_features.reshape(b * s ** 3, -1)[cell_id]
+            # index_select, not [] indexing: its backward is index_add_, far cheaper on CPU
+            cell_feature = cell_features.reshape(b * s ** 3, -1).index_select(0, cell_id)
             neighbour = (index + (torch.arange(b, device=index.device) * p)[:, None, None])
             neighbour = neighbour.reshape(b * q * index.shape[-1])
-            w = weight.reshape(b * q, -1, 1)
-            nn_feature = (point_features.reshape(b * p, -1)[neighbour].view(b * q, -1,
-                          point_features.shape[-1]) * w).sum(1)
-            offsets = flat_p[neighbour].view(b * q, -1, 3) - flat_q[:, None, :]
-            nn_offset = s * (offsets * w).sum(1)
+            w = weight.reshape(b * q, 1, -1)
+            nn_feature = torch.bmm(w, point_features.reshape(b * p, -1).index_select(
+                0, neighbour).view(b * q, -1, point_features.shape[-1])).squeeze(1)
+            offsets = flat_p.index_select(0, neighbour).view(b * q, -1, 3) - flat_q[:, None, :]
+            nn_offset = s * torch.bmm(w, offsets).squeeze(1)
             tokens.append(torch.cat([cell_local(flat_q, s, cell), cell_feature, nn_feature,
                                      nn_offset], dim=1))
         fused = self.attention(torch.stack(tokens, dim=1))

@@ -1,12 +1,12 @@
 """Precomputed training samples: scan a shape, place queries, exact SDF, in-cell kNN, into shards.
 
-    python -m training.samples --split train --samples 12000 --out data/train
-    python -m training.samples --split val --out data/val
+    python -m training.samples --samples 12000 --out data/train
 
 One sample = a virtual scan of one randomly rotated shape (``training.scanner``), normalised to
 the model frame exactly as serving normalises a cloud (``service.features.Normalisation``), with
 queries, their ground-truth signed distances (model-frame units, negative inside) and the in-cell
-kNN of every query at every scale. Shard i of a seed is a pure function of (seed, i): generation is
+kNN of every query at every scale. Shapes come from every family of ``SampleConfig.family_weights``;
+point counts and scan set-ups vary per shard and sample. Shard i of a seed is a pure function of (seed, i): generation is
 deterministic and resumable (existing shards are kept).
 """
 from __future__ import annotations
@@ -22,16 +22,25 @@ import open3d as o3d
 import trimesh
 from tqdm import tqdm
 
-from service.features import DEFAULT_K, SCALES, InCellKNN, Normalisation
+from service.contract import K, SCALES
+from service.features import InCellKNN, Normalisation
 from training.scanner import scan
-from training.shapes import (list_mesh_files, load_mesh, procedural_solid, rotate_and_normalise)
+from training.organic import FAMILIES
+from training.shapes import list_mesh_files, load_mesh, procedural_solid, rotate_and_normalise
 
 QUERY_SURFACE, QUERY_NEAR_POINTS, QUERY_UNIFORM = 0, 1, 2
+
+DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DEFAULT_TRAIN_MESHES = DATA_ROOT / "meshes" / "train-cad"
+DEFAULT_VAL_MESHES = DATA_ROOT / "meshes" / "val-abc"
 
 
 @dataclass(frozen=True)
 class SampleConfig:
-    num_points: int = 6000
+    point_counts: tuple[int, ...] = (1024, 2048, 4096, 8192, 16384)
+    point_count_weights: tuple[float, ...] = (0.15, 0.2, 0.3, 0.2, 0.15)
+    """Points per cloud: one count per shard (a batch needs one P), drawn with these weights, so
+    sparse and dense clouds are in distribution (mean ≈ 6k, the paper's count)."""
     num_queries: int = 1000
     surface_fraction: float = 0.5      # on the surface, offset along the normal
     near_points_fraction: float = 0.3  # around input points: where meshing evaluates
@@ -39,9 +48,23 @@ class SampleConfig:
     near_points_sigma: float = 0.02    # Gaussian offset around input points, unit frame
     min_views: int = 5
     max_views: int = 30
-    max_noise: float = 0.05            # σ ~ U[0, max_noise] along the ray, unit frame
-    cad_fraction: float = 0.25         # share of samples from mesh files, the rest procedural
-    k: int = DEFAULT_K
+    max_noise: float = 0.05            # largest σ along the ray, unit frame
+    clean_fraction: float = 0.3        # share of noise-free scans
+    low_noise_fraction: float = 0.4    # share with σ ~ U[0, 0.01]; the rest σ ~ U[0.01, max_noise]
+    samples_per_shape: int = 2         # scans (each its own rotation) of one generated shape
+    family_weights: tuple[tuple[str, float], ...] = (
+        ("csg", 0.30), ("cad", 0.14), ("blob", 0.14), ("warped", 0.08), ("tubes", 0.12),
+        ("genus", 0.08), ("thin", 0.08), ("gaps", 0.06))
+    """Shape families (``training.organic.FAMILIES`` plus CSG solids and the train-cad meshes)."""
+    k: int = K
+
+    def noise_sigma(self, rng: np.random.Generator) -> float:
+        u = rng.random()
+        if u < self.clean_fraction:
+            return 0.0
+        if u < self.clean_fraction + self.low_noise_fraction:
+            return float(rng.uniform(0.0, 0.01))
+        return float(rng.uniform(0.01, self.max_noise))
 
 
 def signed_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
@@ -54,14 +77,17 @@ def signed_distance(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
 
 
 def make_sample(mesh: trimesh.Trimesh, rng: np.random.Generator, cfg: SampleConfig,
-                surface_only: bool = False) -> dict[str, np.ndarray]:
-    """One sample from a unit-frame ``mesh``; arrays in the model frame of its noisy scan."""
-    sigma = float(rng.uniform(0.0, cfg.max_noise))
+                num_points: int = 6000, surface_only: bool = False) -> dict[str, np.ndarray]:
+    """One sample of ``num_points`` points from a unit-frame ``mesh``; arrays in the model frame
+    of its noisy scan."""
+    sigma = cfg.noise_sigma(rng)
     views = int(rng.integers(cfg.min_views, cfg.max_views + 1))
     cloud = scan(mesh, views, sigma, rng)
-    if len(cloud) < cfg.num_points:
-        cloud = scan(mesh, views, sigma, rng, zoom=2)
-    cloud = cloud[rng.choice(len(cloud), cfg.num_points, replace=len(cloud) < cfg.num_points)]
+    zoom = 1
+    while len(cloud) < num_points and zoom < 4:
+        zoom *= 2
+        cloud = np.concatenate([cloud, scan(mesh, views, sigma, rng, zoom=zoom)])
+    cloud = cloud[rng.choice(len(cloud), num_points, replace=len(cloud) < num_points)]
     norm = Normalisation.fit(cloud)
 
     n_surface = cfg.num_queries if surface_only else int(cfg.num_queries * cfg.surface_fraction)
@@ -87,28 +113,51 @@ def make_sample(mesh: trimesh.Trimesh, rng: np.random.Generator, cfg: SampleConf
         "knn_weight": np.stack([n.weight for n in neighbours]),
         "noise_sigma": np.float32(sigma), "views": np.int16(views),
         "centre": norm.centre.astype(np.float32), "scale": np.float32(norm.scale),
+        "scales": np.asarray(SCALES, np.int16), "k": np.int16(cfg.k),
     }
 
 
-def _shard_shapes(split: str, rng: np.random.Generator, count: int, cfg: SampleConfig,
+def training_shape(family: str, rng: np.random.Generator, mesh_files: list[Path]
+                   ) -> trimesh.Trimesh:
+    """A random shape of ``family`` (unit frame, not yet rotated); retries a failed draw."""
+    for _ in range(5):
+        try:
+            if family == "cad":
+                return load_mesh(mesh_files[int(rng.integers(len(mesh_files)))])
+            if family == "csg":
+                return procedural_solid(rng)
+            mesh = FAMILIES[family](rng)
+            if mesh.is_watertight:
+                return mesh
+        except ValueError:
+            pass
+    return procedural_solid(rng)
+
+
+def _shard_shapes(rng: np.random.Generator, count: int, cfg: SampleConfig,
                   mesh_files: list[Path]):
-    for _ in range(count):
-        if split == "val" or (mesh_files and rng.random() < cfg.cad_fraction):
-            path = mesh_files[int(rng.integers(len(mesh_files)))]
-            yield rotate_and_normalise(load_mesh(path), rng)
-        else:
-            yield rotate_and_normalise(procedural_solid(rng), rng)
+    names = [name for name, _ in cfg.family_weights if name != "cad" or mesh_files]
+    weights = np.array([w for name, w in cfg.family_weights if name in names])
+    while count > 0:
+        family = str(rng.choice(names, p=weights / weights.sum()))
+        shape = training_shape(family, rng, mesh_files)
+        for _ in range(min(count, cfg.samples_per_shape)):
+            count -= 1
+            yield rotate_and_normalise(shape, rng)
 
 
 def write_shard(out: Path, split: str, seed: int, shard: int, count: int, cfg: SampleConfig,
                 mesh_files: list[Path]) -> Path:
-    """Generate shard ``shard`` of ``count`` samples to ``out``/{split}-{shard:05d}.npz."""
+    """Generate shard ``shard`` of ``count`` training samples to ``out``/{split}-{shard:05d}.npz;
+    all samples of a shard have the same point count (drawn from ``cfg.point_counts``)."""
     path = out / f"{split}-{shard:05d}.npz"
     if path.exists():
         return path
     rng = np.random.default_rng([seed, shard])
-    samples = [make_sample(mesh, rng, cfg, surface_only=split == "val")
-               for mesh in _shard_shapes(split, rng, count, cfg, mesh_files)]
+    weights = np.asarray(cfg.point_count_weights)
+    num_points = int(rng.choice(cfg.point_counts, p=weights / weights.sum()))
+    samples = [make_sample(mesh, rng, cfg, num_points)
+               for mesh in _shard_shapes(rng, count, cfg, mesh_files)]
     tmp = path.with_suffix(".tmp.npz")
     np.savez(tmp, **{key: np.stack([s[key] for s in samples]) for key in samples[0]})
     tmp.rename(path)
@@ -117,34 +166,27 @@ def write_shard(out: Path, split: str, seed: int, shard: int, count: int, cfg: S
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--split", choices=["train", "val"], default="train")
     parser.add_argument("--samples", type=int, default=12000)
-    parser.add_argument("--shard-size", type=int, default=200)
+    parser.add_argument("--shard-size", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--meshes", type=Path, default=None,
-                        help="mesh folder (default: ../shared/data/meshes/train-cad for train, "
-                             "val-abc for val)")
+    parser.add_argument("--meshes", type=Path, default=DEFAULT_TRAIN_MESHES,
+                        help="training mesh folder (default: ../shared/data/meshes/train-cad)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     cfg = SampleConfig()
-    default = {"train": "train-cad", "val": "val-abc"}[args.split]
-    meshes = args.meshes or Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / \
-        "meshes" / default
-    mesh_files = [p for p in (list_mesh_files(meshes) if meshes.exists() else [])
+    mesh_files = [p for p in (list_mesh_files(args.meshes) if args.meshes.exists() else [])
                   if load_mesh(p).is_watertight]
-    if args.split == "val" and not mesh_files:
-        raise SystemExit(f"validation needs the val-abc meshes; none found in {meshes}")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.split}-config.json").write_text(json.dumps(
+    (args.out / "train-config.json").write_text(json.dumps(
         {"sample_config": asdict(cfg), "seed": args.seed, "samples": args.samples,
          "scales": SCALES, "meshes": [p.name for p in mesh_files]}, indent=1))
     shards = [(i, min(args.shard_size, args.samples - i * args.shard_size))
               for i in range(-(-args.samples // args.shard_size))]
     with ProcessPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(write_shard, args.out, args.split, args.seed, i, n, cfg, mesh_files)
+        futures = [pool.submit(write_shard, args.out, "train", args.seed, i, n, cfg, mesh_files)
                    for i, n in shards]
-        for future in tqdm(futures, desc=f"{args.split} shards", unit="shard"):
+        for future in tqdm(futures, desc="train shards", unit="shard"):
             future.result()
 
 

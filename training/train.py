@@ -1,11 +1,17 @@
 """Train SurfR on precomputed shards, within a wall-clock budget, resumable.
 
-    python -m training.train --data data/train --val data/val --out runs/shipped --minutes 100
+    python -m training.train --data data/train-mix,data/train-csg --out runs/v2 --minutes 150 \
+        --init-from model_artifacts/training/checkpoint.pt
 
-The learning rate follows a cosine from ``lr`` to ``min_lr`` over the training time budget (time,
-not epochs, is what a CPU session has); resuming continues the same schedule. Every
-``val_every_s`` seconds it logs validation sign accuracy and mean |sdf error| on the near-surface
-queries of the val-abc scans, checkpoints, and redraws the training curves.
+The learning rate warms up over ``warmup_steps`` and then follows a cosine from ``lr`` to
+``min_lr`` over the training-time budget (time, not epochs, is what a CPU session has). A run
+resumes from ``out/checkpoint.pt`` when it exists: the network is rebuilt from the checkpoint's
+own config (as nanoGPT does), whatever the command line says. ``--init-from`` warm-starts the
+weights of a new run from another checkpoint (its network config is forced too), with a fresh
+optimizer and schedule; its samples seen carry over into the total. Every ``val_every_s``
+seconds ``training.validation`` runs (sign accuracy at fixed offsets, mesh CD at 64), the latest
+state goes to ``checkpoint.pt``, the one with the best validation mesh CD to ``best.pt``, and
+the curves are redrawn.
 """
 from __future__ import annotations
 
@@ -13,6 +19,8 @@ import argparse
 import json
 import logging
 import math
+import queue
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,49 +29,46 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from training.dataset import ShardSet
+from training.dataset import Batch, ShardSet
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss
+from training.samples import DEFAULT_VAL_MESHES
+from training.validation import build_validation, validate
 
 log = logging.getLogger("surfr.train")
 
 
 @dataclass
 class TrainConfig:
-    data: str = "data/train"
-    val: str = "data/val"
-    out: str = "runs/shipped"
-    minutes: float = 100.0          # total training-time budget of the schedule (across resumes)
+    data: str = "data/train-mix"      # comma-separated shard folders
+    val_meshes: str = str(DEFAULT_VAL_MESHES)
+    out: str = "runs/v2"
+    init_from: str = ""               # checkpoint to warm-start the weights from
+    minutes: float = 150.0            # training-time budget of the schedule (across resumes)
     batch_size: int = 16
-    lr: float = 7.5e-4
+    lr: float = 5e-4
     min_lr: float = 2e-5
-    bf16: bool = True               # autocast matmuls to bfloat16 (AMX on this CPU)
+    warmup_steps: int = 100
+    bf16: bool = True                 # autocast matmuls to bfloat16 (AMX on this CPU)
+    compile: bool = False             # torch.compile (inductor); dynamic shapes gave NaN losses (bench/NOTES.md)
+    augment: bool = True              # random cube symmetries (training.dataset)
     threads: int = 2
     seed: int = 0
-    val_every_s: float = 300.0
-    refresh_every_s: float = 120.0  # pick up shards that generation wrote meanwhile
+    val_every_s: float = 600.0
+    refresh_every_s: float = 120.0    # pick up shards that generation wrote meanwhile
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
 
-def learning_rate(cfg: TrainConfig, elapsed_s: float) -> float:
+def learning_rate(cfg: TrainConfig, elapsed_s: float, steps: int) -> float:
+    warmup = min(1.0, (steps + 1) / max(1, cfg.warmup_steps))
     progress = min(1.0, elapsed_s / (cfg.minutes * 60.0))
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
+    return warmup * (cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress)))
 
 
-@torch.no_grad()
-def validate(model: SurfR, val: ShardSet, batch_size: int) -> dict[str, float]:
-    """Sign accuracy and mean |sdf error| (model-frame units) over the validation queries."""
-    model.eval()
-    correct = total = 0
-    abs_error = 0.0
-    for start in range(0, len(val), batch_size):
-        b = val.batch(np.arange(start, min(len(val), start + batch_size)))
-        sdf, _, _ = model(b.points, b.queries, b.knn_index, b.knn_weight)
-        correct += int(((sdf > 0) == (b.sdf > 0)).sum())
-        abs_error += float((sdf - b.sdf).abs().sum())
-        total += b.sdf.numel()
-    model.train()
-    return {"val_sign_accuracy": correct / total, "val_abs_sdf_error": abs_error / total}
+def model_config_of(checkpoint: dict) -> SurfRConfig:
+    """The network config a checkpoint was trained with (tuples restored from JSON lists)."""
+    raw = checkpoint["model_config"]
+    return SurfRConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
 
 
 def plot_curves(log_path: Path, png_path: Path) -> None:
@@ -72,20 +77,22 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
     import matplotlib.pyplot as plt
     rows = [json.loads(line) for line in log_path.read_text().splitlines()]
     train = [r for r in rows if "loss" in r]
-    val = [r for r in rows if "val_sign_accuracy" in r]
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    ax1.plot([r["samples_seen"] for r in train], [r["loss"] for r in train], lw=0.8)
-    ax1.set(xlabel="samples seen", ylabel="training loss", yscale="log", title="loss")
-    ax2.plot([r["samples_seen"] for r in val], [r["val_sign_accuracy"] for r in val], "o-",
-             color="C1", label="sign accuracy")
-    ax2.set(xlabel="samples seen", ylabel="sign accuracy (near-surface, val-abc)")
-    twin = ax2.twinx()
-    twin.plot([r["samples_seen"] for r in val], [r["val_abs_sdf_error"] for r in val], "s--",
-              color="C2", label="|sdf error|")
-    twin.set(ylabel="mean |sdf error| (model frame)")
-    ax2.set_title("validation")
-    fig.legend(loc="lower center", ncol=2)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    val = [r for r in rows if "val_mesh_cd" in r]
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4.2))
+    ax1.plot([r["samples_seen"] for r in train], [r["loss"] for r in train], lw=0.6)
+    ax1.set(xlabel="samples seen", ylabel="training loss", yscale="log", title="training loss")
+    seen = [r["samples_seen"] for r in val]
+    for key, label in (("sign_abc_clean_0.02", "val-abc clean ±0.02"),
+                       ("sign_abc_clean_0.005", "val-abc clean ±0.005"),
+                       ("sign_procedural_clean_0.02", "organic/thin clean ±0.02"),
+                       ("sign_procedural_clean_0.005", "organic/thin clean ±0.005"),
+                       ("sign_abc_noise0.01_0.02", "val-abc σ0.01 ±0.02")):
+        ax2.plot(seen, [r.get(key, np.nan) for r in val], "o-", ms=3, label=label)
+    ax2.set(xlabel="samples seen", ylabel="sign accuracy", title="sign at fixed offsets")
+    ax2.legend(fontsize=7)
+    ax3.plot(seen, [r["val_mesh_cd"] for r in val], "s-", color="C3")
+    ax3.set(xlabel="samples seen", ylabel="CD×100 (mesh at 64)", title="validation meshes")
+    fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
 
@@ -94,8 +101,63 @@ def save_checkpoint(path: Path, model: SurfR, optimizer, state: dict, cfg: Train
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "state": state, "train_config": asdict(cfg),
-                "model_config": cfg.model.to_dict()}, tmp)
+                "model_config": model.cfg.to_dict()}, tmp)
     tmp.rename(path)
+
+
+class Prefetcher:
+    """Assembles batches in a thread so the step never waits for numpy indexing."""
+
+    def __init__(self, data: ShardSet, rng: np.random.Generator, cfg: TrainConfig):
+        self.data, self.rng, self.cfg = data, rng, cfg
+        self.queue: queue.Queue[Batch] = queue.Queue(maxsize=3)
+        self.lock = threading.Lock()
+        threading.Thread(target=self._run, daemon=True).start()
+
+    def _run(self) -> None:
+        while True:
+            with self.lock:
+                batch = self.data.sample_batch(self.rng, self.cfg.batch_size, self.cfg.augment)
+            self.queue.put(batch)
+
+    def next(self) -> Batch:
+        return self.queue.get()
+
+    def refresh(self) -> int:
+        with self.lock:
+            return self.data.refresh()
+
+
+def is_better(figures: dict, best: dict | None) -> bool:
+    if best is None:
+        return True
+    return (figures["val_mesh_failures"], figures["val_mesh_cd"]) < (
+        best["val_mesh_failures"], best["val_mesh_cd"])
+
+
+def build_model(cfg: TrainConfig, ckpt_path: Path):
+    """Model, optimizer, state and best figures: resumed, warm-started or new."""
+    state = {"samples_seen": 0, "steps": 0, "elapsed_s": 0.0, "best": None}
+    checkpoint = None
+    if ckpt_path.exists():
+        checkpoint = torch.load(ckpt_path, weights_only=False)
+        state = checkpoint["state"]
+        log.info("resuming at %d samples seen, %.1f min trained", state["samples_seen"],
+                 state["elapsed_s"] / 60)
+    elif cfg.init_from:
+        source = torch.load(cfg.init_from, weights_only=False)
+        checkpoint = {"model": source["model"], "model_config": source["model_config"]}
+        state["samples_seen"] = state["init_samples"] = source["state"]["samples_seen"]
+        log.info("warm start from %s (%d samples seen)", cfg.init_from, state["samples_seen"])
+    if checkpoint is not None:
+        cfg.model = model_config_of(checkpoint)
+    model = SurfR(cfg.model)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
+    if checkpoint is not None:
+        model.load_state_dict(checkpoint["model"])
+        if "optimizer" in checkpoint:
+            optimizer.load_state_dict(checkpoint["optimizer"])
+    return model, optimizer, state
 
 
 def train(cfg: TrainConfig) -> None:
@@ -104,23 +166,14 @@ def train(cfg: TrainConfig) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = out / "checkpoint.pt", out / "train_log.jsonl"
-    model = SurfR(cfg.model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    state = {"samples_seen": 0, "steps": 0, "elapsed_s": 0.0}
-    if ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        state = ckpt["state"]
-        log.info("resumed at %d samples seen, %.1f min trained", state["samples_seen"],
-                 state["elapsed_s"] / 60)
+    model, optimizer, state = build_model(cfg, ckpt_path)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
-    data, val = ShardSet(Path(cfg.data), "train"), ShardSet(Path(cfg.val), "val")
-    log.info("%d training samples, %d validation samples, %d parameters", len(data), len(val),
-             sum(p.numel() for p in model.parameters()))
-    rng = np.random.default_rng([cfg.seed, state["steps"]])
-    order = rng.permutation(len(data))
-    cursor = 0
+    data = ShardSet([Path(p) for p in cfg.data.split(",")])
+    val = build_validation(Path(cfg.val_meshes))
+    log.info("%d training samples (point counts %s), %d validation clouds, %d parameters",
+             len(data), sorted(data.groups), len(val), sum(p.numel() for p in model.parameters()))
+    forward = torch.compile(model, dynamic=True) if cfg.compile else model
+    batches = Prefetcher(data, np.random.default_rng([cfg.seed, state["steps"]]), cfg)
     budget_s = cfg.minutes * 60.0
     last_val = last_refresh = time.monotonic()
     running: list[dict[str, float]] = []
@@ -129,18 +182,15 @@ def train(cfg: TrainConfig) -> None:
         while state["elapsed_s"] < budget_s:
             if time.monotonic() - last_refresh > cfg.refresh_every_s:
                 last_refresh = time.monotonic()
-                if data.refresh():
+                if batches.refresh():
                     log.info("now %d training samples", len(data))
-            if cursor + cfg.batch_size > len(order):
-                order, cursor = rng.permutation(len(data)), 0
+            b = batches.next()
             t0 = time.monotonic()
-            lr = learning_rate(cfg, state["elapsed_s"])
+            lr = learning_rate(cfg, state["elapsed_s"], state["steps"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            b = data.batch(np.sort(order[cursor:cursor + cfg.batch_size]))
-            cursor += cfg.batch_size
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                _, sign_logit, magnitude = model(b.points, b.queries, b.knn_index, b.knn_weight)
+                _, sign_logit, magnitude = forward(b.points, b.queries, b.knn_index, b.knn_weight)
             loss, parts = surfr_loss(model, sign_logit.float(), magnitude.float(), b.sdf,
                                      weights=cfg.loss)
             optimizer.zero_grad(set_to_none=True)
@@ -158,19 +208,25 @@ def train(cfg: TrainConfig) -> None:
                 row = {key: float(np.mean([r[key] for r in running])) for key in running[0]}
                 row.update(samples_seen=state["samples_seen"], lr=lr,
                            elapsed_s=round(state["elapsed_s"], 1),
-                           samples_per_s=round(cfg.batch_size / dt, 2))
+                           samples_per_s=round(cfg.batch_size / dt, 2),
+                           points=int(b.points.shape[1]))
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
                 running = []
             done = state["elapsed_s"] >= budget_s
             if done or time.monotonic() - last_val > cfg.val_every_s:
+                figures = validate(model, val)
                 last_val = time.monotonic()
-                figures = validate(model, val, cfg.batch_size)
                 log_file.write(json.dumps({"samples_seen": state["samples_seen"],
                                            "elapsed_s": round(state["elapsed_s"], 1),
                                            **figures}) + "\n")
                 log_file.flush()
-                log.info("samples %d: %s", state["samples_seen"], figures)
+                log.info("samples %d: sign clean ±0.02 %.3f, mesh CD %.3f (%d failed)",
+                         state["samples_seen"], figures["val_sign_clean_0.02"],
+                         figures["val_mesh_cd"], figures["val_mesh_failures"])
+                if is_better(figures, state["best"]):
+                    state["best"] = {"samples_seen": state["samples_seen"], **figures}
+                    save_checkpoint(out / "best.pt", model, optimizer, state, cfg)
                 save_checkpoint(ckpt_path, model, optimizer, state, cfg)
                 plot_curves(log_path, out / "training_curves.png")
     bar.close()
@@ -179,17 +235,21 @@ def train(cfg: TrainConfig) -> None:
 def main(argv: list[str] | None = None) -> None:
     defaults = TrainConfig()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for name in ("data", "val", "out", "minutes", "batch_size", "lr", "min_lr", "threads",
-                 "seed", "val_every_s"):
+    for name in ("data", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
+                 "min_lr", "warmup_steps", "threads", "seed", "val_every_s"):
         value = getattr(defaults, name)
         parser.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     parser.add_argument("--no-bf16", action="store_true", help="train in float32")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the forward pass")
+    parser.add_argument("--no-augment", action="store_true", help="no cube symmetries")
     parser.add_argument("--feature-transform", action="store_true",
-                        help="add the per-cell feature T-Net to the local encoders")
+                        help="add the per-cell feature T-Net to the local encoders (new runs)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    options = {k: v for k, v in vars(args).items() if k not in ("no_bf16", "feature_transform")}
-    cfg = TrainConfig(**options, bf16=not args.no_bf16,
+    flags = ("no_bf16", "compile", "no_augment", "feature_transform")
+    options = {k: v for k, v in vars(args).items() if k not in flags}
+    cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
+                      augment=not args.no_augment,
                       model=SurfRConfig(feature_transform=args.feature_transform))
     train(cfg)
 

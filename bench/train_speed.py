@@ -1,0 +1,129 @@
+"""Training-step speed: the first model's step against today's, in one run.
+
+    python -m bench.train_speed --steps 6 [--compile]
+
+Every step trains the same network (same initial weights) on the same synthetic batch (B clouds
+of P points on random spheres, Q queries, in-cell kNN from ``service.features``); the variants
+alternate so that load on the machine hits them alike. *reference*: ``training/model.py`` as of
+commit ``REFERENCE_COMMIT`` (read with git), eager, Adam: the step the first model was trained
+with. *current*: today's ``training.model``, eager, fused Adam: ``training.train``'s step.
+*compiled* (``--compile``): the current step under ``torch.compile``. All in bf16 autocast.
+Warm-up steps (and compilation) are not timed. Prints a table, writes
+``bench/results/train_speed.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.testsets import RESULTS
+from service.features import InCellKNN
+from training.model import SurfR, surfr_loss
+
+
+def synthetic_batch(b: int, p: int, q: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    directions = rng.normal(size=(b, p, 3))
+    radius = rng.uniform(0.4, 0.9, (b, 1, 1))
+    points = (radius * directions / np.linalg.norm(directions, axis=2, keepdims=True))
+    points = points.astype(np.float32)
+    queries = (points[:, :q] + rng.normal(0, 0.02, (b, q, 3))).astype(np.float32)
+    sdf = (np.linalg.norm(queries, axis=2) - radius[:, :, 0]).astype(np.float32)
+    index, weight = [[] for _ in range(3)], [[] for _ in range(3)]
+    for i in range(b):
+        for s, n in enumerate(InCellKNN(points[i]).query(queries[i])):
+            index[s].append(n.index)
+            weight[s].append(n.weight)
+    return (torch.from_numpy(points), torch.from_numpy(queries),
+            [torch.from_numpy(np.stack(x)) for x in index],
+            [torch.from_numpy(np.stack(x)) for x in weight], torch.from_numpy(sdf))
+
+
+REFERENCE_COMMIT = "c3f0e37"
+"""The last commit whose ``training/model.py`` trained the first model (44k samples)."""
+
+
+def reference_model_class(commit: str = REFERENCE_COMMIT) -> type:
+    """``SurfR`` as ``training/model.py`` defined it at ``commit`` (git show)."""
+    source = subprocess.run(["git", "show", f"{commit}:training/model.py"], check=True,
+                            capture_output=True, text=True,
+                            cwd=Path(__file__).resolve().parents[1]).stdout
+    module = types.ModuleType("reference_model")
+    module.__dict__["__name__"] = "reference_model"
+    sys.modules["reference_model"] = module  # dataclasses look their module up here
+    exec(compile(source, f"{commit}:training/model.py", "exec"), module.__dict__)
+    return module.SurfR
+
+
+def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0):
+    torch.manual_seed(seed)
+    model = model_class()  # same seed, same construction order: the same initial weights
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=fused)
+    forward = torch.compile(model) if compiled else model
+
+    def step(points, queries, index, weight, sdf) -> float:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            _, sign_logit, magnitude = forward(points, queries, index, weight)
+        loss, _ = surfr_loss(model, sign_logit.float(), magnitude.float(), sdf)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return float(loss)
+    return step
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=6, help="timed steps of each")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--points", type=int, default=6000)
+    parser.add_argument("--queries", type=int, default=1000)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    batch = synthetic_batch(args.batch, args.points, args.queries)
+    steps = {"reference": make_step(reference_model_class(), fused=False, compiled=False),
+             "current": make_step(SurfR, fused=True, compiled=False)}
+    if args.compile:
+        steps["compiled"] = make_step(SurfR, fused=True, compiled=True)
+    compile_s = {}
+    for name, step in steps.items():  # warm-up (compilation) not timed
+        start = time.perf_counter()
+        step(*batch)
+        step(*batch)
+        compile_s[name] = time.perf_counter() - start
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for _ in range(args.steps):
+        for name, step in steps.items():
+            start = time.perf_counter()
+            step(*batch)
+            times[name].append(time.perf_counter() - start)
+    result = {"batch": args.batch, "points": args.points, "queries": args.queries,
+              "threads": args.threads, "warmup_s": compile_s, "steps": {}}
+    print(f"{'step':<10} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
+    for name, values in times.items():
+        median = statistics.median(values)
+        result["steps"][name] = {"median_s": median, "samples_per_s": args.batch / median,
+                                 "times_s": values}
+        print(f"{name:<10} {median:9.3f} {args.batch / median:10.1f} {compile_s[name]:10.1f}")
+    reference = statistics.median(times["reference"])
+    result["speedup"] = {name: reference / statistics.median(values)
+                         for name, values in times.items() if name != "reference"}
+    for name, ratio in result["speedup"].items():
+        print(f"speed-up of {name} over reference (same run): {ratio:.2f}x")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "train_speed.json").write_text(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()

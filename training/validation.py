@@ -1,0 +1,166 @@
+"""Validation that tracks meshes: sign accuracy at fixed offsets along the true normal, and the
+Chamfer distance of meshes made through the serving meshing code.
+
+The validation shapes are held apart from training: the val-abc meshes (never trained on) and a
+fixed set of procedural organic, perforated, thin and narrow-gap shapes drawn with their own seed.
+Each is scanned twice with the benchmark's scanner, clean and σ = 0.01 (unit frame, largest side
+1). Sign accuracy (``../shared/data/README.md``): queries s ± d·n at surface samples s with face
+normals n, for d in ``OFFSETS``; the truth is outside for +d and inside for −d. The mesh CD×100
+(at ``MESH_RESOLUTION``) uses ``bench.metrics``, in the unit frame of the shape.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
+
+from bench.metrics import SurfaceSamples, score_mesh
+from service import meshing
+from service.features import InCellKNN, Normalisation
+from service.timing import StageTimer
+from training.model import SurfR
+from training.organic import FAMILIES
+from training.scanner import scan
+from training.shapes import list_mesh_files, load_mesh, rotate_and_normalise
+
+OFFSETS: tuple[float, ...] = (0.005, 0.01, 0.02)
+"""Offsets d along the true normal, unit frame (largest side 1)."""
+
+NOISE_LEVELS: tuple[float, ...] = (0.0, 0.01)
+SURFACE_SAMPLES = 500       # per shape and scan: 2·len(OFFSETS)·1000 queries
+SCAN_VIEWS = 10
+MAX_POINTS = 8_000
+MESH_RESOLUTION = 64
+PROCEDURAL_PER_FAMILY = 2
+VALIDATION_SEED = 20261214  # never used for training shapes
+DECODE_BATCH = 8192
+FAILED_MESH_CD = 20.0       # CD×100 charged for an empty mesh (a blob-sized error)
+
+
+@dataclass
+class ValCloud:
+    name: str                  # shape name
+    group: str                 # "abc" or "procedural"
+    noise: float
+    mesh: trimesh.Trimesh      # ground truth, unit frame
+    normalisation: Normalisation
+    points: np.ndarray         # [P, 3] model frame
+    queries: np.ndarray        # [Q, 3] model frame, s ± d·n
+    offset: np.ndarray         # [Q] unit-frame offset (+ outside, − inside)
+    mesh_scored: bool          # one of the shapes whose mesh is scored
+
+
+def validation_shapes(val_meshes: Path) -> list[tuple[str, str, trimesh.Trimesh]]:
+    """(name, group, unit-frame mesh) for the val-abc meshes and the fixed procedural shapes."""
+    rng = np.random.default_rng(VALIDATION_SEED)
+    shapes = [(path.stem, "abc", rotate_and_normalise(load_mesh(path), rng))
+              for path in list_mesh_files(val_meshes)]
+    for family, make in FAMILIES.items():
+        made = 0
+        while made < PROCEDURAL_PER_FAMILY:
+            try:
+                mesh = make(rng)
+            except ValueError:
+                continue
+            if mesh.is_watertight:
+                shapes.append((f"{family}{made}", "procedural", rotate_and_normalise(mesh, rng)))
+                made += 1
+    return shapes
+
+
+def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3) -> list[ValCloud]:
+    """Scans, queries and truth of every validation shape at every noise level (seeded)."""
+    rng = np.random.default_rng(VALIDATION_SEED + 1)
+    clouds: list[ValCloud] = []
+    scored = {"abc": 0, "procedural": 0}
+    for name, group, mesh in tqdm(validation_shapes(val_meshes), desc="validation set"):
+        surface, face = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=rng)
+        normals = mesh.face_normals[face]
+        offsets = np.concatenate([sign * d * np.ones(SURFACE_SAMPLES)
+                                  for d in OFFSETS for sign in (1.0, -1.0)])
+        queries_unit = np.tile(surface, (2 * len(OFFSETS), 1)) + offsets[:, None] * np.tile(
+            normals, (2 * len(OFFSETS), 1))
+        score_this = scored[group] < mesh_scored_per_group
+        scored[group] += score_this
+        for noise in NOISE_LEVELS:
+            cloud = scan(mesh, SCAN_VIEWS, noise, rng)
+            if len(cloud) > MAX_POINTS:
+                cloud = cloud[rng.choice(len(cloud), MAX_POINTS, replace=False)]
+            norm = Normalisation.fit(cloud)
+            clouds.append(ValCloud(name, group, noise, mesh, norm, norm.to_model(cloud),
+                                   norm.to_model(queries_unit), offsets,
+                                   mesh_scored=score_this and noise == 0.0))
+    return clouds
+
+
+class TorchSDF:
+    """The network's SDF (model frame) of one cloud, in fp32, batched like the engine."""
+
+    def __init__(self, model: SurfR, points: np.ndarray):
+        self.model = model
+        self.points = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))[None]
+        self.knn = InCellKNN(points, k=model.cfg.k, scales=model.cfg.scales)
+        with torch.no_grad():
+            self.encoding = model.encode(self.points)
+
+    @torch.no_grad()
+    def __call__(self, queries: np.ndarray) -> np.ndarray:
+        out = np.empty(len(queries), dtype=np.float32)
+        for begin in range(0, len(queries), DECODE_BATCH):
+            batch = np.ascontiguousarray(queries[begin:begin + DECODE_BATCH], dtype=np.float32)
+            neighbours = self.knn.query(batch)
+            sdf, _, _ = self.model.decode(
+                torch.from_numpy(batch)[None], self.points, self.encoding,
+                [torch.from_numpy(n.index)[None] for n in neighbours],
+                [torch.from_numpy(n.weight)[None] for n in neighbours])
+            out[begin:begin + len(batch)] = sdf[0].numpy()
+        return out
+
+
+def mesh_cloud(sdf: TorchSDF, points: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Model-frame vertices and faces through the serving meshing code."""
+    levels = meshing.cloud_levels(points, resolution)
+    vertices, faces, _ = meshing.mesh_near_points(levels, points, meshing.at_positions(sdf),
+                                                  border_outside=True, timer=StageTimer())
+    return vertices, faces
+
+
+def validate(model: SurfR, clouds: list[ValCloud]) -> dict[str, float]:
+    """Sign accuracy per group, noise and offset; mean CD×100 / NC of the scored meshes."""
+    was_training = model.training
+    model.eval()
+    figures: dict[str, float] = {}
+    hits: dict[str, list[float]] = {}
+    chamfer, normal_consistency, failures = [], [], 0
+    for cloud in clouds:
+        sdf = TorchSDF(model, cloud.points)
+        predicted = sdf(cloud.queries)
+        correct = (predicted > 0) == (cloud.offset > 0)
+        noise = "clean" if cloud.noise == 0 else f"noise{cloud.noise:g}"
+        for d in OFFSETS:
+            at_d = np.isclose(np.abs(cloud.offset), d)
+            hits.setdefault(f"sign_{cloud.group}_{noise}_{d:g}", []).append(correct[at_d].mean())
+        if cloud.mesh_scored:
+            vertices, faces = mesh_cloud(sdf, cloud.points, MESH_RESOLUTION)
+            truth = SurfaceSamples.from_trimesh(cloud.mesh)
+            scores = score_mesh(cloud.normalisation.to_input(vertices) if len(faces) else None,
+                                faces if len(faces) else None, truth)
+            if scores.failed:
+                failures += 1
+            else:
+                chamfer.append(scores.chamfer_x100)
+                normal_consistency.append(scores.normal_consistency)
+    figures.update({key: float(np.mean(v)) for key, v in hits.items()})
+    clean_02 = [v for k, v in figures.items() if k.endswith("clean_0.02")]
+    figures["val_sign_clean_0.02"] = float(np.mean(clean_02))
+    # an empty mesh is scored as FAILED_MESH_CD, so a model that loses a surface never looks best
+    chamfer += [FAILED_MESH_CD] * failures
+    figures["val_mesh_cd"] = float(np.mean(chamfer))
+    figures["val_mesh_nc"] = float(np.mean(normal_consistency)) if chamfer else float("nan")
+    figures["val_mesh_failures"] = failures
+    model.train(was_training)
+    return figures
