@@ -21,13 +21,11 @@ import numpy as np
 from fastapi import Query, Request
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import UploadFile
-from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.formparsers import MultiPartException
 from starlette.requests import ClientDisconnect
 
 from service.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
                                 PayloadTooLarge, Saturated, UnsupportedFormat)
+from service.api.multipart import form_file
 from service.api.schemas import SdfRequest
 from service.api.settings import Settings
 from service.engine import check_points
@@ -131,27 +129,6 @@ async def received_body(request: Request, settings: Settings, budget: BodyBudget
         budget.give_back(held)
 
 
-async def _multipart_file(request: Request, body: bytearray) -> tuple[bytes, str]:
-    """The bytes and file name of the form's ``file`` field."""
-    data = bytes(body)
-
-    async def replay() -> dict:
-        return {"type": "http.request", "body": data, "more_body": False}
-
-    form_request = Request(request.scope, replay)
-    try:
-        form = await form_request.form(max_files=1, max_fields=16)
-    except (MultiPartException, StarletteHTTPException) as error:
-        raise MalformedFile(f"malformed multipart form: {getattr(error, 'detail', error)}")
-    try:
-        upload = form.get(UPLOAD_FIELD)
-        if not isinstance(upload, UploadFile):
-            raise MalformedFile(f"the multipart form has no file field named {UPLOAD_FIELD!r}")
-        return await upload.read(), upload.filename or ""
-    finally:
-        await form.close()
-
-
 def _cloud_format(stated: str | None, filename: str) -> str:
     if stated:
         fmt = stated.lower().lstrip(".")
@@ -173,13 +150,21 @@ def _cloud_format(stated: str | None, filename: str) -> str:
                             f"{UPLOAD_FIELD!r} field has a file name with that extension")
 
 
-def parse_cloud(data: bytes | bytearray, fmt: str, max_points: int) -> tuple[np.ndarray, str]:
-    """The cloud [P, 3] of a file's bytes and its id (runs in a worker thread).
+def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
+                max_points: int) -> tuple[np.ndarray, str]:
+    """The cloud [P, 3] of an upload's body (the file itself, or a multipart form carrying it)
+    and its id; runs in a worker thread.
 
-    400 when it cannot be parsed, 413 over the point limit, 422 (the engine's check, made here
-    before any job slot is taken) when the model cannot use it: NaN/inf, fewer than 16 points,
-    all points equal, collinear.
+    400 when it cannot be parsed, 413 over the point limit, 415 for an unknown format, 422 (the
+    engine's check, made here before any job slot is taken) when the model cannot use it:
+    NaN/inf, fewer than 16 points, all points equal, collinear.
     """
+    data, filename = body, ""
+    if content_type.startswith("multipart/form-data"):
+        data, filename = form_file(body, content_type, UPLOAD_FIELD)
+    fmt = _cloud_format(stated_format, filename)
+    if not data:
+        raise MalformedFile("the upload is empty")
     try:
         points = read_cloud(data, fmt, max_points)
     except TooManyPoints as error:
@@ -196,14 +181,8 @@ async def read_cloud_upload(request: Request, settings: Settings, budget: BodyBu
     for the errors; 415 for an unknown format)."""
     async with received_body(request, settings, budget, settings.max_points,
                              "SURFR_MAX_POINTS") as body:
-        if _is_multipart(request):
-            data, filename = await _multipart_file(request, body)
-        else:
-            data, filename = body, ""
-        fmt = _cloud_format(stated_format, filename)
-        if not data:
-            raise MalformedFile("the upload is empty")
-        return await run_in_threadpool(parse_cloud, data, fmt, settings.max_points)
+        return await run_in_threadpool(parse_cloud, body, request.headers.get("content-type", ""),
+                                       stated_format, settings.max_points)
 
 
 def content_id(points: np.ndarray) -> str:
