@@ -19,7 +19,8 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
-COUNTED_OPS: tuple[str, ...] = ("MatMul", "Gemm")
+COUNTED_OPS: tuple[str, ...] = ("MatMul", "Gemm", "MatMulInteger")
+"""The products counted (MatMulInteger: the int8 decoder's, one multiply-add per int8 pair)."""
 
 
 @dataclass(frozen=True)

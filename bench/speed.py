@@ -13,7 +13,7 @@ Every figure is the median over clouds × repeats; ratios are of medians in the 
 
 ``--big-clouds`` encodes clouds of that many points (the first cloud resampled with jitter) and
 ``--peak-resolutions`` meshes the first cloud at those resolutions, each in a fresh process, to
-report its seconds and peak resident memory (``ru_maxrss``).
+report its seconds and peak resident memory (``VmHWM``); ``--resolutions ""`` runs only those.
 
 Decoder efficiency: queries/s is decoder queries ÷ decode seconds over the cold meshes; achieved
 GFLOP/s multiplies it by the decoder graph's FLOPs per query (``bench.flops``), divided by the
@@ -153,7 +153,17 @@ def _peak_child(task: tuple, queue) -> None:
         result = engine.mesh(encoding, n)
         extra = {"voxels": int(result.num_queries), "faces": len(result.faces)}
     seconds = time.perf_counter() - start
-    queue.put((seconds, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, extra))
+    queue.put((seconds, peak_resident_mb(), extra))
+
+
+def peak_resident_mb() -> float:
+    """This process's peak resident memory (``VmHWM``; ``ru_maxrss`` would carry the parent's
+    peak over the fork of a spawn), MB."""
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def peak_run(kind: str, n: int, points: np.ndarray, threads: int | None) -> dict:
@@ -212,13 +222,13 @@ def main(argv: list[str] | None = None) -> None:
               for shape in shape_names(args.data, "famous", args.limit)}
     peak = matmul_peak_gflops()
 
-    for engine in engines.values():
+    for engine in engines.values() if resolutions else ():
         engine.mesh(engine.encode(next(iter(clouds.values()))), min(resolutions))
     progress = tqdm(total=len(clouds) * args.repeats * (len(engines) + (not args.no_poisson)),
                     desc="runs", unit="run")
     runs: dict[str, list[dict]] = {p: [] for p in precisions}
     poisson_seconds: list[float] = []
-    for shape, points in clouds.items():
+    for shape, points in clouds.items() if resolutions else ():
         for repeat in range(args.repeats):
             for precision, engine in engines.items():
                 runs[precision].append({"shape": shape, "repeat": repeat,
@@ -229,7 +239,7 @@ def main(argv: list[str] | None = None) -> None:
                 poisson_seconds.append(poisson.reconstruct(points).seconds)
                 progress.update()
     progress.close()
-    rows = [row for p in precisions
+    rows = [row for p in precisions if runs[p]
             for row in summarise(p, runs[p], poisson_seconds, flops[p], peak)]
     first_cloud = next(iter(clouds.values()))
     peaks = ([peak_run("encode", n, first_cloud, args.threads)

@@ -432,8 +432,9 @@ def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) 
 
 def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
                         border_outside: bool,
-                        timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
-    """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels), asking the
+                        timer: StageTimer) -> tuple[np.ndarray, VoxelSet]:
+    """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels, here as a
+    ``VoxelSet``), asking the
     decoder only about the fine voxels next to the surface a coarser grid predicts.
 
     ``levels`` are the grid and its coarser levels, finest first (``cloud_levels``,
@@ -454,26 +455,29 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     """
     grid = levels[0]
     if len(levels) == 1:
-        return sign_grid(grid, points, evaluate, border_outside, timer)
+        values, evaluated = sign_grid(grid, points, evaluate, border_outside, timer)
+        return values, VoxelSet.from_dense(evaluated)
     coarse_values, coarse_evaluated = coarse_to_fine_grid(levels[1:], points, evaluate,
                                                           border_outside, timer)
     start = time.perf_counter()
     voxel = np.float32(grid.voxel)
-    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated,
+    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated.dense(),
                                             coarse_offset(grid, levels[1]), grid.shape, voxel)
     del coarse_values, coarse_evaluated
     allowed = near_voxel_index(grid, points, reach=FINE_REACH, skip_border=border_outside)
     if border_outside:
         for face in border_faces(grid.shape):
-            values[face][~evaluated[face]] = voxel
-    candidates = allowed[~evaluated.flat[allowed]]
+            face_index = np.ravel_multi_index(face, grid.shape)
+            face_index = face_index[~evaluated.contains(face_index)]
+            values.flat[face_index] = voxel
+    candidates = allowed[~evaluated.contains(allowed)]
     wanted_index = candidates[has_neighbour_of_other_sign(values, candidates)]
     for _ in range(MAX_CLOSURE_PASSES + 1):
         timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
             break
         values.flat[wanted_index] = evaluate(grid, wanted_index)
-        evaluated.flat[wanted_index] = True
+        evaluated.add(wanted_index)
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
                                                                   wanted_index)
@@ -498,7 +502,7 @@ def unevaluated_neighbours_across_sign_changes(values: np.ndarray, evaluated: np
             ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
             flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
             flat = flat[(values.flat[flat] < 0) != inside[ok]]
-            found.append(flat[~evaluated.flat[flat] & is_member(allowed, flat)])
+            found.append(flat[~evaluated.contains(flat) & is_member(allowed, flat)])
     return np.unique(np.concatenate(found))
 
 
@@ -527,29 +531,66 @@ def has_neighbour_of_other_sign(values: np.ndarray, index: np.ndarray) -> np.nda
     return found
 
 
-def border_faces(shape: tuple[int, ...]) -> list[tuple[slice | int, ...]]:
-    """Index expressions of the six faces of a grid of ``shape`` (the border, without a
-    full-size mask)."""
+def border_faces(shape: tuple[int, ...]) -> list[tuple[np.ndarray, ...]]:
+    """Per face of a grid of ``shape``, the integer index arrays of its voxels (the border,
+    without a full-size mask)."""
     faces = []
     for axis in range(3):
-        for end in (0, -1):
-            faces.append(tuple(end if a == axis else slice(None) for a in range(3)))
+        for end in (0, shape[axis] - 1):
+            others = [a for a in range(3) if a != axis]
+            grids = np.meshgrid(*[np.arange(shape[a]) for a in others], indexing="ij")
+            index = [None, None, None]
+            index[axis] = np.full(grids[0].size, end)
+            for a, g in zip(others, grids):
+                index[a] = g.reshape(-1)
+            faces.append(tuple(index))
     return faces
+
+
+class VoxelSet:
+    """A set of a grid's voxels as packed bits: 1/8 of a boolean grid's memory, so a fine level
+    holds little beside its float32 values."""
+
+    def __init__(self, shape: tuple[int, ...], bits: np.ndarray | None = None):
+        self.shape = tuple(shape)
+        self.size = int(np.prod(self.shape))
+        self.bits = np.zeros(-(-self.size // 8), np.uint8) if bits is None else bits
+
+    @classmethod
+    def from_dense(cls, mask: np.ndarray) -> VoxelSet:
+        return cls(mask.shape, np.packbits(mask.reshape(-1)))
+
+    def contains(self, flat: np.ndarray) -> np.ndarray:
+        """Boolean [M]: whether each flat index is in the set."""
+        flat = np.asarray(flat, dtype=np.int64)
+        return ((self.bits[flat >> 3] >> (7 - (flat & 7)).astype(np.uint8)) & 1).astype(bool)
+
+    def add(self, flat: np.ndarray) -> None:
+        flat = np.asarray(flat, dtype=np.int64)
+        np.bitwise_or.at(self.bits, flat >> 3, (1 << (7 - (flat & 7))).astype(np.uint8))
+
+    def dense(self) -> np.ndarray:
+        """The boolean grid."""
+        return np.unpackbits(self.bits, count=self.size).reshape(self.shape).view(bool)
+
+    def sum(self) -> int:
+        return int(np.unpackbits(self.bits, count=self.size).sum())
 
 
 def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
                         offset: np.ndarray, shape: tuple[int, int, int], voxel: np.float32,
-                        slab: int = 32) -> tuple[np.ndarray, np.ndarray]:
+                        slab: int = 32) -> tuple[np.ndarray, VoxelSet]:
     """The fine level's starting values and evaluated voxels from the coarse level: every fine
     voxel takes the sign of the trilinear interpolation of the coarse values with a magnitude of
     one fine voxel, and the fine voxels on coarse samples the coarse level evaluated keep their
     values (and count as evaluated).
 
-    Computed ``slab`` fine planes at a time, so that no interpolated full-size grid is ever held:
-    the fine level's memory is its float32 values and boolean evaluated grid alone.
+    Computed ``slab`` (a multiple of 8) fine planes at a time, so that no interpolated full-size
+    grid is ever held: the fine level's memory is its float32 values and the packed bits of its
+    evaluated voxels.
     """
     values = np.empty(shape, dtype=np.float32)
-    evaluated = np.zeros(shape, dtype=bool)
+    packed = []
     parity = offset % 2
     for first in range(0, shape[0], slab):
         last = min(first + slab, shape[0])
@@ -570,8 +611,10 @@ def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
                                    slab_parity, slab_shape))]
         slab_values[even] = np.where(reused, predicted[even], slab_values[even])
         values[first:last] = slab_values
-        evaluated[first:last][even] = reused
-    return values, evaluated
+        slab_evaluated = np.zeros(slab_shape, dtype=bool)
+        slab_evaluated[even] = reused
+        packed.append(np.packbits(slab_evaluated.reshape(-1)))
+    return values, VoxelSet(shape, np.concatenate(packed))
 
 
 def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
@@ -624,7 +667,7 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         num_queries += len(flat_index)
         return evaluate(grid, flat_index)
 
-    values, _ = coarse_to_fine_grid(levels, points, counted, border_outside, timer)
+    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
     with timer.stage("marching_cubes"):
         vertices, faces = marching_cubes(levels[0], values)
     return vertices, faces, num_queries

@@ -243,7 +243,7 @@ def test_coarse_to_fine_gives_the_band_signs_with_fewer_queries(make_mesh, unit_
     assert np.mean((values < 0) == (band_values < 0)) > 0.9995
     assert np.sum((values < 0) != truth) <= np.sum((band_values < 0) != truth)
     assert evaluated.sum() < 0.55 * band_evaluated.sum()
-    guessed = meshing.unevaluated_ends_of_sign_changes(values, evaluated)
+    guessed = meshing.unevaluated_ends_of_sign_changes(values, evaluated.dense())
     assert not (guessed & meshing.near_voxels(grid, model_points, meshing.FINE_REACH)).any()
 
 
@@ -347,3 +347,15 @@ def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_s
     assert finer.decoded == cold.decoded - first.voxels  # every value of 64 reused
     np.testing.assert_array_equal(v128, v128_cold)
     np.testing.assert_array_equal(f128, f128_cold)
+
+
+def test_voxel_set_holds_what_a_boolean_grid_does():
+    mask = np.random.default_rng(3).random((7, 5, 9)) < 0.3
+    voxels = meshing.VoxelSet.from_dense(mask)
+    np.testing.assert_array_equal(voxels.dense(), mask)
+    flat = np.array([0, 17, 314, mask.size - 1])
+    np.testing.assert_array_equal(voxels.contains(flat), mask.reshape(-1)[flat])
+    voxels.add(flat)
+    mask.reshape(-1)[flat] = True
+    np.testing.assert_array_equal(voxels.dense(), mask)
+    assert voxels.sum() == mask.sum()
