@@ -61,7 +61,7 @@ class TooManyPoints(InputError):
 
     def __init__(self, count: int | None, limit: int, declared: bool = False):
         amount = f"more than {limit}" if count is None else str(count)
-        super().__init__(f"the cloud {'declares' if declared else 'holds'} {amount} points; "
+        super().__init__(f"the file {'declares' if declared else 'holds'} {amount} points; "
                          f"the limit is {limit}")
         self.count, self.limit = count, limit
 

@@ -272,7 +272,7 @@ def test_client_gone_mid_upload_is_499_in_metrics_and_one_log_line(client, caplo
         return {"type": "http.disconnect"}
 
     before = status_count(client, 499)
-    with caplog.at_level(logging.INFO):
+    with caplog.at_level(logging.INFO, logger="surfr.api"):  # the CLI tests quiet "surfr"
         status, *_ = client.portal.call(lambda: asgi_request(
             client.app, "POST", "/v1/clouds", "format=xyz", OCTET, [b"1 2 3\n" * 50],
             complete=False, then=disconnect))

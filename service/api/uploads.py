@@ -84,7 +84,7 @@ def _refuse_declared_excess(prefix: bytearray, multipart: bool, limit: int, sett
             return
     declared = declared_point_count(bytes(prefix[start:start + MAX_HEADER_BYTES]))
     if declared is not None and declared > limit:
-        raise PayloadTooLarge(f"the cloud declares {declared} points; the limit is {limit} "
+        raise PayloadTooLarge(f"the file declares {declared} points; the limit is {limit} "
                               f"({setting}); the rest of the body was not read")
 
 
