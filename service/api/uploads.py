@@ -120,8 +120,8 @@ async def received_body(request: Request, settings: Settings, budget: BodyBudget
                         header_checked = len(body) >= prefix_bytes
         except TimeoutError:
             raise BodyTimeout(f"the body did not arrive within {settings.body_timeout_s:g} s "
-                              "(SURFR_BODY_TIMEOUT_S): send it faster or in smaller "
-                              "pieces") from None
+                              "(SURFR_BODY_TIMEOUT_S): send it faster, or send a smaller "
+                              "cloud") from None
         except ClientDisconnect:
             raise ClientClosedRequest("the client disconnected while sending its body") from None
         yield body

@@ -49,6 +49,7 @@ async def check_owner(ownership: Ownership, owner: str | None, cloud_id: str) ->
     if owner is not None and not await run_in_threadpool(ownership.owns, cloud_id, owner):
         raise UnknownCloud(cloud_id)
 
+
 CLOUD_BODY = {
     "required": True,
     "content": {
