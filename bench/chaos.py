@@ -7,8 +7,9 @@
 small clouds (some shared, so single-flight and the claim are exercised), mesh them at 32 from
 the other replica, query their SDF and delete some, for ``--seconds``. Meanwhile Redis is
 killed (SIGKILL) and restarted, then frozen (SIGSTOP) and thawed (SIGCONT). Counted: every
-answer by status, and failures: a 5xx other than 503 saturated, or no answer at all. A 404 (an id another
-client deleted, or that only the killed Redis held) is the documented behaviour, not a failure.
+answer by status, and failures: a 5xx other than 503 saturated, or no answer at all. A 404
+(an id another client deleted, or that only the killed Redis held) is the documented
+behaviour, not a failure.
 
 ``oversize``: one replica; ``--uploads`` clients at once each send a 62 MB ASCII PLY of 2.3M
 vertices (over SURFR_MAX_POINTS) while another client probes ``/healthz`` every 20 ms; then the

@@ -27,8 +27,8 @@ EXTREME_COUNTS = st.sampled_from([0, 1, 15, 2**31 - 1, 2**31, 2**32 + 3, 2**40, 
                                   10**30, -1])
 PLY_TYPES = st.sampled_from(["float", "double", "uchar", "int", "list uchar int", "float128",
                              "", "float x"])
-NPY_DESCR = st.sampled_from(["<f8", ">f4", "<i2", "|u1", "|b1", "<c16", "|O", "<U3", "[('x', '<f4')]",
-                             "<f2", "bogus"])
+NPY_DESCR = st.sampled_from(["<f8", ">f4", "<i2", "|u1", "|b1", "<c16", "|O", "<U3", "<f2",
+                             "[('x', '<f4')]", "bogus"])
 
 
 @st.composite

@@ -186,7 +186,7 @@ def test_clouds_are_parsed_off_the_event_loop(client, monkeypatch):
     assert threads and all(thread is not loop_thread for thread in threads)
 
 
-# ----------------------------------------------------- 5: slow bodies, and bytes of bodies in flight
+# ---------------------------------------------------- 5: slow bodies, bytes of bodies in flight
 
 def test_a_body_slower_than_the_timeout_gets_408():
     settings = Settings(threads=1, body_timeout_s=0.3)

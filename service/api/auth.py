@@ -12,7 +12,7 @@ import hmac
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.api.errors import Unauthorized, error_response
+from service.api.errors import Unauthorized, api_error_response
 from service.api.ownership import owner_of
 from service.api.settings import Settings
 
@@ -65,8 +65,7 @@ class ApiKeyMiddleware:
             problem = "no API key" if key is None else "an unknown API key"
             error = Unauthorized(f"this request carries {problem}: send a key of this service "
                                  "as 'Authorization: Bearer <key>' or 'X-API-Key: <key>'")
-            response = error_response(error.status, error.code, error.message, headers=error.headers)
-            await response(scope, receive, send)
+            await api_error_response(error)(scope, receive, send)
             return
         await self.app(scope, receive, send)
 

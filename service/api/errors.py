@@ -105,11 +105,16 @@ def error_response(status: int, code: str, message: str, detail: list[FieldError
     return JSONResponse(body.model_dump(exclude_none=True), status_code=status, headers=headers)
 
 
+def api_error_response(error: ApiError) -> JSONResponse:
+    """The JSON answer to an ApiError (also sent by the middlewares, outside the routes)."""
+    return error_response(error.status, error.code, error.message, headers=error.headers)
+
+
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     if isinstance(exc, ClientClosedRequest):
         log.info("client went away during %s %s: %s", request.method, request.url.path,
                  exc.message)
-    return error_response(exc.status, exc.code, exc.message, headers=exc.headers)
+    return api_error_response(exc)
 
 
 async def _input_error(request: Request, exc: InputError) -> JSONResponse:

@@ -12,7 +12,7 @@ import time
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.api.auth import API_PREFIX, OWNER_STATE
-from service.api.errors import RateLimited, error_response
+from service.api.errors import RateLimited, api_error_response
 
 MAX_BUCKETS = 10_000
 """Buckets kept before full (idle) ones are dropped, so unknown addresses cannot grow memory."""
@@ -63,7 +63,6 @@ class RateLimitMiddleware:
         wait_s = self.buckets.take(caller)
         if wait_s > 0:
             error = RateLimited(self.per_minute, max(1, math.ceil(wait_s)))
-            response = error_response(error.status, error.code, error.message, headers=error.headers)
-            await response(scope, receive, send)
+            await api_error_response(error)(scope, receive, send)
             return
         await self.app(scope, receive, send)
