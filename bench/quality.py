@@ -38,6 +38,9 @@ from bench.testsets import (DEFAULT_DATA, RESULTS, SETS, VARIANTS, cloud_path, l
 log = logging.getLogger("surfr.bench.quality")
 
 METHODS: tuple[str, ...] = ("surfr", "poisson")
+SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
+"""The rows' method name for each decoder precision."""
+SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
 
 
@@ -57,14 +60,15 @@ def failure_reason(error: Exception) -> str:
 
 
 def surfr_records(engine, points: np.ndarray, ground_truth: SurfaceSamples,
-                  resolutions: list[int]) -> list[dict]:
-    """SurfR at each resolution from one encoding; seconds = encode + mesh (cold)."""
+                  resolutions: list[int], method: str = "surfr") -> list[dict]:
+    """SurfR at each resolution from one encoding; seconds = encode + mesh (cold). ``method``
+    names the rows (``SURFR_METHODS``: one per decoder precision)."""
     start = time.perf_counter()
     try:
         encoding = engine.encode(points)
     except Exception as error:   # a benchmark records the failure and goes on
         reason = failure_reason(error)
-        return [{"method": "surfr", "resolution": r, **Scores.failed_because(reason).to_dict(),
+        return [{"method": method, "resolution": r, **Scores.failed_because(reason).to_dict(),
                  "seconds": math.nan} for r in resolutions]
     encode_seconds = time.perf_counter() - start
     records = []
@@ -78,7 +82,7 @@ def surfr_records(engine, points: np.ndarray, ground_truth: SurfaceSamples,
             scores = score_mesh(result.vertices, result.faces, ground_truth)
             faces, stages = len(result.faces), dict(result.timings)
         mesh_seconds = time.perf_counter() - start
-        records.append({"method": "surfr", "resolution": resolution, **scores.to_dict(),
+        records.append({"method": method, "resolution": resolution, **scores.to_dict(),
                         "seconds": encode_seconds + mesh_seconds,
                         "encode_seconds": encode_seconds, "mesh_seconds": mesh_seconds,
                         "faces": faces, "stages": stages})
@@ -110,21 +114,22 @@ def mean_rows(records: list[dict]) -> list[dict]:
             row[figure] = float(np.mean([r[figure] for r in ok])) if ok else math.nan
         rows.append(row)
     order = {v: i for i, v in enumerate(VARIANTS)}
-    rows.sort(key=lambda r: (SETS.index(r["set"]), order[r["variant"]], METHODS.index(r["method"]),
+    rows.sort(key=lambda r: (SETS.index(r["set"]), order[r["variant"]],
+                             METHODS.index(r["method"].split("-")[0]), r["method"],
                              r["resolution"] or 0))
     return rows
 
 
 def format_table(rows: list[dict], set_name: str) -> str:
     header = (f"{set_name}: mean over shapes\n"
-              f"{'variant':<10} {'method':<8} {'res':>4} {'CD×100':>7} {'NC':>6} {'F1':>6} "
+              f"{'variant':<10} {'method':<10} {'res':>4} {'CD×100':>7} {'NC':>6} {'F1':>6} "
               f"{'seconds':>8} {'failures':>8}")
     lines = [header, "-" * len(header.splitlines()[1])]
     for row in rows:
         if row["set"] != set_name:
             continue
         resolution = str(row["resolution"]) if row["resolution"] else "-"
-        lines.append(f"{row['variant']:<10} {row['method']:<8} {resolution:>4} "
+        lines.append(f"{row['variant']:<10} {row['method']:<10} {resolution:>4} "
                      f"{row['chamfer_x100']:7.3f} {row['normal_consistency']:6.3f} "
                      f"{row['f_score']:6.3f} {row['seconds']:8.2f} "
                      f"{row['failures']:>4}/{row['shapes']:<3}")
@@ -152,10 +157,13 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
             ax = axes[i][j]
             cell = [r for r in rows if r["set"] == set_name and r["variant"] == variant
                     and not math.isnan(r["chamfer_x100"])]
-            surfr = sorted((r for r in cell if r["method"] == "surfr"), key=lambda r: r["resolution"])
-            if surfr:
+            for (method, label), colour in zip(SURFR_LABELS.items(), ("tab:blue", "tab:green")):
+                surfr = sorted((r for r in cell if r["method"] == method),
+                               key=lambda r: r["resolution"])
+                if not surfr:
+                    continue
                 ax.plot([r["seconds"] for r in surfr], [r["chamfer_x100"] for r in surfr], "o-",
-                        color="tab:blue", label="SurfR")
+                        color=colour, label=label)
                 for r in surfr:
                     ax.annotate(str(r["resolution"]), (r["seconds"], r["chamfer_x100"]),
                                 textcoords="offset points", xytext=(4, 4), fontsize=8)
@@ -183,11 +191,13 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
 
 def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int],
         methods: list[str], limit: int | None,
-        artifacts: Path | None, precision: str = "fp32") -> tuple[list[dict], dict]:
-    engine = None
+        artifacts: Path | None, precisions: tuple[str, ...] = ("fp32",)
+        ) -> tuple[list[dict], dict]:
+    engines = {}
     if "surfr" in methods:
         from service.engine import Engine
-        engine = Engine(artifacts, decoder_precision=precision)
+        engines = {SURFR_METHODS[p]: Engine(artifacts, decoder_precision=p) for p in precisions}
+    engine = next(iter(engines.values()), None)
     jobs = [(s, shape) for s in sets for shape in shape_names(data, s, limit)]
     records: list[dict] = []
     progress = tqdm(total=len(jobs) * len(variants), desc="clouds", unit="cloud")
@@ -197,8 +207,8 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             progress.set_postfix_str(f"{set_name}/{variant}/{shape}")
             points = load_cloud(cloud_path(data, set_name, variant, shape))
             found = []
-            if engine is not None:
-                found += surfr_records(engine, points, ground_truth, resolutions)
+            for method, surfr_engine in engines.items():
+                found += surfr_records(surfr_engine, points, ground_truth, resolutions, method)
             if "poisson" in methods:
                 found.append(poisson_record(points, ground_truth))
             for record in found:
@@ -214,7 +224,7 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
                         "processor": platform.processor()},
             "data": str(data), "sets": sets, "variants": variants, "resolutions": resolutions,
-            "methods": methods, "limit": limit, "precision": precision,
+            "methods": methods, "limit": limit, "precisions": list(precisions),
             "metrics": {"samples_per_mesh": NUM_SAMPLES, "f_score_tau": F_SCORE_TAU,
                         "means": "over shapes that reconstructed; failures counted separately"},
             "poisson": poisson.PARAMETERS}
@@ -239,8 +249,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", type=Path, default=None,
                         help="a folder of exported graphs and model.json to benchmark instead of "
                              "the shipped model_artifacts (e.g. a candidate export)")
-    parser.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
-                        help="SurfR decoder graph")
+    parser.add_argument("--precision", default="fp32",
+                        help="SurfR decoder graphs, in the same run: fp32, int8 or fp32,int8 "
+                             "(rows surfr and surfr-int8)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)
@@ -255,7 +266,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--resolutions takes comma-separated integers, not {args.resolutions!r}")
 
     records, meta = run(args.data, sets, variants, resolutions, methods, args.limit,
-                        args.artifacts, args.precision)
+                        args.artifacts,
+                        tuple(parse_list(args.precision, tuple(SURFR_METHODS), "precision")))
     rows = mean_rows(records)
     for set_name in sets:
         print(format_table(rows, set_name), end="\n\n")
