@@ -42,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--region", type=_region, default=None,
                      metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                      help="mesh only this box (the cloud's units) at its own resolution")
+    rec.add_argument("--ensemble", type=int, default=1, metavar="N",
+                     help="average the SDF of N rotated encodings (1..8; N× the decoding, "
+                          "smoother and fewer sign errors; default 1)")
+    rec.add_argument("--raw", action="store_true",
+                     help="keep the raw marching-cubes mesh: no Taubin smoothing, tiny "
+                          "disconnected pieces kept")
     rec.add_argument("--threads", type=int, default=None,
                      help="onnxruntime threads (default: all cores)")
     rec.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
@@ -61,7 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def reconstruct(args: argparse.Namespace) -> None:
-    from service.engine import Engine
+    from service.engine import DEFAULT_POSTPROCESS, Engine
+    from service.postprocess import PostProcess
     from service.formats import (
         CLOUD_FORMATS,
         MESH_FORMATS,
@@ -89,7 +96,9 @@ def reconstruct(args: argparse.Namespace) -> None:
     log.info("read %d points: %.3f s", len(points), time.perf_counter() - start)
     encoding = engine.encode(points)
     log.info("encode: %.3f s", encoding.timings["encode"])
-    mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region)
+    mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
+                       ensemble=args.ensemble,
+                       postprocess=PostProcess.none() if args.raw else DEFAULT_POSTPROCESS)
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)
     start = time.perf_counter()

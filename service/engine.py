@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from service import contract, meshing
 from service.artifacts import (DECODER_GRAPHS, ModelIntegrityError, check_graph_interface,
@@ -24,6 +25,7 @@ from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError
 from service.features import InCellKNN, Normalisation
 from service.lattice import CachedEvaluator
+from service.postprocess import PostProcess
 from service.region import Region
 from service.timing import StageTimer
 
@@ -44,6 +46,14 @@ ENCODE_CHUNK = 16384
 """Points per encoder run. The encoder is per point (the per-cell max is taken here, chunk by
 chunk), so its working memory is bounded by the chunk: about 6 kB of intermediates per point,
 ~100 MB per run, whatever the cloud's size (bench/NOTES.md, issue 8)."""
+
+MAX_ENSEMBLE = 8
+ENSEMBLE_SEED = 20261214
+"""Rotations of a test-time ensemble are fixed (seeded), so a mesh stays a pure function of its
+parameters."""
+
+DEFAULT_POSTPROCESS = PostProcess()
+"""Tiny components dropped and Taubin smoothing on, chosen by measurement (bench/NOTES.md)."""
 
 COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line."""
@@ -204,7 +214,8 @@ class Engine:
 
     def mesh(self, encoding: Encoding, resolution: int = 128,
              region: Region | Sequence[float] | None = None,
-             use_cache: bool = True) -> MeshResult:
+             use_cache: bool = True, ensemble: int = 1,
+             postprocess: PostProcess = DEFAULT_POSTPROCESS) -> MeshResult:
         """A mesh of the encoded cloud, or of ``region`` alone (a Region, or its six numbers
         xmin,ymin,zmin,xmax,ymax,zmax in the input frame), with ``resolution`` voxels along
         the largest side of the box meshed (a region's snaps to the cloud's lattice:
@@ -212,11 +223,18 @@ class Engine:
 
         The whole cloud gives a closed mesh; a region's mesh is open where the surface leaves the
         region. SDF values already in ``encoding.values`` are not decoded again, and new ones
-        are added there (``use_cache`` False: neither). InputError for a resolution outside
-        32..512 or a region outside the cloud; NoSurfaceError when the mesh has no faces.
+        are added there (``use_cache`` False: neither). ``ensemble`` > 1 averages the SDF of the
+        cloud and of ``ensemble - 1`` rotated copies of it (``ensemble_sdf``; ensemble×
+        the decoding, not value-cached). ``postprocess`` cleans the marching-cubes mesh.
+        InputError for a resolution outside 32..512, an ensemble outside 1..MAX_ENSEMBLE or a
+        region outside the cloud; NoSurfaceError when the mesh has no faces.
         """
         self._check_encoding(encoding)
         resolution = meshing.check_resolution(resolution)
+        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or not (
+                1 <= ensemble <= MAX_ENSEMBLE):
+            raise InputError(f"ensemble must be an integer from 1 to {MAX_ENSEMBLE}, "
+                             f"got {ensemble!r}")
         if region is not None and not isinstance(region, Region):
             region = Region.parse(region)
         timer = StageTimer()
@@ -228,9 +246,12 @@ class Engine:
                 levels = meshing.region_levels(encoding.points, corners[0], corners[1],
                                                resolution)
         knn = _LazyKNN(self, encoding, timer)
-        evaluator = CachedEvaluator(
-            encoding.values if use_cache else None, self.decoder_id,
-            lambda queries: self._model_sdf(encoding, queries, timer, knn))
+        if ensemble == 1:
+            decode = lambda queries: self._model_sdf(encoding, queries, timer, knn)  # noqa: E731
+        else:
+            decode, use_cache = self.ensemble_sdf(encoding, ensemble, timer), False
+        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.decoder_id,
+                                    decode)
         model_vertices, faces, num_queries = meshing.mesh_near_points(
             levels, encoding.points, evaluator, border_outside=region is None, timer=timer)
         evaluator.commit()
@@ -239,6 +260,8 @@ class Engine:
                 "no surface found: the mesh has no faces. The points must sample a closed "
                 "surface (not a plane, a line or a few scattered points); for a region, choose a "
                 "box that the cloud's surface crosses")
+        with timer.stage("postprocess"):
+            model_vertices, faces = postprocess.apply(model_vertices, faces)
         with timer.stage("marching_cubes"):
             vertices = encoding.normalisation.to_input(model_vertices)
         timings = timer.as_dict()
@@ -247,6 +270,29 @@ class Engine:
                   evaluator.decoded, len(faces), {k: round(v, 3) for k, v in timings.items()})
         return MeshResult(vertices=vertices, faces=faces, timings=timings,
                           num_queries=num_queries, decoder_queries=evaluator.decoded)
+
+    def ensemble_sdf(self, encoding: Encoding, members: int, timer: StageTimer):
+        """A function of model-frame queries [Q, 3] → the mean SDF (model units of
+        ``encoding``) of the cloud and ``members - 1`` fixed rotations of it, each encoded on
+        its own: the network is not rotation-equivariant, so its errors partly average out."""
+        rotations = Rotation.random(members - 1, random_state=ENSEMBLE_SEED).as_matrix()
+        cloud = encoding.normalisation.to_input(encoding.points)
+        centre = cloud.mean(axis=0)
+        members_ = [(np.eye(3), encoding, _LazyKNN(self, encoding, timer))]
+        for rotation in rotations:
+            rotated = self.encode((cloud - centre) @ rotation.T)
+            timer.add("encode", rotated.timings.get("encode", 0.0))
+            members_.append((rotation, rotated, _LazyKNN(self, rotated, timer)))
+
+        def mean_sdf(queries: np.ndarray) -> np.ndarray:
+            points = encoding.normalisation.to_input(queries) - centre
+            total = np.zeros(len(queries), dtype=np.float64)
+            for rotation, member, knn in members_:
+                moved = points @ rotation.T + (centre if member is encoding else 0.0)
+                local = member.normalisation.to_model(moved)
+                total += self._model_sdf(member, local, timer, knn) / member.normalisation.scale
+            return (total / members * encoding.normalisation.scale).astype(np.float32)
+        return mean_sdf
 
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                    knn: _LazyKNN) -> np.ndarray:

@@ -17,7 +17,8 @@ from service.api.jobs import JobRunner
 from service.api.metrics import Metrics
 from service.cache import EncodingCache
 from service.encoding import Encoding
-from service.engine import Engine
+from service.engine import DEFAULT_POSTPROCESS, MAX_ENSEMBLE, Engine
+from service.postprocess import PostProcess
 from service.formats import MESH_MEDIA_TYPES, write_mesh
 from service.meshing import MAX_RESOLUTION, MIN_RESOLUTION
 from service.region import Region as MeshRegion
@@ -30,6 +31,13 @@ Resolution = Annotated[int, Query(
 MeshFormat = Annotated[str, Query(
     description=f"Mesh file format: {', '.join(MESH_MEDIA_TYPES)} (415 for any other).",
     json_schema_extra={"enum": list(MESH_MEDIA_TYPES)})]
+Ensemble = Annotated[int, Query(
+    ge=1, le=MAX_ENSEMBLE,
+    description="Average the SDF of this many rotated encodings of the cloud: fewer sign "
+                "errors, smoother surfaces, N× the decoding (not value-cached).")]
+Raw = Annotated[bool, Query(
+    description="The raw marching-cubes mesh: no Taubin smoothing, tiny disconnected pieces "
+                "kept.")]
 Region = Annotated[str | None, Query(
     description="Mesh only this box: xmin,ymin,zmin,xmax,ymax,zmax in the upload's units; it "
                 "must overlap the cloud.", examples=["-0.5,-0.5,-0.5,0.5,0.5,0.5"])]
@@ -48,14 +56,15 @@ def parse_region(text: str | None) -> MeshRegion | None:
 
 
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
-              region: MeshRegion | None) -> str:
+              region: MeshRegion | None, ensemble: int = 1, raw: bool = False) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
     ``decoder_id`` names the model version and decoder precision). Weak (``W/``): values cached
     by an earlier region request may differ from fresh ones in their last float bit (the
     decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
     same bytes."""
     named = json.dumps([cloud_id, engine.decoder_id, resolution,
-                        fmt, None if region is None else str(region)])
+                        fmt, None if region is None else str(region), ensemble,
+                        "raw" if raw else repr(DEFAULT_POSTPROCESS)])
     return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'
 
 
@@ -125,14 +134,16 @@ async def encode(jobs: JobRunner, engine: Engine, metrics: Metrics, points: np.n
 
 async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encoding: Encoding,
                         cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
-                        cache: EncodingCache | None = None) -> Response:
+                        cache: EncodingCache | None = None, ensemble: int = 1,
+                        raw: bool = False) -> Response:
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
     ``Server-Timing`` header (milliseconds), the decoder queries that ran to
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
     values are stored in ``cache`` beside the encoding."""
 
     def job():
-        result = engine.mesh(encoding, resolution=resolution, region=region)
+        result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
+                             postprocess=PostProcess.none() if raw else DEFAULT_POSTPROCESS)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start
@@ -148,7 +159,7 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         "X-Mesh-Vertices": str(len(result.vertices)),
         "X-Mesh-Faces": str(len(result.faces)),
         "X-Decoder-Queries": str(result.decoder_queries),
-        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region),
+        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region, ensemble, raw),
         "Cache-Control": MESH_CACHE_CONTROL,
         "Server-Timing": ", ".join(f"{stage};dur={seconds * 1000:.1f}"
                                    for stage, seconds in timings.items()),

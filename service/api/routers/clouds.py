@@ -14,10 +14,10 @@ from service.api.dependencies import (get_body_budget, get_cache, get_engine, ge
 from service.api.encodings import encoding_for
 from service.api.errors import UnknownCloud
 from service.api.jobs import RequestJobs
-from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, MeshFormat, Region,
-                                        Resolution, bounds_of, cached_encoding,
-                                        encoding_bounds, mesh_etag, mesh_format, mesh_response,
-                                        not_modified, parse_region)
+from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
+                                        Region, Resolution, bounds_of, cached_encoding,
+                                        encoding_bounds, mesh_etag, mesh_format,
+                                        mesh_response, not_modified, parse_region)
 from service.api.metrics import Metrics
 from service.api.ownership import Ownership
 from service.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
@@ -121,7 +121,8 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
                      jobs: JobsDep,
                      metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
                      resolution: Resolution = 128, format: MeshFormat = "glb",
-                     region: Region = None) -> Response:
+                     region: Region = None, ensemble: Ensemble = 1,
+                     raw: Raw = False) -> Response:
     """A watertight mesh from the cached encoding, in the upload's coordinates.
 
     Re-meshing at another resolution or region reuses the encoding: no encoder run, and the
@@ -133,12 +134,13 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     box = parse_region(region)
     await check_owner(ownership, owner, cloud_id)
     unchanged = await not_modified(request, cache, cloud_id,
-                                   mesh_etag(engine, cloud_id, resolution, fmt, box))
+                                   mesh_etag(engine, cloud_id, resolution, fmt, box, ensemble,
+                                             raw))
     if unchanged is not None:
         return unchanged
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               cache=cache)
+                               cache=cache, ensemble=ensemble, raw=raw)
 
 
 SDF_BODY = {

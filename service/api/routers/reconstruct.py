@@ -6,8 +6,8 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.encodings import encoding_for
-from service.api.mesh_endpoints import (MESH_RESPONSES, MeshFormat, Region, Resolution,
-                                        mesh_format, mesh_response, parse_region)
+from service.api.mesh_endpoints import (MESH_RESPONSES, Ensemble, MeshFormat, Raw, Region,
+                                        Resolution, mesh_format, mesh_response, parse_region)
 from service.api.routers.clouds import (CLOUD_BODY, BudgetDep, CacheDep, EngineDep,
                                         FlightsDep, JobsDep, MetricsDep, OwnerDep,
                                         OwnershipDep, SettingsDep)
@@ -24,7 +24,8 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
                       cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
                       flights: FlightsDep, ownership: OwnershipDep, owner: OwnerDep,
                       resolution: Resolution = 128, format: MeshFormat = "glb",
-                      region: Region = None, input_format: CloudFormat = None) -> Response:
+                      region: Region = None, input_format: CloudFormat = None,
+                      ensemble: Ensemble = 1, raw: Raw = False) -> Response:
     """One shot: upload a cloud and get its mesh. The encoding is cached as an upload's would
     be (its id is in the ``X-Cloud-Id`` header), so later re-meshes skip the encoder. 422
     ``no_surface`` when the cloud has no surface to mesh."""
@@ -36,4 +37,4 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               cache=cache)
+                               cache=cache, ensemble=ensemble, raw=raw)

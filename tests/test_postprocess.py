@@ -1,0 +1,100 @@
+"""Mesh clean-up (tiny components, Taubin smoothing) and the test-time rotation ensemble, through
+the engine, the CLI and the API."""
+import numpy as np
+import pytest
+import trimesh
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.api.settings import Settings
+from service.cli import main as cli_main
+from service.errors import InputError
+from service.postprocess import PostProcess, drop_small_components
+from tests.api_support import ply_bytes, sphere_cloud
+from tests.conftest import chamfer_distance
+
+
+def noisy_sphere_with_bubble(seed: int = 0) -> tuple[np.ndarray, np.ndarray, int]:
+    big = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    bubble = trimesh.creation.icosphere(subdivisions=1, radius=0.03)
+    bubble.apply_translation([0.9, 0.0, 0.0])
+    mesh = trimesh.util.concatenate([big, bubble])
+    vertices = mesh.vertices + np.random.default_rng(seed).normal(0, 0.01, mesh.vertices.shape)
+    return vertices, mesh.faces, len(big.faces)
+
+
+def test_tiny_components_are_dropped_and_the_shape_kept():
+    vertices, faces, big_faces = noisy_sphere_with_bubble()
+    mesh = drop_small_components(trimesh.Trimesh(vertices, faces, process=False), 0.01)
+    assert len(mesh.faces) == big_faces
+    assert np.linalg.norm(mesh.vertices, axis=1).max() < 0.6
+
+
+def test_taubin_smoothing_removes_noise_without_shrinking():
+    vertices, faces, big_faces = noisy_sphere_with_bubble()
+    smoothed, kept = PostProcess().apply(vertices, faces)
+    radius = np.linalg.norm(smoothed, axis=1)
+    noisy_error = np.abs(np.linalg.norm(vertices[:len(radius)], axis=1) - 0.5).mean()
+    assert np.abs(radius - 0.5).mean() < 0.6 * noisy_error
+    assert abs(radius.mean() - 0.5) < 0.005          # Taubin does not shrink like Laplace
+    assert trimesh.Trimesh(smoothed, kept).is_watertight and len(kept) == big_faces
+
+
+def test_no_postprocess_keeps_the_raw_mesh():
+    vertices, faces, _ = noisy_sphere_with_bubble()
+    raw_vertices, raw_faces = PostProcess.none().apply(vertices, faces)
+    np.testing.assert_array_equal(raw_vertices, vertices)
+    np.testing.assert_array_equal(raw_faces, faces)
+
+
+def test_engine_ensemble_meshes_the_shape(engine, sphere):
+    encoding = engine.encode(sphere.points)
+    single = engine.mesh(encoding, 64, use_cache=False).to_trimesh()
+    ensemble = engine.mesh(encoding, 64, use_cache=False, ensemble=3).to_trimesh()
+    again = engine.mesh(encoding, 64, use_cache=False, ensemble=3)
+    assert ensemble.is_watertight and len(ensemble.faces) > 1000
+    assert chamfer_distance(ensemble, sphere.mesh) < 0.03
+    np.testing.assert_array_equal(again.faces, ensemble.faces)   # fixed rotations: repeatable
+    assert not np.array_equal(single.vertices.shape, ensemble.vertices.shape) or not np.allclose(
+        single.vertices, ensemble.vertices)
+
+
+@pytest.mark.parametrize("ensemble", [0, 9, 2.5, True])
+def test_engine_refuses_a_bad_ensemble(engine, sphere, ensemble):
+    encoding = engine.encode(sphere.points[:500])
+    with pytest.raises(InputError, match="ensemble"):
+        engine.mesh(encoding, 32, ensemble=ensemble)
+
+
+def test_cli_ensemble_and_raw_options(tmp_path, sphere):
+    cloud = tmp_path / "sphere.xyz"
+    np.savetxt(cloud, sphere.points[:3000])
+    for name, options in (("smooth.ply", []), ("raw.ply", ["--raw"]),
+                          ("ensemble.ply", ["--ensemble", "2"])):
+        assert cli_main(["reconstruct", str(cloud), "-o", str(tmp_path / name),
+                         "--resolution", "48", *options]) == 0
+    smooth, raw = (trimesh.load(tmp_path / n, force="mesh") for n in ("smooth.ply", "raw.ply"))
+    assert len(smooth.faces) > 500 and len(raw.faces) > 500
+    assert not np.allclose(np.sort(smooth.vertices, 0), np.sort(raw.vertices, 0))
+    assert trimesh.load(tmp_path / "ensemble.ply", force="mesh").is_watertight
+
+
+@pytest.fixture(scope="module")
+def client():
+    with TestClient(create_app(Settings())) as client:
+        yield client
+
+
+def test_api_mesh_options_change_the_mesh_and_its_etag(client):
+    body = ply_bytes(sphere_cloud(2000))
+    cloud_id = client.post("/v1/clouds", files={"file": ("sphere.ply", body)}).json()["id"]
+    answers = {params: client.get(f"/v1/clouds/{cloud_id}/mesh?resolution=40&format=ply{params}")
+               for params in ("", "&raw=true", "&ensemble=2")}
+    for response in answers.values():
+        assert response.status_code == 200, response.text
+        assert trimesh.load(trimesh.util.wrap_as_stream(response.content), file_type="ply",
+                            force="mesh").is_watertight
+    assert len({r.headers["ETag"] for r in answers.values()}) == 3
+    assert len({r.content for r in answers.values()}) == 3
+    bad = client.get(f"/v1/clouds/{cloud_id}/mesh?resolution=40&ensemble=20")
+    assert bad.status_code == 422
