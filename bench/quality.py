@@ -42,6 +42,20 @@ SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
 """The rows' method name for each decoder precision."""
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
+MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4")
+"""SurfR mesh options measured side by side (``--mesh-options``): the engine's default
+post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), and a 4-rotation ensemble
+(rows ``surfr-ensemble4``)."""
+
+
+def mesh_kwargs(option: str) -> dict:
+    """``Engine.mesh`` keyword arguments of a ``MESH_OPTIONS`` name."""
+    from service.postprocess import PostProcess
+    if option == "raw":
+        return {"postprocess": PostProcess.none()}
+    if option.startswith("ensemble"):
+        return {"ensemble": int(option.removeprefix("ensemble"))}
+    return {}
 
 
 def json_safe(value):
@@ -60,7 +74,8 @@ def failure_reason(error: Exception) -> str:
 
 
 def surfr_records(engine, points: np.ndarray, ground_truth: SurfaceSamples,
-                  resolutions: list[int], method: str = "surfr") -> list[dict]:
+                  resolutions: list[int], method: str = "surfr",
+                  options: dict | None = None) -> list[dict]:
     """SurfR at each resolution from one encoding; seconds = encode + mesh (cold). ``method``
     names the rows (``SURFR_METHODS``: one per decoder precision)."""
     start = time.perf_counter()
@@ -75,7 +90,7 @@ def surfr_records(engine, points: np.ndarray, ground_truth: SurfaceSamples,
     for resolution in resolutions:
         start = time.perf_counter()
         try:
-            result = engine.mesh(encoding, resolution)
+            result = engine.mesh(encoding, resolution, **(options or {}))
         except Exception as error:   # a benchmark records the failure and goes on
             scores, faces, stages = Scores.failed_because(failure_reason(error)), 0, {}
         else:
@@ -122,14 +137,14 @@ def mean_rows(records: list[dict]) -> list[dict]:
 
 def format_table(rows: list[dict], set_name: str) -> str:
     header = (f"{set_name}: mean over shapes\n"
-              f"{'variant':<10} {'method':<10} {'res':>4} {'CD×100':>7} {'NC':>6} {'F1':>6} "
+              f"{'variant':<10} {'method':<16} {'res':>4} {'CD×100':>7} {'NC':>6} {'F1':>6} "
               f"{'seconds':>8} {'failures':>8}")
     lines = [header, "-" * len(header.splitlines()[1])]
     for row in rows:
         if row["set"] != set_name:
             continue
         resolution = str(row["resolution"]) if row["resolution"] else "-"
-        lines.append(f"{row['variant']:<10} {row['method']:<10} {resolution:>4} "
+        lines.append(f"{row['variant']:<10} {row['method']:<16} {resolution:>4} "
                      f"{row['chamfer_x100']:7.3f} {row['normal_consistency']:6.3f} "
                      f"{row['f_score']:6.3f} {row['seconds']:8.2f} "
                      f"{row['failures']:>4}/{row['shapes']:<3}")
@@ -191,8 +206,8 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
 
 def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int],
         methods: list[str], limit: int | None,
-        artifacts: Path | None, precisions: tuple[str, ...] = ("fp32",)
-        ) -> tuple[list[dict], dict]:
+        artifacts: Path | None, precisions: tuple[str, ...] = ("fp32",),
+        mesh_options: tuple[str, ...] = ("default",)) -> tuple[list[dict], dict]:
     engines = {}
     if "surfr" in methods:
         from service.engine import Engine
@@ -208,7 +223,10 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             points = load_cloud(cloud_path(data, set_name, variant, shape))
             found = []
             for method, surfr_engine in engines.items():
-                found += surfr_records(surfr_engine, points, ground_truth, resolutions, method)
+                for option in mesh_options:
+                    name = method if option == "default" else f"{method}-{option}"
+                    found += surfr_records(surfr_engine, points, ground_truth, resolutions, name,
+                                           mesh_kwargs(option))
             if "poisson" in methods:
                 found.append(poisson_record(points, ground_truth))
             for record in found:
@@ -225,6 +243,7 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
                         "processor": platform.processor()},
             "data": str(data), "sets": sets, "variants": variants, "resolutions": resolutions,
             "methods": methods, "limit": limit, "precisions": list(precisions),
+            "mesh_options": list(mesh_options),
             "metrics": {"samples_per_mesh": NUM_SAMPLES, "f_score_tau": F_SCORE_TAU,
                         "means": "over shapes that reconstructed; failures counted separately"},
             "poisson": poisson.PARAMETERS}
@@ -252,6 +271,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--precision", default="fp32",
                         help="SurfR decoder graphs, in the same run: fp32, int8 or fp32,int8 "
                              "(rows surfr and surfr-int8)")
+    parser.add_argument("--mesh-options", default="default",
+                        help="SurfR mesh options, in the same run: default, raw, ensemble4 "
+                             "(rows surfr, surfr-raw, surfr-ensemble4)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)
@@ -267,7 +289,8 @@ def main(argv: list[str] | None = None) -> None:
 
     records, meta = run(args.data, sets, variants, resolutions, methods, args.limit,
                         args.artifacts,
-                        tuple(parse_list(args.precision, tuple(SURFR_METHODS), "precision")))
+                        tuple(parse_list(args.precision, tuple(SURFR_METHODS), "precision")),
+                        tuple(parse_list(args.mesh_options, MESH_OPTIONS, "mesh option")))
     rows = mean_rows(records)
     for set_name in sets:
         print(format_table(rows, set_name), end="\n\n")
