@@ -33,9 +33,7 @@ def load_checkpoint(path: Path) -> tuple[SurfR, dict]:
     """The trained model (eval mode), built from the checkpoint's own config, and the
     checkpoint's metadata."""
     ckpt = torch.load(path, weights_only=False, map_location="cpu")
-    cfg = dict(ckpt["model_config"])
-    cfg["scales"], cfg["head_dims"] = tuple(cfg["scales"]), tuple(cfg["head_dims"])
-    model = SurfR(SurfRConfig(**cfg))
+    model = SurfR(SurfRConfig.from_dict(ckpt["model_config"]))
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt
 

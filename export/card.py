@@ -31,14 +31,23 @@ def graph_entry(path: Path) -> dict:
     return {"file": Path(path).name, "sha256": sha256(path)}
 
 
-def last_validation(log_path: Path | None) -> dict | None:
-    """The last validation row of the training log beside the checkpoint (val-abc scans,
-    near-surface queries; |sdf error| in model-frame units)."""
+VALIDATION_SET = ("training.validation: val-abc + fixed procedural shapes, clean and σ 0.01 "
+                  "scans; sign accuracy at ±d along the true normal, mesh CD×100 at 64")
+
+
+def checkpoint_validation(ckpt: dict) -> dict | None:
+    """The validation figures of the exported weights: the checkpoint's own (``best``, as
+    ``training.train`` stores them), else the last validation row of the training log."""
+    state = ckpt.get("state", {})
+    best = state.get("best")
+    if best and best.get("samples_seen") == state.get("samples_seen"):
+        return {"set": VALIDATION_SET, **best}
+    log_path = ckpt.get("log_path")
     if log_path is None or not Path(log_path).exists():
         return None
     rows = [json.loads(line) for line in Path(log_path).read_text().splitlines()]
-    rows = [r for r in rows if "val_sign_accuracy" in r]
-    return {"set": "val-abc scans, near-surface queries", **rows[-1]} if rows else None
+    rows = [r for r in rows if "val_mesh_cd" in r]
+    return {"set": VALIDATION_SET, **rows[-1]} if rows else None
 
 
 def write_model_card(out: Path, architecture: dict, parameters: int, ckpt: dict,
@@ -59,7 +68,7 @@ def write_model_card(out: Path, architecture: dict, parameters: int, ckpt: dict,
                      "config": ckpt.get("train_config")},
         "graphs": {name: graph_entry(path) for name, path in paths.items()},
     }
-    card["validation"] = last_validation(ckpt.get("log_path"))
+    card["validation"] = checkpoint_validation(ckpt)
     card.update(extra or {})
     path = Path(out) / CARD_FILE
     path.write_text(json.dumps(card, indent=1))

@@ -75,6 +75,12 @@ MAX_CLOSURE_PASSES = 8
 voxel where the coarse signs were wrong. Two to six suffice on the example cloud. After the first
 (a scan of the whole grid) each looks only at the neighbours of the voxels just evaluated."""
 
+THIN_PART_LEVEL = 0.5
+"""A part thinner than the voxel can fall between voxel centres, so no voxel is inside and the
+zero level has no triangles. Meshing then takes the level of half a voxel instead: the closed
+shell of what lies within half a voxel of the decoded surface (a blade comes back about one
+voxel thick, rather than as an empty mesh)."""
+
 FAR_FIELD_FACTOR = 2
 """Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
 ring is two voxels deep and the band at least three, so a cell beside the band never holds voxels
@@ -670,4 +676,8 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
     values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
     with timer.stage("marching_cubes"):
         vertices, faces = marching_cubes(levels[0], values)
+        if len(faces) == 0 and border_outside:
+            # thin parts: no voxel centre lies inside, so mesh the shell THIN_PART_LEVEL voxels
+            # around the decoded surface instead of returning nothing
+            vertices, faces = marching_cubes(levels[0], values - THIN_PART_LEVEL * levels[0].voxel)
     return vertices, faces, num_queries

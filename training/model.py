@@ -39,6 +39,11 @@ class SurfRConfig:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, raw: dict) -> "SurfRConfig":
+        """The config of ``to_dict`` (as a checkpoint or JSON stores it: tuples as lists)."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+
 
 def mlp(dims: list[int], final_activation: bool = True) -> nn.Sequential:
     """Linear layers with BatchNorm+ReLU after each hidden layer (and the last, if asked)."""

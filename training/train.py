@@ -65,12 +65,6 @@ def learning_rate(cfg: TrainConfig, elapsed_s: float, steps: int) -> float:
     return warmup * (cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress)))
 
 
-def model_config_of(checkpoint: dict) -> SurfRConfig:
-    """The network config a checkpoint was trained with (tuples restored from JSON lists)."""
-    raw = checkpoint["model_config"]
-    return SurfRConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-
-
 def plot_curves(log_path: Path, png_path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -150,7 +144,7 @@ def build_model(cfg: TrainConfig, ckpt_path: Path):
         state["samples_seen"] = state["init_samples"] = source["state"]["samples_seen"]
         log.info("warm start from %s (%d samples seen)", cfg.init_from, state["samples_seen"])
     if checkpoint is not None:
-        cfg.model = model_config_of(checkpoint)
+        cfg.model = SurfRConfig.from_dict(checkpoint["model_config"])
     model = SurfR(cfg.model)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
     if checkpoint is not None:
