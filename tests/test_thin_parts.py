@@ -1,0 +1,27 @@
+"""Thin parts never come back empty: a blade (1 × 0.1 × 0.01) and a rod (radius 0.01, length 1),
+sparsely sampled, mesh to a surface near the truth (model issue, item 6)."""
+import numpy as np
+import pytest
+import trimesh
+
+from tests.conftest import chamfer_distance
+
+
+def blade() -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=(1.0, 0.1, 0.01))
+
+
+def rod() -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(radius=0.01, height=1.0, sections=32)
+
+
+@pytest.mark.parametrize("make", [blade, rod], ids=["blade", "rod"])
+@pytest.mark.parametrize("num_points", [800, 2500])
+def test_thin_part_meshes_near_the_truth(engine, make, num_points):
+    truth = make()
+    points, _ = trimesh.sample.sample_surface(truth, num_points, seed=np.random.default_rng(0))
+    mesh = engine.mesh(engine.encode(points), 64).to_trimesh()
+    assert len(mesh.faces) > 50
+    # spans the part's length and stays within a few voxels (1/64) of its surface
+    assert mesh.extents.max() > 0.9 * truth.extents.max()
+    assert chamfer_distance(mesh, truth) < 0.05
