@@ -390,10 +390,10 @@ class GatedEngine:
     def encode(self, points):
         return self._engine.encode(points)
 
-    def mesh(self, encoding, resolution=128, region=None):
+    def mesh(self, encoding, resolution=128, region=None, **options):
         self.entered.set()
         assert self.gate.wait(timeout=60)
-        return self._engine.mesh(encoding, resolution=resolution, region=region)
+        return self._engine.mesh(encoding, resolution=resolution, region=region, **options)
 
 
 def test_saturated_service_answers_503_with_retry_after():

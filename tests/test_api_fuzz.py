@@ -77,6 +77,8 @@ def valid_value(schema: dict, name: str, cloud_id: str) -> st.SearchStrategy:
     if any(option.get("type") == "integer" for option in options):
         low = next(o["minimum"] for o in options if "minimum" in o)
         return st.integers(low, low + 8)  # the cheap end of the range
+    if any(option.get("type") == "boolean" for option in options):
+        return st.booleans()
     choices = [v for option in options for v in option.get("enum", []) + option.get("examples", [])]
     nullable = any(option.get("type") == "null" for option in options)
     return st.sampled_from(choices + ([None] if nullable else []))
