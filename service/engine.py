@@ -56,7 +56,8 @@ DEFAULT_POSTPROCESS = PostProcess()
 """Tiny components dropped and Taubin smoothing on, chosen by measurement (bench/NOTES.md)."""
 
 COLLINEAR_RATIO = 1e-6
-"""A cloud whose second principal standard deviation is below this share of the first is a line."""
+"""A cloud whose second principal standard deviation is below this share of the first is a line;
+one whose third is below this share of the first is a plane (no closed surface: no_surface)."""
 
 
 @dataclass(eq=False)
@@ -87,6 +88,14 @@ def as_xyz(values: object, what: str) -> np.ndarray:
     return values
 
 
+def principal_spread(points: np.ndarray) -> np.ndarray:
+    """Standard deviations of the cloud along its principal axes, smallest first, in units of
+    its largest bounding-box side."""
+    points = np.asarray(points, dtype=np.float64)
+    unit = (points - points.mean(axis=0)) / float(np.ptp(points, axis=0).max())
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(unit, rowvar=False)), 0.0))
+
+
 def check_points(points: object) -> np.ndarray:
     """The cloud as float64 [P, 3], or InputError saying what is wrong with it."""
     points = as_xyz(points, "points")
@@ -102,8 +111,7 @@ def check_points(points: object) -> np.ndarray:
         raise InputError("the cloud has zero extent: all points are equal")
     if not np.isfinite(largest):
         raise InputError("the cloud's extent overflows float64: rescale its coordinates")
-    unit = (points - points.mean(axis=0)) / largest
-    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(unit, rowvar=False)), 0.0))
+    spread = principal_spread(points)
     if spread[1] <= COLLINEAR_RATIO * spread[2]:
         raise InputError("the points are collinear: a line has no surface to reconstruct")
     return points
@@ -231,6 +239,10 @@ class Engine:
         """
         self._check_encoding(encoding)
         resolution = meshing.check_resolution(resolution)
+        spread = principal_spread(encoding.points)
+        if spread[0] <= COLLINEAR_RATIO * spread[2]:
+            raise NoSurfaceError("no surface found: the points are coplanar, and a plane "
+                                 "bounds no solid; scan the object from more sides")
         if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or not (
                 1 <= ensemble <= MAX_ENSEMBLE):
             raise InputError(f"ensemble must be an integer from 1 to {MAX_ENSEMBLE}, "
