@@ -56,14 +56,18 @@ class ShardSet:
         """Load shards written since the last call (generation may still be running)."""
         new = [p for folder in self.folders
                for p in sorted(folder.glob(f"{self.split}-?????.npz")) if p not in self.paths]
+        parts: dict[int, dict[str, list[np.ndarray]]] = {}
         for path in new:
             with np.load(path) as shard:
                 check_shard_contract(path, shard)
-                group = self.groups.setdefault(int(shard["points"].shape[1]), {})
+                group = parts.setdefault(int(shard["points"].shape[1]), {})
                 for key in ARRAYS:
-                    group[key] = (np.concatenate([group[key], shard[key]]) if key in group
-                                  else shard[key])
+                    group.setdefault(key, []).append(shard[key])
             self.paths.append(path)
+        for count, arrays in parts.items():  # one concatenation per group and refresh
+            group = self.groups.setdefault(count, {})
+            for key, pieces in arrays.items():
+                group[key] = np.concatenate(([group[key]] if key in group else []) + pieces)
         if not self.paths:
             raise FileNotFoundError(
                 f"no {self.split} shards in {', '.join(map(str, self.folders))}: run "

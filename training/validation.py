@@ -51,7 +51,7 @@ class ValCloud:
     points: np.ndarray         # [P, 3] model frame
     queries: np.ndarray        # [Q, 3] model frame, s ± d·n
     offset: np.ndarray         # [Q] unit-frame offset (+ outside, − inside)
-    mesh_scored: bool          # one of the shapes whose mesh is scored
+    truth: SurfaceSamples | None  # samples of ``mesh`` when this cloud's mesh is scored
 
 
 def validation_shapes(val_meshes: Path) -> list[tuple[str, str, trimesh.Trimesh]]:
@@ -86,6 +86,7 @@ def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3) -> list[V
             normals, (2 * len(OFFSETS), 1))
         score_this = scored[group] < mesh_scored_per_group
         scored[group] += score_this
+        truth = SurfaceSamples.from_trimesh(mesh) if score_this else None
         for noise in NOISE_LEVELS:
             cloud = scan(mesh, SCAN_VIEWS, noise, rng)
             if len(cloud) > MAX_POINTS:
@@ -93,7 +94,7 @@ def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3) -> list[V
             norm = Normalisation.fit(cloud)
             clouds.append(ValCloud(name, group, noise, mesh, norm, norm.to_model(cloud),
                                    norm.to_model(queries_unit), offsets,
-                                   mesh_scored=score_this and noise == 0.0))
+                                   truth=truth if noise == 0.0 else None))
     return clouds
 
 
@@ -144,11 +145,10 @@ def validate(model: SurfR, clouds: list[ValCloud]) -> dict[str, float]:
         for d in OFFSETS:
             at_d = np.isclose(np.abs(cloud.offset), d)
             hits.setdefault(f"sign_{cloud.group}_{noise}_{d:g}", []).append(correct[at_d].mean())
-        if cloud.mesh_scored:
+        if cloud.truth is not None:
             vertices, faces = mesh_cloud(sdf, cloud.points, MESH_RESOLUTION)
-            truth = SurfaceSamples.from_trimesh(cloud.mesh)
             scores = score_mesh(cloud.normalisation.to_input(vertices) if len(faces) else None,
-                                faces if len(faces) else None, truth)
+                                faces if len(faces) else None, cloud.truth)
             if scores.failed:
                 failures += 1
             else:
