@@ -81,6 +81,18 @@ def test_thin_parts_are_thin():
     assert 0.005 < np.median(thinnest) < 0.04
 
 
+def test_sheet_parts_are_plates_with_holes():
+    """Sheet parts are 2-8% of the largest side thick and some are perforated (genus > 0)."""
+    rng = np.random.default_rng(5)
+    thickness, genus = [], []
+    for _ in range(12):
+        mesh = rotate_and_normalise(FAMILIES["sheet"](rng), None)
+        thickness.append(2 * mesh.volume / mesh.area)
+        genus.append((2 - mesh.euler_number) // 2)
+    assert 0.01 < np.median(thickness) < 0.08
+    assert max(genus) >= 1 and min(genus) >= 0
+
+
 def test_shards_record_their_contract_and_vary_point_counts(tmp_path):
     cfg = SampleConfig(point_counts=(800, 1600), point_count_weights=(0.5, 0.5), num_queries=100,
                        family_weights=(("csg", 1.0),))

@@ -3,9 +3,10 @@
 The CSG solids of ``training.shapes`` are all boxy and thick; scans from users are statues, animals,
 hands, handles and blades. Each family here covers one failure the first model showed: smooth
 blobs (metaballs, noise-warped implicit fields), genus > 0 (handles, perforated shells), tubes
-along random splines (limbs, tails), thin plates and rods (1–3% of the largest side), and narrow
-gaps (fingers, legs side by side). Implicit families are meshed by marching cubes on a grid over
-[-0.6, 0.6]^3; thin and gap families use manifold3d's exact solids (a grid cannot resolve 1%).
+along random splines (limbs, tails), thin plates and rods (1–3% of the largest side), narrow
+gaps (fingers, legs side by side) and CAD sheet parts (2–8% thick, holes, flanges). Implicit
+families are meshed by marching cubes on a grid over [-0.6, 0.6]^3; thin, gap and sheet
+families use manifold3d's exact solids (a grid cannot resolve 1%).
 Every function returns a watertight ``trimesh.Trimesh`` in an arbitrary frame: callers rotate and
 normalise it (``training.shapes.rotate_and_normalise``).
 """
@@ -239,6 +240,45 @@ def narrow_gaps(rng: np.random.Generator) -> trimesh.Trimesh:
     return _manifold_mesh(solid)
 
 
+def sheet_part(rng: np.random.Generator) -> trimesh.Trimesh:
+    """CAD sheet and plate parts 2–8% of the largest side thick (log-uniform): a plate with bolt
+    holes and slots, optionally bent into an L or U profile, with ribs or bosses. Between the
+    thin family's blades and the boxy CSG solids, as brackets and covers are in the ABC set."""
+    thickness = float(np.exp(rng.uniform(np.log(0.02), np.log(0.08))))
+    width = float(rng.uniform(0.2, 0.8))
+    plate = m3.Manifold.cube((1.0, width, thickness), center=True)
+    solid = plate
+    profile = rng.choice(["flat", "L", "U"], p=[0.4, 0.35, 0.25])
+    if profile != "flat":
+        height = float(rng.uniform(0.15, 0.6))
+        flange = m3.Manifold.cube((thickness, width, height), center=False).translate(
+            (0.5 - thickness, -width / 2, -thickness / 2))
+        solid = solid + flange
+        if profile == "U":
+            solid = solid + flange.translate((thickness - 1.0, 0.0, 0.0))
+    for _ in range(int(rng.integers(0, 7))):  # bolt holes and slots through the plate
+        radius = float(rng.uniform(0.015, min(0.1, width / 4)))
+        hole = m3.Manifold.cylinder(4 * thickness, radius, radius, 32, center=True)
+        if rng.random() < 0.3:
+            length = float(rng.uniform(0.05, 0.25))
+            hole = hole + hole.translate((length, 0.0, 0.0)) + m3.Manifold.cube(
+                (length, 2 * radius, 4 * thickness), center=True).translate((length / 2, 0.0, 0.0))
+        at = rng.uniform([-0.45, -width / 2 + radius], [0.45 - radius, width / 2 - radius])
+        solid = solid - hole.translate((float(at[0]), float(at[1]), 0.0))
+    if rng.random() < 0.4:  # ribs or bosses on one face
+        for _ in range(int(rng.integers(1, 4))):
+            if rng.random() < 0.5:
+                rib = m3.Manifold.cube((float(rng.uniform(0.3, 0.9)), thickness,
+                                        float(rng.uniform(1.0, 4.0)) * thickness), center=True)
+                rib = rib.rotate((0.0, 0.0, float(rng.uniform(0, 180))))
+            else:
+                r = float(rng.uniform(0.02, 0.08))
+                rib = m3.Manifold.cylinder(float(rng.uniform(1.0, 4.0)) * thickness, r, r, 32)
+            at = rng.uniform([-0.4, -width / 3], [0.4, width / 3])
+            solid = solid + rib.translate((float(at[0]), float(at[1]), thickness / 2))
+    return _manifold_mesh(solid)
+
+
 FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "blob": metaball_blob,
     "warped": warped_superquadric,
@@ -246,5 +286,6 @@ FAMILIES: dict[str, Callable[[np.random.Generator], trimesh.Trimesh]] = {
     "genus": genus_shape,
     "thin": thin_part,
     "gaps": narrow_gaps,
+    "sheet": sheet_part,  # last: earlier families keep their validation shapes
 }
 """Shape family name → generator; ``training.samples`` mixes them with the CSG solids and meshes."""

@@ -53,8 +53,8 @@ class SampleConfig:
     low_noise_fraction: float = 0.4    # share with σ ~ U[0, 0.01]; the rest σ ~ U[0.01, max_noise]
     samples_per_shape: int = 2         # scans (each its own rotation) of one generated shape
     family_weights: tuple[tuple[str, float], ...] = (
-        ("csg", 0.30), ("cad", 0.14), ("blob", 0.14), ("warped", 0.08), ("tubes", 0.12),
-        ("genus", 0.08), ("thin", 0.08), ("gaps", 0.06))
+        ("csg", 0.26), ("cad", 0.12), ("blob", 0.14), ("warped", 0.08), ("tubes", 0.12),
+        ("genus", 0.08), ("thin", 0.08), ("gaps", 0.06), ("sheet", 0.10))
     """Shape families (``training.organic.FAMILIES`` plus CSG solids and the train-cad meshes)."""
     k: int = K
 
