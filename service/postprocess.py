@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 import trimesh.smoothing
+from scipy import sparse
+from scipy.sparse import csgraph
 
 
 @dataclass(frozen=True)
@@ -32,25 +34,67 @@ class PostProcess:
 
     def apply(self, vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cleaned float64 vertices [V, 3] and int64 faces [F, 3]; face winding is kept."""
+        vertices = np.asarray(vertices, np.float64)
+        faces = np.asarray(faces, np.int64)
         if len(faces) == 0:
             return vertices, faces
-        mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64),
-                               process=False)
         if self.min_component_share > 0:
-            mesh = drop_small_components(mesh, self.min_component_share)
+            vertices, faces = drop_small_components(vertices, faces, self.min_component_share)
         if self.taubin_iterations > 0:
-            trimesh.smoothing.filter_taubin(mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
-                                            iterations=self.taubin_iterations)
-        return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+            mesh = trimesh.Trimesh(vertices, faces, process=False)
+            trimesh.smoothing.filter_taubin(
+                mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
+                iterations=self.taubin_iterations,
+                laplacian_operator=umbrella_operator(vertex_adjacency(faces, len(vertices))))
+            vertices = np.asarray(mesh.vertices, np.float64)
+        return vertices, faces
 
 
-def drop_small_components(mesh: trimesh.Trimesh, min_share: float) -> trimesh.Trimesh:
-    """``mesh`` without the face-connected components whose area is below ``min_share`` of the
-    largest component's area."""
-    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, len(mesh.faces))
-    area = np.bincount(labels, weights=mesh.area_faces)
+def vertex_adjacency(faces: np.ndarray, num_vertices: int) -> sparse.csr_matrix:
+    """Symmetric 0/1 adjacency [V, V] of the vertices that share a face edge.
+
+    Built straight from the face array (int32 pairs), because trimesh's cached edge and
+    face-adjacency arrays cost ~400 MB on the 1M-face meshes of resolution 512 (bench/NOTES.md).
+    """
+    faces = faces.astype(np.int32)
+    tails = faces.reshape(-1)                              # edges 0→1, 1→2, 2→0 and reversed
+    heads = np.roll(faces, -1, axis=1).reshape(-1)
+    adjacency = sparse.csr_matrix(
+        (np.ones(2 * len(tails), np.float32),
+         (np.concatenate([tails, heads]), np.concatenate([heads, tails]))),
+        shape=(num_vertices, num_vertices))
+    adjacency.data[:] = 1.0                                # interior edges were counted twice
+    return adjacency
+
+
+def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
+    """The equal-weight Laplacian smoothing operator (each row the mean of the vertex's
+    neighbours), as ``trimesh.smoothing.laplacian_calculation(equal_weight=True)`` defines it."""
+    degree = np.asarray(adjacency.sum(axis=1)).reshape(-1)
+    return (sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency.astype(np.float64)).tocsr()
+
+
+def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh without the connected components whose area is below ``min_share`` of the
+    largest component's area; unused vertices are removed, face order and winding are kept.
+
+    Components connect through shared vertices (scipy's ``connected_components``): on marching
+    cubes output, whose vertices each sit on one grid edge, that is the same as through edges.
+    """
+    _, labels = csgraph.connected_components(vertex_adjacency(faces, len(vertices)),
+                                             directed=False)
+    face_label = labels[faces[:, 0]]
+    first = vertices[faces[:, 0]]
+    face_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - first,
+                                              vertices[faces[:, 2]] - first), axis=1)
+    del first
+    area = np.bincount(face_label, weights=face_area)
     keep = area >= min_share * area.max()
     if keep.all():
-        return mesh
-    kept = mesh.submesh([np.flatnonzero(keep[labels])], append=True, repair=False)
-    return kept
+        return vertices, faces
+    faces = faces[keep[face_label]]
+    used = np.zeros(len(vertices), dtype=bool)
+    used[faces.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return vertices[used], remap[faces]

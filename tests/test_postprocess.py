@@ -25,9 +25,20 @@ def noisy_sphere_with_bubble(seed: int = 0) -> tuple[np.ndarray, np.ndarray, int
 
 def test_tiny_components_are_dropped_and_the_shape_kept():
     vertices, faces, big_faces = noisy_sphere_with_bubble()
-    mesh = drop_small_components(trimesh.Trimesh(vertices, faces, process=False), 0.01)
-    assert len(mesh.faces) == big_faces
-    assert np.linalg.norm(mesh.vertices, axis=1).max() < 0.6
+    kept_vertices, kept_faces = drop_small_components(vertices, faces, 0.01)
+    assert len(kept_faces) == big_faces and len(kept_vertices) == kept_faces.max() + 1
+    assert np.linalg.norm(kept_vertices, axis=1).max() < 0.6
+    np.testing.assert_array_equal(kept_vertices[kept_faces], vertices[faces[:big_faces]])
+
+
+def test_smoothing_operator_is_trimesh_equal_weight_laplacian():
+    """On a closed mesh our lean operator smooths exactly as trimesh's own."""
+    vertices, faces, big_faces = noisy_sphere_with_bubble()
+    ours, _ = PostProcess(min_component_share=0.0).apply(vertices, faces)
+    theirs = trimesh.Trimesh(vertices, faces, process=False)
+    trimesh.smoothing.filter_taubin(theirs, lamb=0.5, nu=0.53, iterations=10)
+    np.testing.assert_allclose(ours, theirs.vertices, atol=1e-9)
+    assert np.abs(ours - vertices).max() > 1e-3      # it did smooth
 
 
 def test_taubin_smoothing_removes_noise_without_shrinking():
