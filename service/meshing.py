@@ -81,6 +81,20 @@ zero level has no triangles. Meshing then takes the level of half a voxel instea
 shell of what lies within half a voxel of the decoded surface (a blade comes back about one
 voxel thick, rather than as an empty mesh)."""
 
+QUANTISED_RANGE = 2.0
+"""Finer levels store their values as int8 (``quantise``): ±127 spans ±2 voxels on a square-root
+scale, so steps are finest at the surface (1/8000 voxel next to 0, 1/64 at one voxel, 1/32 at
+two), where marching cubes interpolates, and the grid takes a quarter of float32's memory (139 MB
+instead of 556 MB at 512). Values beyond two voxels are clipped: that moves a vertex whose other
+edge end is that far by under 0.03 voxel."""
+
+ONE_VOXEL = int(np.rint(127 * np.sqrt(1 / QUANTISED_RANGE)))
+"""The int8 value of +1 voxel: what a voxel with a propagated sign, outside, holds."""
+
+MARCHING_BLOCK = 64
+"""Marching cubes runs on blocks of this many cubes per side (``marching_cubes``): each block is
+made float32 on its own, and only blocks with a sign change are meshed at all."""
+
 FAR_FIELD_FACTOR = 2
 """Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
 ring is two voxels deep and the band at least three, so a cell beside the band never holds voxels
@@ -422,6 +436,28 @@ def upsample(values: np.ndarray, offset: np.ndarray, shape: tuple[int, int, int]
     return np.ascontiguousarray(fine[tuple(slice(o, o + n) for o, n in zip(offset, shape))])
 
 
+def quantise(sdf: np.ndarray, voxel: float) -> np.ndarray:
+    """SDF values (model units) as int8 on the square-root scale of ``QUANTISED_RANGE`` voxels,
+    clipped to ±127 and never 0: a value nearer 0 than the first step becomes ±1 with its own
+    sign (0 itself counts as outside, as ``values < 0`` does), so every voxel keeps its sign and
+    marching cubes never places a vertex exactly on a voxel."""
+    sdf = np.asarray(sdf, np.float32)
+    scaled = np.sqrt(np.minimum(np.abs(sdf) / np.float32(QUANTISED_RANGE * voxel), 1.0))
+    steps = np.rint(127 * scaled).astype(np.int8)
+    steps = np.where(sdf < 0, -np.maximum(steps, 1), np.maximum(steps, 1)).astype(np.int8)
+    return steps
+
+
+def as_model_units(values: np.ndarray, voxel: float) -> np.ndarray:
+    """A level's values as float32 model units: ``quantise``d int8 grids are mapped back,
+    float32 grids (the coarsest level's) are returned as they are."""
+    if values.dtype == np.int8:
+        steps = np.arange(-128, 128, dtype=np.float32)
+        table = np.sign(steps) * (steps / 127) ** 2 * np.float32(QUANTISED_RANGE * voxel)
+        return table.astype(np.float32)[values.astype(np.int16) + 128]
+    return values
+
+
 def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) -> np.ndarray:
     """Boolean grid of the unevaluated voxels at an end of a grid edge whose two ends differ in
     sign: the edges marching cubes puts a vertex on, whose place would otherwise be a guess."""
@@ -441,7 +477,8 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
                         timer: StageTimer) -> tuple[np.ndarray, VoxelSet]:
     """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels, here as a
     ``VoxelSet``), asking the
-    decoder only about the fine voxels next to the surface a coarser grid predicts.
+    decoder only about the fine voxels next to the surface a coarser grid predicts. Values of a
+    finer level are int8 (``quantise``); a single level's are ``sign_grid``'s float32.
 
     ``levels`` are the grid and its coarser levels, finest first (``cloud_levels``,
     ``region_levels``). The coarser level is meshed first, recursively down to the last level,
@@ -468,21 +505,22 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     start = time.perf_counter()
     voxel = np.float32(grid.voxel)
     values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated.dense(),
-                                            coarse_offset(grid, levels[1]), grid.shape, voxel)
+                                            coarse_offset(grid, levels[1]), grid.shape, voxel,
+                                            np.float32(levels[1].voxel))
     del coarse_values, coarse_evaluated
     allowed = near_voxel_index(grid, points, reach=FINE_REACH, skip_border=border_outside)
     if border_outside:
         for face in border_faces(grid.shape):
             face_index = np.ravel_multi_index(face, grid.shape)
             face_index = face_index[~evaluated.contains(face_index)]
-            values.flat[face_index] = voxel
+            values.flat[face_index] = ONE_VOXEL
     candidates = allowed[~evaluated.contains(allowed)]
     wanted_index = candidates[has_neighbour_of_other_sign(values, candidates)]
     for _ in range(MAX_CLOSURE_PASSES + 1):
         timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
             break
-        values.flat[wanted_index] = evaluate(grid, wanted_index)
+        values.flat[wanted_index] = quantise(evaluate(grid, wanted_index), voxel)
         evaluated.add(wanted_index)
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
@@ -585,17 +623,18 @@ class VoxelSet:
 
 def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
                         offset: np.ndarray, shape: tuple[int, int, int], voxel: np.float32,
-                        slab: int = 32) -> tuple[np.ndarray, VoxelSet]:
+                        coarse_voxel: np.float32, slab: int = 32) -> tuple[np.ndarray, VoxelSet]:
     """The fine level's starting values and evaluated voxels from the coarse level: every fine
     voxel takes the sign of the trilinear interpolation of the coarse values with a magnitude of
     one fine voxel, and the fine voxels on coarse samples the coarse level evaluated keep their
     values (and count as evaluated).
 
     Computed ``slab`` (a multiple of 8) fine planes at a time, so that no interpolated full-size
-    grid is ever held: the fine level's memory is its float32 values and the packed bits of its
+    grid is ever held: the fine level's memory is its int8 values (``quantise``; the coarse
+    values, of a voxel ``coarse_voxel``, may be either kind) and the packed bits of its
     evaluated voxels.
     """
-    values = np.empty(shape, dtype=np.float32)
+    values = np.empty(shape, dtype=np.int8)
     packed = []
     parity = offset % 2
     for first in range(0, shape[0], slab):
@@ -605,9 +644,9 @@ def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
         coarse_last = -(-(last - 1 + offset[0]) // 2)
         slab_offset = np.array([lattice_first - 2 * coarse_first, offset[1], offset[2]])
         slab_shape = (last - first, shape[1], shape[2])
-        predicted = upsample(coarse_values[coarse_first:coarse_last + 1], slab_offset,
-                             slab_shape)
-        slab_values = np.where(predicted < 0, -voxel, voxel).astype(np.float32)
+        predicted = upsample(as_model_units(coarse_values[coarse_first:coarse_last + 1],
+                                            coarse_voxel), slab_offset, slab_shape)
+        slab_values = np.where(predicted < 0, -ONE_VOXEL, ONE_VOXEL).astype(np.int8)
         slab_parity = (int(parity[0] ^ (first % 2)), int(parity[1]), int(parity[2]))
         even = tuple(slice(p, n, 2) for p, n in zip(slab_parity, slab_shape))
         reused = coarse_evaluated[tuple(
@@ -615,7 +654,7 @@ def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
             for start, p, n in zip(((lattice_first + slab_parity[0]) // 2,
                                     (offset[1] + parity[1]) // 2, (offset[2] + parity[2]) // 2),
                                    slab_parity, slab_shape))]
-        slab_values[even] = np.where(reused, predicted[even], slab_values[even])
+        slab_values[even] = np.where(reused, quantise(predicted[even], voxel), slab_values[even])
         values[first:last] = slab_values
         slab_evaluated = np.zeros(slab_shape, dtype=bool)
         slab_evaluated[even] = reused
@@ -643,21 +682,63 @@ def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
     return np.unique(np.concatenate(found))
 
 
-def marching_cubes(grid: Grid, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Triangles of the zero level of ``values`` (negative inside): model-frame float64 vertices
-    [V, 3] and int64 faces [F, 3] wound counter-clockwise seen from outside (outward normals).
+def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of the ``level`` set (model units) of ``values`` (negative inside; float32 or
+    ``quantise``d int8): model-frame float64 vertices [V, 3] and int64 faces [F, 3] wound
+    counter-clockwise seen from outside (outward normals).
 
     scikit-image's default ``gradient_direction="descent"`` gives exactly that orientation for a
     field that is negative inside (the tests check the volume sign of closed meshes); degenerate
-    triangles are dropped, vertices are shared between triangles. Without any sign change the
-    mesh is empty.
+    triangles are dropped. The grid is meshed in blocks of ``MARCHING_BLOCK`` cubes that share
+    their boundary planes, each made float32 on its own and skipped without a sign change, so
+    no full-size float copy is ever made; a vertex on a shared plane lies on one grid edge in
+    both blocks, and vertices are merged by that edge, so the mesh is one connected whole, as
+    a single call would give. Without any sign change the mesh is empty.
     """
-    if not (values.min() < 0.0 < values.max()):
+    vertex_parts, face_parts, keys, count = [], [], [], 0
+    shape = np.array(values.shape)
+    for first in np.ndindex(*[max(1, -(-(n - 1) // MARCHING_BLOCK)) for n in values.shape]):
+        lo = np.array(first) * MARCHING_BLOCK
+        hi = np.minimum(lo + MARCHING_BLOCK + 1, shape)
+        block = as_model_units(values[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], grid.voxel) - level
+        if block.ndim != 3 or min(block.shape) < 2 or not (block.min() < 0.0 < block.max()):
+            continue
+        # a value exactly at the level would put a vertex on a voxel, shared by several edges
+        block[block == 0.0] = np.float32(1e-3 * grid.voxel)
+        local, faces, _, _ = measure.marching_cubes(np.ascontiguousarray(block, np.float32),
+                                                    level=0.0, allow_degenerate=False)
+        position = local.astype(np.float64) + lo
+        vertex_parts.append(position)
+        face_parts.append(faces.astype(np.int64) + count)
+        keys.append(edge_keys(position, values.shape, count))
+        count += len(position)
+    if not face_parts:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    vertices, faces, _, _ = measure.marching_cubes(values, level=0.0,
-                                                   spacing=(grid.voxel,) * 3,
-                                                   allow_degenerate=False)
-    return vertices.astype(np.float64) + grid.origin, faces.astype(np.int64)
+    unique, first_index, inverse = np.unique(np.concatenate(keys), return_index=True,
+                                             return_inverse=True)
+    # vertices in the order of their first appearance, faces renumbered onto them
+    order = np.argsort(first_index, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    vertices = np.concatenate(vertex_parts)[first_index[order]]
+    faces = rank[inverse.reshape(-1)][np.concatenate(face_parts)]
+    return vertices * grid.voxel + grid.origin, faces
+
+
+def edge_keys(position: np.ndarray, shape: tuple[int, ...], first_vertex: int) -> np.ndarray:
+    """One int64 key per marching-cubes vertex (grid index coordinates [V, 3]): the grid edge it
+    lies on (3 · the flat index of the edge's lower voxel + its axis), the same in every block
+    that holds that edge. A vertex off the grid edges (scikit-image adds some inside ambiguous
+    cubes, which belong to one block only) keeps a key of its own, below every edge key."""
+    lower = np.floor(position)
+    on_edge = (position - lower) != 0.0
+    axis = np.argmax(on_edge, axis=1)
+    lower = lower.astype(np.int64)
+    key = 3 * np.ravel_multi_index(tuple(np.minimum(lower, np.array(shape) - 1).T), shape) + axis
+    inside_cube = on_edge.sum(axis=1) != 1
+    key[inside_cube] = -1 - (first_vertex + np.flatnonzero(inside_cube))
+    return key
 
 
 def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
@@ -679,5 +760,6 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         if len(faces) == 0 and border_outside:
             # thin parts: no voxel centre lies inside, so mesh the shell THIN_PART_LEVEL voxels
             # around the decoded surface instead of returning nothing
-            vertices, faces = marching_cubes(levels[0], values - THIN_PART_LEVEL * levels[0].voxel)
+            vertices, faces = marching_cubes(levels[0], values,
+                                             level=THIN_PART_LEVEL * levels[0].voxel)
     return vertices, faces, num_queries

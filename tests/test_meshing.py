@@ -7,6 +7,8 @@ import pytest
 import trimesh
 from conftest import chamfer_distance, sample_cloud, sphere_mesh, torus_mesh
 from scipy import ndimage
+from scipy.spatial import cKDTree
+from skimage import measure
 
 from service import meshing
 from service.errors import InputError
@@ -359,3 +361,36 @@ def test_voxel_set_holds_what_a_boolean_grid_does():
     mask.reshape(-1)[flat] = True
     np.testing.assert_array_equal(voxels.dense(), mask)
     assert voxels.sum() == mask.sum()
+
+
+def test_quantised_values_keep_their_sign_and_are_finest_at_the_surface():
+    voxel = 0.02
+    sdf = np.array([-1e-9, 0.0, 1e-9, -0.5, 0.5, 0.013, -0.013, 0.039, -0.2, 1.0, -1.9],
+                   np.float32) * voxel
+    steps = meshing.quantise(sdf, voxel)
+    assert steps.dtype == np.int8 and not (steps == 0).any()
+    np.testing.assert_array_equal(steps < 0, sdf < 0)
+    error = np.abs(meshing.as_model_units(steps, voxel) - sdf) / voxel
+    near = np.abs(sdf) <= 0.05 * voxel
+    assert error[near].max() < 0.004 and error.max() < 1 / 60
+    assert meshing.quantise(np.array([5 * voxel]), voxel)[0] == 127
+    assert meshing.as_model_units(np.array([meshing.ONE_VOXEL], np.int8), voxel)[0] == \
+        pytest.approx(voxel, rel=0.01)
+
+
+def test_blockwise_marching_cubes_is_one_mesh_like_a_single_call():
+    """A sphere on a grid of 3 x 2 x 3 blocks: the same vertices and faces as scikit-image on
+    the whole grid, closed across the block seams, for float32 and int8 values."""
+    n = 2 * meshing.MARCHING_BLOCK + 10
+    grid = meshing.Grid(origin=np.zeros(3), voxel=1.0, shape=(n, meshing.MARCHING_BLOCK + 20, n))
+    ijk = np.stack(np.meshgrid(*[np.arange(k) for k in grid.shape], indexing="ij"), -1)
+    centre = np.array(grid.shape) / 2 - 0.3
+    sdf = (np.linalg.norm(ijk - centre, axis=-1) - 0.4 * min(grid.shape)).astype(np.float32)
+    reference, reference_faces, _, _ = measure.marching_cubes(sdf, 0.0, allow_degenerate=False)
+    for values in (sdf, meshing.quantise(sdf, grid.voxel)):
+        vertices, faces = meshing.marching_cubes(grid, values)
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        assert mesh.is_watertight and mesh.volume > 0
+        assert len(vertices) == len(reference) and len(faces) == len(reference_faces)
+        nearest = cKDTree(reference).query(vertices)[0]
+        assert nearest.max() < (1e-4 if values.dtype == np.float32 else 0.05)
