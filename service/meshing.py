@@ -14,6 +14,7 @@ propagated signs meet (across a hole in the band).
 """
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,8 @@ from service.errors import InputError
 from service.features import MODEL_EXTENT
 from service.lattice import KEY_RESOLUTION, key_resolution, pack_keys
 from service.timing import StageTimer
+
+log = logging.getLogger("surfr.meshing")
 
 Evaluate = Callable[["Grid", np.ndarray], np.ndarray]
 """What meshing asks of the decoder: the SDF (model units, negative inside) of a grid's voxels
@@ -87,6 +90,17 @@ scale, so steps are finest at the surface (1/8000 voxel next to 0, 1/64 at one v
 two), where marching cubes interpolates, and the grid takes a quarter of float32's memory (139 MB
 instead of 556 MB at 512). Values beyond two voxels are clipped: that moves a vertex whose other
 edge end is that far by under 0.03 voxel."""
+
+COVERAGE_LEVELS = (THIN_PART_LEVEL, 1.0)
+MIN_POINT_COVERAGE = 0.9
+MIN_COVERAGE_GAIN = 0.15
+"""The mesh must pass near the points. When the zero level passes within two voxels of fewer
+than 90% of them (``point_coverage``), meshing takes whichever level of ``COVERAGE_LEVELS``
+(voxels) covers most, if it covers at least 15% more of the points: the decoder then put a thin
+part's or a plate's inside slightly outside (a rod's axis at +0.2 voxel; an ABC plate 5% thick
+with its interior outside). Measured on 16 dev clouds (bench/NOTES.md, session 3): clouds meshed
+right cover 0.97–1.00 (max-noise 0.79–0.88, where other levels gain at most 0.06), the two
+failures 0.09 and 0.45, gaining 0.9 and 0.38 (CD×100 39 → 1.4 and 9.7 → 2.2)."""
 
 ONE_VOXEL = int(np.rint(127 * np.sqrt(1 / QUANTISED_RANGE)))
 """The int8 value of +1 voxel: what a voxel with a propagated sign, outside, holds."""
@@ -741,6 +755,29 @@ def edge_keys(position: np.ndarray, shape: tuple[int, ...], first_vertex: int) -
     return key
 
 
+def point_coverage(grid: Grid, values: np.ndarray, points: np.ndarray, level: float,
+                   reach: int = 2, chunk: int = 65536) -> float:
+    """Share of the ``points`` (model frame) inside ``grid`` whose nearest voxel has voxels on
+    both sides of the ``level`` set (model units) within ``reach`` voxels: the points that a
+    mesh of that level passes within about ``reach`` voxels of. Points outside the grid (a
+    region's) do not count. 0 when no point is inside."""
+    shape = np.array(grid.shape)
+    nearest = np.rint((np.asarray(points, np.float64) - grid.origin) / grid.voxel).astype(np.int64)
+    nearest = nearest[np.all((nearest >= 0) & (nearest < shape), axis=1)]
+    if not len(nearest):
+        return 0.0
+    offsets = np.stack(np.meshgrid(*[np.arange(-reach, reach + 1)] * 3, indexing="ij"),
+                       -1).reshape(-1, 3)
+    covered = 0
+    for first in range(0, len(nearest), chunk):
+        box = np.clip(nearest[first:first + chunk, None, :] + offsets, 0, shape - 1)
+        flat = np.ravel_multi_index(tuple(np.moveaxis(box, -1, 0)), grid.shape)
+        box_values = as_model_units(values.reshape(-1)[flat], grid.voxel) - np.float32(level)
+        covered += int(np.count_nonzero((box_values < 0).any(axis=1) &
+                                        (box_values >= 0).any(axis=1)))
+    return covered / len(nearest)
+
+
 def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
                      border_outside: bool,
                      timer: StageTimer) -> tuple[np.ndarray, np.ndarray, int]:
@@ -754,12 +791,29 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         num_queries += len(flat_index)
         return evaluate(grid, flat_index)
 
+    grid = levels[0]
     values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
     with timer.stage("marching_cubes"):
-        vertices, faces = marching_cubes(levels[0], values)
-        if len(faces) == 0 and border_outside:
+        level = covering_level(grid, values, points)
+        vertices, faces = marching_cubes(grid, values, level=level * grid.voxel)
+        if len(faces) == 0 and border_outside and level == 0.0:
             # thin parts: no voxel centre lies inside, so mesh the shell THIN_PART_LEVEL voxels
             # around the decoded surface instead of returning nothing
-            vertices, faces = marching_cubes(levels[0], values,
-                                             level=THIN_PART_LEVEL * levels[0].voxel)
+            vertices, faces = marching_cubes(grid, values, level=THIN_PART_LEVEL * grid.voxel)
     return vertices, faces, num_queries
+
+
+def covering_level(grid: Grid, values: np.ndarray, points: np.ndarray) -> float:
+    """The level (voxels) to mesh at: 0, or one of ``COVERAGE_LEVELS`` when the zero level
+    misses the points (``MIN_POINT_COVERAGE``, ``MIN_COVERAGE_GAIN``)."""
+    base = point_coverage(grid, values, points, 0.0)
+    if base >= MIN_POINT_COVERAGE:
+        return 0.0
+    coverage = {level: point_coverage(grid, values, points, level * grid.voxel)
+                for level in COVERAGE_LEVELS}
+    best = max(COVERAGE_LEVELS, key=lambda level: (coverage[level], -level))
+    if coverage[best] < base + MIN_COVERAGE_GAIN:
+        return 0.0
+    log.info("the zero level passes near %.0f%% of the points, the %.1f-voxel level near %.0f%%: "
+             "meshing that level", 100 * base, best, 100 * coverage[best])
+    return best

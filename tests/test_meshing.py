@@ -394,3 +394,28 @@ def test_blockwise_marching_cubes_is_one_mesh_like_a_single_call():
         assert len(vertices) == len(reference) and len(faces) == len(reference_faces)
         nearest = cKDTree(reference).query(vertices)[0]
         assert nearest.max() < (1e-4 if values.dtype == np.float32 else 0.05)
+
+
+def test_meshing_takes_a_level_that_covers_the_points_when_zero_misses_them():
+    """A rod whose decoded SDF stays slightly positive along its axis (as the model's did on a
+    2500-point rod): the zero level is a small bubble, the one-voxel level the whole rod. A
+    sphere keeps level 0."""
+    grid = meshing.Grid(origin=np.full(3, -0.6), voxel=0.02, shape=(61, 61, 61))
+    positions = grid.positions(np.arange(grid.size))
+    radial = np.linalg.norm(positions[:, 1:], axis=1)
+    rod = (np.abs(radial - 0.005) + 0.004 + 0.01 * (np.abs(positions[:, 0]) > 0.05)
+           + 0.3 * (np.abs(positions[:, 0]) > 0.5)).reshape(grid.shape).astype(np.float32)
+    rod -= 0.0045 * (np.abs(positions[:, 0]) < 0.02).reshape(grid.shape)   # one small inside spot
+    axis = np.linspace(-0.45, 0.45, 400)
+    points = np.stack([axis, 0.005 * np.cos(40 * axis), 0.005 * np.sin(40 * axis)], 1)
+    assert meshing.point_coverage(grid, rod, points, 0.0) < 0.2
+    level = meshing.covering_level(grid, rod, points)
+    assert level in meshing.COVERAGE_LEVELS
+    vertices, faces = meshing.marching_cubes(grid, rod, level=level * grid.voxel)
+    assert np.ptp(vertices[:, 0]) > 0.85 and np.abs(vertices[:, 1:]).max() < 0.05
+
+    sphere = (np.linalg.norm(positions, axis=1) - 0.4).reshape(grid.shape).astype(np.float32)
+    directions = np.random.default_rng(0).normal(size=(500, 3))
+    on_sphere = 0.4 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
+    assert meshing.point_coverage(grid, sphere, on_sphere, 0.0) == 1.0
+    assert meshing.covering_level(grid, sphere, on_sphere) == 0.0

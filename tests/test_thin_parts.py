@@ -15,14 +15,8 @@ def rod() -> trimesh.Trimesh:
     return trimesh.creation.cylinder(radius=0.01, height=1.0, sections=32)
 
 
-ROD_2500 = pytest.mark.xfail(strict=True, reason=(
-    "model 2026.12.14-88000: on the 2500-point rod the decoder's SDF along the axis is "
-    "+0.0002..+0.005 (truth -0.01) except in one small spot, so the zero level is a 16-face "
-    "bubble and the half-voxel thin-part level is never reached"))
-
-
 @pytest.mark.parametrize("make,num_points", [
-    (blade, 800), (blade, 2500), (rod, 800), pytest.param(rod, 2500, marks=ROD_2500)],
+    (blade, 800), (blade, 2500), (rod, 800), (rod, 2500)],
     ids=["blade-800", "blade-2500", "rod-800", "rod-2500"])
 def test_thin_part_meshes_near_the_truth(engine, make, num_points):
     truth = make()
