@@ -18,6 +18,11 @@ EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoin
 DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
 """The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
 
+DEFAULT_DECODER_PRECISION = "fp32"
+"""What the engine, the CLI and the server run unless told otherwise; chosen by measurement
+(bench/NOTES.md: int8 is the default once famous@128 CD moves by at most 0.05 on every
+variant)."""
+
 
 class ModelIntegrityError(RuntimeError):
     """The model artifacts are missing, unreadable, or differ from what the model card records."""

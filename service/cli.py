@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from service.artifacts import DECODER_GRAPHS, DEFAULT_DECODER_PRECISION
 from service.errors import InputError
 from service.region import Region
 
@@ -50,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "disconnected pieces kept")
     rec.add_argument("--threads", type=int, default=None,
                      help="onnxruntime threads (default: all cores)")
-    rec.add_argument("--precision", choices=["fp32", "int8"], default="fp32",
+    rec.add_argument("--precision", choices=sorted(DECODER_GRAPHS),
+                     default=DEFAULT_DECODER_PRECISION,
                      help="decoder graph: fp32 or int8 (faster, within the benchmark's tolerance)")
     rec.add_argument("--artifacts", type=Path, default=None,
                      help="folder with encoder.onnx, decoder.onnx, model.json "

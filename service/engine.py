@@ -19,8 +19,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from service import contract, meshing
-from service.artifacts import (DECODER_GRAPHS, ModelIntegrityError, check_graph_interface,
-                               load_artifacts, model_contract)
+from service.artifacts import (DECODER_GRAPHS, DEFAULT_DECODER_PRECISION, ModelIntegrityError,
+                               check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError
 from service.features import InCellKNN, Normalisation
@@ -127,7 +127,7 @@ class Engine:
     """
 
     def __init__(self, artifacts: Path | None = None, threads: int | None = None,
-                 decoder_precision: str = "fp32"):
+                 decoder_precision: str = DEFAULT_DECODER_PRECISION):
         if decoder_precision not in DECODER_GRAPHS:
             raise ValueError(f"decoder_precision must be one of {sorted(DECODER_GRAPHS)}, "
                              f"got {decoder_precision!r}")

@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.artifacts import DEFAULT_DECODER_PRECISION
+
 
 class Settings(BaseSettings):
     """Limits, engine threads, cache and concurrency of one service process."""
@@ -22,7 +24,8 @@ class Settings(BaseSettings):
     threads: int | None = Field(
         None, ge=1, description="onnxruntime intra-op threads per engine call; None: all cores.")
     decoder_precision: Literal["fp32", "int8"] = Field(
-        "fp32", description="Decoder graph: fp32, or int8 (faster; see bench/NOTES.md).")
+        DEFAULT_DECODER_PRECISION,
+        description="Decoder graph: fp32, or int8 (faster; see bench/NOTES.md).")
     max_upload_bytes: int = Field(
         64 * 2**20, ge=1, description="Largest request body accepted, in bytes (413 above).")
     max_points: int = Field(
