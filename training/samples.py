@@ -37,10 +37,12 @@ DEFAULT_VAL_MESHES = DATA_ROOT / "meshes" / "val-abc"
 
 @dataclass(frozen=True)
 class SampleConfig:
-    point_counts: tuple[int, ...] = (1024, 2048, 4096, 8192, 16384)
-    point_count_weights: tuple[float, ...] = (0.15, 0.2, 0.3, 0.2, 0.15)
+    point_counts: tuple[int, ...] = (1024, 2048, 4096, 8192, 16384, 32768)
+    point_count_weights: tuple[float, ...] = (0.14, 0.19, 0.28, 0.19, 0.12, 0.08)
     """Points per cloud: one count per shard (a batch needs one P), drawn with these weights, so
-    sparse and dense clouds are in distribution (mean ≈ 6k, the paper's count)."""
+    sparse and dense clouds are in distribution (mean ≈ 8k; the paper's 6k). 32k since the model
+    trained up to 16k did worse on dense 20k–50k scans than on the same scans subsampled to 16k
+    (bench/NOTES.md, session 3)."""
     num_queries: int = 1000
     surface_fraction: float = 0.5      # on the surface, offset along the normal
     near_points_fraction: float = 0.3  # around input points: where meshing evaluates
