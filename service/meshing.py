@@ -756,13 +756,16 @@ def edge_keys(position: np.ndarray, shape: tuple[int, ...], first_vertex: int) -
 
 
 def point_coverage(grid: Grid, values: np.ndarray, points: np.ndarray, level: float,
-                   reach: int = 2, chunk: int = 65536) -> float:
+                   reach: int = 2, max_points: int = 20000, chunk: int = 65536) -> float:
     """Share of the ``points`` (model frame) inside ``grid`` whose nearest voxel has voxels on
     both sides of the ``level`` set (model units) within ``reach`` voxels: the points that a
     mesh of that level passes within about ``reach`` voxels of. Points outside the grid (a
-    region's) do not count. 0 when no point is inside."""
+    region's) do not count; 0 when no point is inside. A share, so a bigger cloud is measured on
+    every n-th point (at most ``max_points``, about ±0.5%): the same points on every call."""
+    points = np.asarray(points, np.float64)
+    points = points[::max(1, -(-len(points) // max_points))]
     shape = np.array(grid.shape)
-    nearest = np.rint((np.asarray(points, np.float64) - grid.origin) / grid.voxel).astype(np.int64)
+    nearest = np.rint((points - grid.origin) / grid.voxel).astype(np.int64)
     nearest = nearest[np.all((nearest >= 0) & (nearest < shape), axis=1)]
     if not len(nearest):
         return 0.0
