@@ -19,9 +19,10 @@ DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
 """The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
 
 DEFAULT_DECODER_PRECISION = "fp32"
-"""What the engine, the CLI and the server run unless told otherwise; chosen by measurement
-(bench/NOTES.md: int8 is the default once famous@128 CD moves by at most 0.05 on every
-variant)."""
+"""What the engine, the CLI and the server run unless told otherwise. int8 met its bar in
+session 3 (bench/NOTES.md: famous@128, all five variants, same run: CD −0.034…−0.007, NC
+−0.007…−0.002, 0.73–0.80× the time) but switching it fails 9 tests that assume fp32 artifacts
+(copies without the int8 graph, fp32 parity, batch-exact regions): the switch is next."""
 
 
 class ModelIntegrityError(RuntimeError):

@@ -86,7 +86,8 @@ def test_cli_ensemble_and_raw_options(tmp_path, sphere):
                          "--resolution", "48", *options]) == 0
     smooth, raw = (trimesh.load(tmp_path / n, force="mesh") for n in ("smooth.ply", "raw.ply"))
     assert len(smooth.faces) > 500 and len(raw.faces) > 500
-    assert not np.allclose(np.sort(smooth.vertices, 0), np.sort(raw.vertices, 0))
+    assert smooth.vertices.shape != raw.vertices.shape or not np.allclose(
+        np.sort(smooth.vertices, 0), np.sort(raw.vertices, 0))   # pieces dropped, or smoothed
     assert trimesh.load(tmp_path / "ensemble.ply", force="mesh").is_watertight
 
 
