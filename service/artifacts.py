@@ -18,11 +18,11 @@ EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoin
 DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
 """The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
 
-DEFAULT_DECODER_PRECISION = "fp32"
-"""What the engine, the CLI and the server run unless told otherwise. int8 met its bar in
-session 3 (bench/NOTES.md: famous@128, all five variants, same run: CD −0.034…−0.007, NC
-−0.007…−0.002, 0.73–0.80× the time) but switching it fails 9 tests that assume fp32 artifacts
-(copies without the int8 graph, fp32 parity, batch-exact regions): the switch is next."""
+DEFAULT_DECODER_PRECISION = "int8"
+"""What the engine, the CLI and the server run unless told otherwise; chosen by measurement
+(bench/NOTES.md, session 3: on famous@128, all five variants, same run, int8 moved CD by
+−0.034…−0.007 and NC by −0.007…−0.002 at 0.73–0.80× the time of fp32). fp32 stays available:
+its values do not depend on their batch-mates (int8 quantises activations per batch)."""
 
 
 class ModelIntegrityError(RuntimeError):

@@ -12,13 +12,13 @@ from scipy.spatial import cKDTree
 from conftest import REPO, chamfer_distance, largest_component
 
 from service import engine as engine_module
-from service.artifacts import ModelIntegrityError
+from service.artifacts import DEFAULT_DECODER_PRECISION, ModelIntegrityError
 from service.encoding import Encoding
 from service.engine import Engine
 from service.errors import InputError
 from service.region import Region
 
-GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx")
+GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "decoder.int8.onnx")
 
 QUALITY_RESOLUTION = 64
 
@@ -224,14 +224,15 @@ def test_tampered_graph_is_refused(artifacts_copy, graph):
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
-    with pytest.raises(ModelIntegrityError, match="sha256"):
-        Engine(artifacts=artifacts_copy)
+    precision = {"decoder.onnx": "fp32", "decoder.int8.onnx": "int8"}.get(graph)
+    with pytest.raises(ModelIntegrityError, match="sha256"):   # the graphs the engine runs
+        Engine(artifacts=artifacts_copy, decoder_precision=precision or DEFAULT_DECODER_PRECISION)
 
 
 def test_missing_graph_is_refused(artifacts_copy):
     (artifacts_copy / "decoder.onnx").unlink()
     with pytest.raises(ModelIntegrityError, match="missing"):
-        Engine(artifacts=artifacts_copy)
+        Engine(artifacts=artifacts_copy, decoder_precision="fp32")
 
 
 def test_engine_finds_the_graphs_as_package_data():
@@ -261,7 +262,7 @@ def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
     of each channel's range, ~1 % through the layers; measured on model 2026.12.15-159632: p99
     0.8 %, max 2.4 %, mean 0.16 %), and the sign the same on 98 % of the queries (it flips where
     the sign logit is near 0, mostly off the surface; measured 1.35 %)."""
-    fp32 = Engine(artifacts=int8_artifacts, threads=2)
+    fp32 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="fp32")
     int8 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="int8")
     assert int8.model_version == fp32.model_version
     encoding = fp32.encode(sphere.points)
@@ -274,6 +275,7 @@ def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
 
 
 def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts):
+    (artifacts_copy / "decoder.int8.onnx").unlink()
     with pytest.raises(ModelIntegrityError, match="decoder_int8"):
         Engine(artifacts=artifacts_copy, decoder_precision="int8")
     for name in (*GRAPH_FILES, "decoder.int8.onnx", "model.json"):
@@ -349,9 +351,12 @@ def test_finer_mesh_decodes_only_new_voxels_and_equals_a_cold_one(engine, fresh_
     np.testing.assert_array_equal(fine.faces, cold.faces)
 
 
-def test_region_inside_a_cached_mesh_decodes_little(engine, fresh_encoding):
+def test_region_inside_a_cached_mesh_decodes_little(fresh_encoding):
     """A region at the same lattice as a mesh already made reuses its values: only voxels near
-    the region's own border (where its sign propagation differs) are new."""
+    the region's own border (where its sign propagation differs) are new. fp32: the int8
+    decoder quantises activations per batch, so its values move by ~1% of a voxel with their
+    batch-mates (the same surface within that)."""
+    engine = Engine(threads=2, decoder_precision="fp32")
     engine.mesh(fresh_encoding, 64)
     region = Region.parse((-0.5, -0.5, -0.5, 0.0, 0.0, 0.0))  # half the cloud: lattice 64
     cached = engine.mesh(fresh_encoding, 32, region=region)
