@@ -296,6 +296,18 @@ def region_grid(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarray
     return region_levels(points, region_lo, region_hi, resolution)[0]
 
 
+def nearest_voxel(grid: Grid, points: np.ndarray) -> np.ndarray:
+    """Grid index coordinates [P, 3] (float64, rounded, possibly outside the grid) of the voxel
+    nearest to each model-frame point."""
+    return np.rint((np.asarray(points, dtype=np.float64) - grid.origin) / grid.voxel)
+
+
+def box_offsets(reach: int) -> np.ndarray:
+    """The (2·reach + 1)³ integer offsets [N, 3] of a box around a voxel."""
+    offsets = np.arange(-reach, reach + 1)
+    return np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3)
+
+
 def near_voxels(grid: Grid, points: np.ndarray, reach: int = 1) -> np.ndarray:
     """Boolean grid of the voxels to evaluate: each point's nearest voxel, dilated by a 3³ box
     (a (2·reach + 1)³ box for another ``reach``).
@@ -305,12 +317,11 @@ def near_voxels(grid: Grid, points: np.ndarray, reach: int = 1) -> np.ndarray:
     dilating the whole grid, which would touch every voxel.
     """
     shape = np.array(grid.shape)
-    nearest = np.rint((np.asarray(points, dtype=np.float64) - grid.origin) / grid.voxel)
+    nearest = nearest_voxel(grid, points)
     nearest = nearest[np.all((nearest >= -reach) & (nearest < shape + reach), axis=1)]
     nearest = nearest.astype(np.int64)
     known = np.zeros(grid.shape, dtype=bool)
-    offsets = range(-reach, reach + 1)
-    for offset in np.stack(np.meshgrid(*[offsets] * 3, indexing="ij"), -1).reshape(-1, 3):
+    for offset in box_offsets(reach):
         voxel = nearest + offset
         voxel = voxel[np.all((voxel >= 0) & (voxel < shape), axis=1)]
         known[voxel[:, 0], voxel[:, 1], voxel[:, 2]] = True
@@ -462,13 +473,17 @@ def quantise(sdf: np.ndarray, voxel: float) -> np.ndarray:
     return steps
 
 
+_STEPS = np.arange(-128, 128, dtype=np.float32)
+QUANTISED_SHARES = np.sign(_STEPS) * (_STEPS / 127) ** 2
+"""Each int8 step of ``quantise`` (indexed by step + 128) as a signed share of
+``QUANTISED_RANGE`` voxels (float32)."""
+
+
 def as_model_units(values: np.ndarray, voxel: float) -> np.ndarray:
     """A level's values as float32 model units: ``quantise``d int8 grids are mapped back,
     float32 grids (the coarsest level's) are returned as they are."""
     if values.dtype == np.int8:
-        steps = np.arange(-128, 128, dtype=np.float32)
-        table = np.sign(steps) * (steps / 127) ** 2 * np.float32(QUANTISED_RANGE * voxel)
-        return table.astype(np.float32)[values.astype(np.int16) + 128]
+        return QUANTISED_SHARES[values.astype(np.int16) + 128] * np.float32(QUANTISED_RANGE * voxel)
     return values
 
 
@@ -684,12 +699,11 @@ def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
     shape = np.array(grid.shape)
     low = 1 if skip_border else 0
     high = shape - 1 if skip_border else shape
-    nearest = np.rint((np.asarray(points, dtype=np.float64) - grid.origin) / grid.voxel)
+    nearest = nearest_voxel(grid, points)
     nearest = nearest[np.all((nearest >= low - reach) & (nearest < high + reach), axis=1)]
     nearest = np.unique(nearest.astype(np.int64), axis=0)
-    offsets = range(-reach, reach + 1)
     found = []
-    for offset in np.stack(np.meshgrid(*[offsets] * 3, indexing="ij"), -1).reshape(-1, 3):
+    for offset in box_offsets(reach):
         voxel = nearest + offset
         voxel = voxel[np.all((voxel >= low) & (voxel < high), axis=1)]
         found.append(np.ravel_multi_index(tuple(voxel.T), grid.shape))
@@ -729,8 +743,8 @@ def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
         count += len(position)
     if not face_parts:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    unique, first_index, inverse = np.unique(np.concatenate(keys), return_index=True,
-                                             return_inverse=True)
+    _, first_index, inverse = np.unique(np.concatenate(keys), return_index=True,
+                                        return_inverse=True)
     # vertices in the order of their first appearance, faces renumbered onto them
     order = np.argsort(first_index, kind="stable")
     rank = np.empty_like(order)
@@ -762,15 +776,12 @@ def point_coverage(grid: Grid, values: np.ndarray, points: np.ndarray, level: fl
     mesh of that level passes within about ``reach`` voxels of. Points outside the grid (a
     region's) do not count; 0 when no point is inside. A share, so a bigger cloud is measured on
     every n-th point (at most ``max_points``, about ±0.5%): the same points on every call."""
-    points = np.asarray(points, np.float64)
-    points = points[::max(1, -(-len(points) // max_points))]
     shape = np.array(grid.shape)
-    nearest = np.rint((points - grid.origin) / grid.voxel).astype(np.int64)
-    nearest = nearest[np.all((nearest >= 0) & (nearest < shape), axis=1)]
+    nearest = nearest_voxel(grid, points[::max(1, -(-len(points) // max_points))])
+    nearest = nearest[np.all((nearest >= 0) & (nearest < shape), axis=1)].astype(np.int64)
     if not len(nearest):
         return 0.0
-    offsets = np.stack(np.meshgrid(*[np.arange(-reach, reach + 1)] * 3, indexing="ij"),
-                       -1).reshape(-1, 3)
+    offsets = box_offsets(reach)
     covered = 0
     for first in range(0, len(nearest), chunk):
         box = np.clip(nearest[first:first + chunk, None, :] + offsets, 0, shape - 1)

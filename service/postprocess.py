@@ -38,14 +38,19 @@ class PostProcess:
         faces = np.asarray(faces, np.int64)
         if len(faces) == 0:
             return vertices, faces
+        adjacency = vertex_adjacency(faces, len(vertices))
         if self.min_component_share > 0:
-            vertices, faces = drop_small_components(vertices, faces, self.min_component_share)
+            kept_vertices, faces = drop_small_components(vertices, faces,
+                                                         self.min_component_share, adjacency)
+            if len(kept_vertices) != len(vertices):   # pieces dropped: the graph changed
+                adjacency = vertex_adjacency(faces, len(kept_vertices))
+            vertices = kept_vertices
         if self.taubin_iterations > 0:
             mesh = trimesh.Trimesh(vertices, faces, process=False)
             trimesh.smoothing.filter_taubin(
                 mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
                 iterations=self.taubin_iterations,
-                laplacian_operator=umbrella_operator(vertex_adjacency(faces, len(vertices))))
+                laplacian_operator=umbrella_operator(adjacency))
             vertices = np.asarray(mesh.vertices, np.float64)
         return vertices, faces
 
@@ -74,16 +79,19 @@ def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
     return (sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency.astype(np.float64)).tocsr()
 
 
-def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float
+def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float,
+                          adjacency: sparse.csr_matrix | None = None
                           ) -> tuple[np.ndarray, np.ndarray]:
     """The mesh without the connected components whose area is below ``min_share`` of the
     largest component's area; unused vertices are removed, face order and winding are kept.
 
     Components connect through shared vertices (scipy's ``connected_components``): on marching
     cubes output, whose vertices each sit on one grid edge, that is the same as through edges.
+    ``adjacency`` is ``vertex_adjacency`` of the mesh, when the caller has it already.
     """
-    _, labels = csgraph.connected_components(vertex_adjacency(faces, len(vertices)),
-                                             directed=False)
+    if adjacency is None:
+        adjacency = vertex_adjacency(faces, len(vertices))
+    _, labels = csgraph.connected_components(adjacency, directed=False)
     face_label = labels[faces[:, 0]]
     first = vertices[faces[:, 0]]
     face_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - first,
