@@ -27,8 +27,8 @@ def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
 
 class CellMaxima:
     """The channel-wise max of per-point features over each cell of one scale, accumulated
-    chunk by chunk: a sort and ``np.maximum.reduceat`` per chunk, so the cost is the sort plus
-    one pass over the features (onnxruntime's ScatterElements max cost ~8× its arithmetic).
+    chunk by chunk: a sort and one max per cell's run of sorted rows, so the cost is the sort
+    plus one pass over the features (onnxruntime's ScatterElements max cost ~8× its arithmetic).
 
     Features are ReLU outputs (≥ 0), so starting from zeros is exact, and their maxima can be
     taken on their int32 bit patterns.
@@ -41,14 +41,28 @@ class CellMaxima:
 
     def add(self, ids: np.ndarray, features: np.ndarray) -> None:
         """Fold ``features`` [M, C] of points in cells ``ids`` [M] into the maxima."""
+        self.fold(*self.chunk_maxima(ids, features))
+
+    @staticmethod
+    def chunk_maxima(ids: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The cells ``ids`` [M] holds (sorted) and the max of ``features`` [M, C] over each,
+        as int32 bit patterns: the part of ``add`` that chunks can run side by side."""
         order = np.argsort(ids, kind="stable")
         sorted_ids = ids[order]
         starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
-        cells = sorted_ids[starts]
         # Non-negative float32 values order as their int32 bit patterns, and numpy's integer
         # max is vectorised where its float max (NaN-aware) is not: 3-5x faster, same bits.
-        features = np.ascontiguousarray(features, dtype=np.float32).view(np.int32)
-        chunk_max = np.maximum.reduceat(features[order], starts, axis=0)
+        features = np.ascontiguousarray(features, dtype=np.float32).view(np.int32)[order]
+        # One max per cell's run of rows: np.maximum.reduceat along axis 0 measured 4-20x
+        # slower than these contiguous reductions (bench/NOTES.md, session 4).
+        ends = np.r_[starts[1:], len(sorted_ids)]
+        chunk_max = np.empty((len(starts), features.shape[1]), dtype=np.int32)
+        for row, (start, end) in enumerate(zip(starts.tolist(), ends.tolist())):
+            np.max(features[start:end], axis=0, out=chunk_max[row])
+        return sorted_ids[starts], chunk_max
+
+    def fold(self, cells: np.ndarray, chunk_max: np.ndarray) -> None:
+        """Fold one ``chunk_maxima`` result into the maxima."""
         held = self.maxima.view(np.int32)
         held[cells] = np.maximum(held[cells], chunk_max)
         self.occupied[cells] = True

@@ -9,7 +9,10 @@ never imports torch.
 from __future__ import annotations
 
 import logging
+import os
+import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,17 +38,17 @@ __all__ = ["Encoding", "Engine", "MeshResult", "ModelIntegrityError", "load_arti
 log = logging.getLogger("surfr.engine")
 
 MIN_POINTS = 16
-DECODE_BATCH = 4096
-"""Queries per decoder run (DESIGN §5: 4k–8k). A run's overhead is microseconds against ~10 GFLOP
-of work, so the size matters only for cache use: 4096 was 3–8 % faster than 8192 without thread
-spinning, 16384 and 2048 ~9 % slower (bench/NOTES.md, speed log 2). kNN is queried per batch, not
-for all queries at once, which measured within 4 % and keeps memory bounded for large ``sdf``
-requests."""
+DECODE_BATCH = 1024
+"""Queries per decoder run. Batches run side by side, one per core (``Engine``), each on one
+thread: half of a decoder run is memory-bound gathers, concatenations and elementwise ops that
+onnxruntime parallelises poorly, so whole batches in parallel beat one batch on all cores
+(bench/NOTES.md, session 4). Each batch's kNN runs in its worker too, which keeps memory bounded
+for large ``sdf`` requests."""
 
-ENCODE_CHUNK = 16384
+ENCODE_CHUNK = 8192
 """Points per encoder run. The encoder is per point (the per-cell max is taken here, chunk by
-chunk), so its working memory is bounded by the chunk: about 6 kB of intermediates per point,
-~100 MB per run, whatever the cloud's size (bench/NOTES.md, issue 8)."""
+chunk), so its working memory is bounded by the chunks in flight (one per worker): about 6 kB of
+intermediates per point, ~50 MB per run, whatever the cloud's size (bench/NOTES.md, issue 8)."""
 
 MAX_ENSEMBLE = 8
 ENSEMBLE_SEED = 20261214
@@ -118,8 +121,10 @@ def check_points(points: object) -> np.ndarray:
 
 
 class Engine:
-    """The three graphs loaded once on the CPU, with ``threads`` intra-op threads (None: all
-    cores).
+    """The three graphs loaded once on the CPU. ``threads`` (None: the cores this process may
+    use) is the number of encoder chunks (``ENCODE_CHUNK``) and decoder batches
+    (``DECODE_BATCH``) run side by side, each single-threaded, and the cell graph's intra-op
+    threads.
 
     ``decoder_precision`` "int8" runs the int8 decoder graph (int8 weights, activations quantised
     per run; bench/NOTES.md has its speed and its SDF error against fp32) instead of the float32
@@ -141,6 +146,9 @@ class Engine:
         self.decoder_id = f"{self.model_version}/{decoder_precision}"
         """Names the decoder in the value cache: values of another model or precision differ."""
         self.threads = threads
+        self.workers = threads or len(os.sched_getaffinity(0))
+        self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
+                      if self.workers > 1 else None)
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads or 0
         options.inter_op_num_threads = 1
@@ -151,11 +159,17 @@ class Engine:
         # requests) spinning threads take time from working ones; measured 10–18 % faster decoding
         # on the loaded 2-core machine (bench/NOTES.md, speed log 2).
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        per_worker = ort.SessionOptions()  # the encoder and decoder: parallel across chunks
+        for name in ("inter_op_num_threads", "execution_mode", "graph_optimization_level",
+                     "log_severity_level"):
+            setattr(per_worker, name, getattr(options, name))
+        per_worker.intra_op_num_threads = 1
         sessions = {}
         try:
-            for role, graph in (("encoder", "encoder"), ("cells", "cells"),
-                                ("decoder", decoder_graph)):
-                sessions[role] = ort.InferenceSession(graphs[graph], options,
+            for role, graph, role_options in (("encoder", "encoder", per_worker),
+                                              ("cells", "cells", options),
+                                              ("decoder", decoder_graph, per_worker)):
+                sessions[role] = ort.InferenceSession(graphs[graph], role_options,
                                                       providers=["CPUExecutionProvider"])
         except Exception as error:  # onnxruntime raises its own untyped failures
             raise ModelIntegrityError(f"onnxruntime cannot load the graphs: {error}") from error
@@ -178,21 +192,28 @@ class Engine:
             points = check_points(points)
             normalisation = Normalisation.fit(points)
             model_points = normalisation.to_model(points)
-            point_features: list[np.ndarray] = []
-            maxima: list[CellMaxima] = []
-            for begin in range(0, len(model_points), ENCODE_CHUNK):
+            widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}
+            point_features = [np.empty((len(model_points), widths[contract.point_features(s)]),
+                                       dtype=np.float32) for s in self.scales]
+            maxima = [CellMaxima(s, widths[contract.cell_point_features(s)])
+                      for s in self.scales]
+
+            def encode_chunk(begin: int) -> list[tuple[np.ndarray, np.ndarray]]:
                 chunk = model_points[begin:begin + ENCODE_CHUNK]
                 outputs = dict(zip(self._encoder_outputs, self._encoder.run(
                     self._encoder_outputs, {contract.POINTS: chunk})))
+                chunk_maxima = []
                 for i, s in enumerate(self.scales):
-                    features = outputs[contract.point_features(s)]
-                    cell_point = outputs[contract.cell_point_features(s)]
-                    if begin == 0:
-                        point_features.append(np.empty((len(model_points), features.shape[1]),
-                                                       dtype=np.float32))
-                        maxima.append(CellMaxima(s, cell_point.shape[1]))
-                    point_features[i][begin:begin + len(chunk)] = features
-                    maxima[i].add(cell_ids(chunk, s), cell_point)
+                    point_features[i][begin:begin + len(chunk)] = outputs[
+                        contract.point_features(s)]
+                    chunk_maxima.append(CellMaxima.chunk_maxima(
+                        cell_ids(chunk, s), outputs[contract.cell_point_features(s)]))
+                return chunk_maxima
+
+            for chunk_maxima in self._map(encode_chunk,
+                                          range(0, len(model_points), ENCODE_CHUNK)):
+                for scale_maxima, (cells, chunk_max) in zip(maxima, chunk_maxima):
+                    scale_maxima.fold(cells, chunk_max)
             compact = [m.compact() for m in maxima]
             projections = self._cells.run(
                 contract.cells_outputs(self.scales),
@@ -308,27 +329,45 @@ class Engine:
 
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                    knn: _LazyKNN) -> np.ndarray:
-        """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches; adds the
-        seconds spent on kNN and on the decoder to ``timer``."""
+        """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches run side by
+        side (``workers``); adds the wall seconds of kNN and decoding to ``timer``, split
+        between the two stages in proportion to the time the workers spent on each."""
         feed = {contract.POINTS: encoding.points}
         for i, s in enumerate(self.scales):
             feed[contract.point_features(s)] = encoding.point_features[i]
             feed[contract.cell_rows(s)] = encoding.cell_rows[i]
             feed[contract.cell_features(s)] = encoding.cell_features[i]
             feed[contract.cell_projections(s)] = encoding.cell_projections[i]
+        index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)
-        workers = self.threads or -1
-        for begin in range(0, len(queries), DECODE_BATCH):
+
+        def decode_batch(begin: int) -> tuple[float, float]:
+            start = time.perf_counter()
             batch = np.ascontiguousarray(queries[begin:begin + DECODE_BATCH], dtype=np.float32)
-            index = knn.get()
-            with timer.stage("knn"):
-                for s, neighbours in zip(self.scales, index.query(batch, workers=workers)):
-                    feed[contract.knn_index(s)] = neighbours.index
-                    feed[contract.knn_weight(s)] = neighbours.weight
-            feed[contract.QUERIES] = batch
-            with timer.stage("decode"):
-                sdf[begin:begin + len(batch)] = self._decoder.run([contract.SDF], feed)[0]
+            batch_feed = dict(feed)
+            batch_feed[contract.QUERIES] = batch
+            for s, neighbours in zip(self.scales, index.query(batch)):
+                batch_feed[contract.knn_index(s)] = neighbours.index
+                batch_feed[contract.knn_weight(s)] = neighbours.weight
+            searched = time.perf_counter()
+            sdf[begin:begin + len(batch)] = self._decoder.run([contract.SDF], batch_feed)[0]
+            return searched - start, time.perf_counter() - searched
+
+        start = time.perf_counter()
+        spent = list(self._map(decode_batch, range(0, len(queries), DECODE_BATCH)))
+        wall = time.perf_counter() - start
+        knn_seconds, decode_seconds = (sum(part) for part in zip(*spent)) if spent else (0, 0)
+        knn_share = knn_seconds / max(knn_seconds + decode_seconds, 1e-12)
+        timer.add("knn", wall * knn_share)
+        timer.add("decode", wall * (1.0 - knn_share))
         return sdf
+
+    def _map(self, work, items: range):
+        """``work`` over ``items`` in order, side by side on the worker threads when there are
+        several of both (an iterator of the results)."""
+        if self._pool is None or len(items) < 2:
+            return map(work, items)
+        return self._pool.map(work, items)
 
     def _check_encoding(self, encoding: Encoding) -> None:
         if encoding.model_version != self.model_version:

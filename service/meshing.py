@@ -316,16 +316,35 @@ def near_voxels(grid: Grid, points: np.ndarray, reach: int = 1) -> np.ndarray:
     model-frame [P, 3]. Works on the points ((2·reach + 1)³ scatters of P voxels) rather than
     dilating the whole grid, which would touch every voxel.
     """
-    shape = np.array(grid.shape)
-    nearest = nearest_voxel(grid, points)
-    nearest = nearest[np.all((nearest >= -reach) & (nearest < shape + reach), axis=1)]
-    nearest = nearest.astype(np.int64)
     known = np.zeros(grid.shape, dtype=bool)
-    for offset in box_offsets(reach):
-        voxel = nearest + offset
-        voxel = voxel[np.all((voxel >= 0) & (voxel < shape), axis=1)]
-        known[voxel[:, 0], voxel[:, 1], voxel[:, 2]] = True
+    for flat in box_flat_indices(grid, points, reach):
+        known.flat[flat] = True
     return known
+
+
+def box_flat_indices(grid: Grid, points: np.ndarray, reach: int,
+                     skip_border: bool = False) -> list[np.ndarray]:
+    """Flat indices (with repeats, in parts) of the voxels of the (2·reach + 1)³ boxes around
+    each point's nearest voxel that lie in the grid (not on its outermost layer when
+    ``skip_border``). Boxes wholly inside (all of a whole cloud's, which is padded) are one sum
+    of flat offsets; only boxes cut by the border are clipped offset by offset."""
+    shape = np.array(grid.shape)
+    low = 1 if skip_border else 0
+    high = shape - 1 if skip_border else shape
+    nearest = nearest_voxel(grid, points)
+    nearest = nearest[np.all((nearest >= low - reach) & (nearest < high + reach), axis=1)]
+    nearest = nearest.astype(np.int64)
+    whole = np.all((nearest >= low + reach) & (nearest < high - reach), axis=1)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    offsets = box_offsets(reach)
+    parts = [((nearest[whole] @ strides)[:, None] + offsets @ strides).reshape(-1)]
+    cut = nearest[~whole]
+    if len(cut):
+        for offset in offsets:
+            voxel = cut + offset
+            voxel = voxel[np.all((voxel >= low) & (voxel < high), axis=1)]
+            parts.append(voxel @ strides)
+    return parts
 
 
 def border_mask(shape: tuple[int, ...]) -> np.ndarray:
@@ -533,7 +552,7 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
                                                           border_outside, timer)
     start = time.perf_counter()
     voxel = np.float32(grid.voxel)
-    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated.dense(),
+    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated,
                                             coarse_offset(grid, levels[1]), grid.shape, voxel,
                                             np.float32(levels[1].voxel))
     del coarse_values, coarse_evaluated
@@ -642,6 +661,12 @@ class VoxelSet:
         flat = np.asarray(flat, dtype=np.int64)
         np.bitwise_or.at(self.bits, flat >> 3, (1 << (7 - (flat & 7))).astype(np.uint8))
 
+    def indices(self) -> np.ndarray:
+        """Sorted int64 flat indices of the voxels in the set, from the nonzero bytes alone."""
+        nonzero = np.flatnonzero(self.bits)
+        byte, bit = np.nonzero(np.unpackbits(self.bits[nonzero]).reshape(-1, 8))
+        return nonzero[byte].astype(np.int64) * 8 + bit
+
     def dense(self) -> np.ndarray:
         """The boolean grid."""
         return np.unpackbits(self.bits, count=self.size).reshape(self.shape).view(bool)
@@ -650,45 +675,48 @@ class VoxelSet:
         return int(np.unpackbits(self.bits, count=self.size).sum())
 
 
-def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: np.ndarray,
+def predict_from_coarse(coarse_values: np.ndarray, coarse_evaluated: VoxelSet,
                         offset: np.ndarray, shape: tuple[int, int, int], voxel: np.float32,
-                        coarse_voxel: np.float32, slab: int = 32) -> tuple[np.ndarray, VoxelSet]:
+                        coarse_voxel: np.float32, block: int = 32) -> tuple[np.ndarray, VoxelSet]:
     """The fine level's starting values and evaluated voxels from the coarse level: every fine
     voxel takes the sign of the trilinear interpolation of the coarse values with a magnitude of
     one fine voxel, and the fine voxels on coarse samples the coarse level evaluated keep their
     values (and count as evaluated).
 
-    Computed ``slab`` (a multiple of 8) fine planes at a time, so that no interpolated full-size
-    grid is ever held: the fine level's memory is its int8 values (``quantise``; the coarse
-    values, of a voxel ``coarse_voxel``, may be either kind) and the packed bits of its
-    evaluated voxels.
+    Computed on blocks of ``block`` fine voxels per side: a block whose coarse samples all have
+    one sign takes that sign (an interpolation of values of one sign keeps it) without
+    interpolating; only blocks the coarse surface crosses are interpolated (``upsample``). So
+    no interpolated full-size grid is ever held, and most of a fine grid costs one fill: the
+    fine level's memory is its int8 values (``quantise``; the coarse values, of a voxel
+    ``coarse_voxel``, may be either kind) and the packed bits of its evaluated voxels.
     """
     values = np.empty(shape, dtype=np.int8)
-    packed = []
-    parity = offset % 2
-    for first in range(0, shape[0], slab):
-        last = min(first + slab, shape[0])
-        lattice_first = first + offset[0]  # fine index counted from coarse voxel 0
-        coarse_first = lattice_first // 2
-        coarse_last = -(-(last - 1 + offset[0]) // 2)
-        slab_offset = np.array([lattice_first - 2 * coarse_first, offset[1], offset[2]])
-        slab_shape = (last - first, shape[1], shape[2])
-        predicted = upsample(as_model_units(coarse_values[coarse_first:coarse_last + 1],
-                                            coarse_voxel), slab_offset, slab_shape)
-        slab_values = np.where(predicted < 0, -ONE_VOXEL, ONE_VOXEL).astype(np.int8)
-        slab_parity = (int(parity[0] ^ (first % 2)), int(parity[1]), int(parity[2]))
-        even = tuple(slice(p, n, 2) for p, n in zip(slab_parity, slab_shape))
-        reused = coarse_evaluated[tuple(
-            slice(start, start + len(range(p, n, 2)))
-            for start, p, n in zip(((lattice_first + slab_parity[0]) // 2,
-                                    (offset[1] + parity[1]) // 2, (offset[2] + parity[2]) // 2),
-                                   slab_parity, slab_shape))]
-        slab_values[even] = np.where(reused, quantise(predicted[even], voxel), slab_values[even])
-        values[first:last] = slab_values
-        slab_evaluated = np.zeros(slab_shape, dtype=bool)
-        slab_evaluated[even] = reused
-        packed.append(np.packbits(slab_evaluated.reshape(-1)))
-    return values, VoxelSet(shape, np.concatenate(packed))
+    coarse_inside = coarse_values < 0  # int8 codes keep the sign of the value they stand for
+    fine_shape = np.array(shape)
+    for first in np.ndindex(*[-(-n // block) for n in shape]):
+        lo = np.array(first) * block
+        hi = np.minimum(lo + block, fine_shape)
+        coarse_lo = (lo + offset) // 2
+        coarse_hi = -(-(hi - 1 + offset) // 2) + 1
+        coarse_block = tuple(slice(a, b) for a, b in zip(coarse_lo, coarse_hi))
+        fine_block = tuple(slice(a, b) for a, b in zip(lo, hi))
+        inside = coarse_inside[coarse_block]
+        if inside.all() or not inside.any():
+            values[fine_block] = -ONE_VOXEL if inside.flat[0] else ONE_VOXEL
+            continue
+        predicted = upsample(as_model_units(coarse_values[coarse_block], coarse_voxel),
+                             lo + offset - 2 * coarse_lo, tuple(hi - lo))
+        values[fine_block] = np.where(predicted < 0, -ONE_VOXEL, ONE_VOXEL)
+    # coarse voxel c is fine voxel 2·c − offset: the coarse level's evaluated values carry over
+    coarse_index = coarse_evaluated.indices()
+    fine_ijk = 2 * np.stack(np.unravel_index(coarse_index, coarse_values.shape), axis=1) - offset
+    kept = np.all((fine_ijk >= 0) & (fine_ijk < fine_shape), axis=1)
+    fine_index = np.ravel_multi_index(tuple(fine_ijk[kept].T), shape)
+    values.flat[fine_index] = quantise(
+        as_model_units(coarse_values.reshape(-1)[coarse_index[kept]], coarse_voxel), voxel)
+    evaluated = VoxelSet(shape)
+    evaluated.add(fine_index)
+    return values, evaluated
 
 
 def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
@@ -696,18 +724,10 @@ def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
     """Sorted flat indices of ``near_voxels`` (each point's nearest voxel dilated by a
     (2·reach + 1)³ box), without the grid's outermost layer when ``skip_border``: the same set
     as the boolean grid, at the cost of the points instead of the grid."""
-    shape = np.array(grid.shape)
-    low = 1 if skip_border else 0
-    high = shape - 1 if skip_border else shape
-    nearest = nearest_voxel(grid, points)
-    nearest = nearest[np.all((nearest >= low - reach) & (nearest < high + reach), axis=1)]
-    nearest = np.unique(nearest.astype(np.int64), axis=0)
-    found = []
-    for offset in box_offsets(reach):
-        voxel = nearest + offset
-        voxel = voxel[np.all((voxel >= low) & (voxel < high), axis=1)]
-        found.append(np.ravel_multi_index(tuple(voxel.T), grid.shape))
-    return np.unique(np.concatenate(found))
+    near = VoxelSet(grid.shape)  # a set of packed bits: 5x faster than np.unique at 128 and 512
+    for flat in box_flat_indices(grid, points, reach, skip_border):
+        near.add(flat)
+    return near.indices()
 
 
 def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
@@ -782,14 +802,32 @@ def point_coverage(grid: Grid, values: np.ndarray, points: np.ndarray, level: fl
     if not len(nearest):
         return 0.0
     offsets = box_offsets(reach)
+    # boxes wholly inside the grid (always, for a whole cloud's padded grid) are flat offsets
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    whole_boxes = bool(np.all(nearest >= reach) and np.all(nearest < shape - reach))
+    flat_values = values.reshape(-1)
     covered = 0
     for first in range(0, len(nearest), chunk):
-        box = np.clip(nearest[first:first + chunk, None, :] + offsets, 0, shape - 1)
-        flat = np.ravel_multi_index(tuple(np.moveaxis(box, -1, 0)), grid.shape)
-        box_values = as_model_units(values.reshape(-1)[flat], grid.voxel) - np.float32(level)
-        covered += int(np.count_nonzero((box_values < 0).any(axis=1) &
-                                        (box_values >= 0).any(axis=1)))
+        part = nearest[first:first + chunk]
+        if whole_boxes:
+            flat = (part @ strides)[:, None] + offsets @ strides
+        else:
+            box = np.clip(part[:, None, :] + offsets, 0, shape - 1)
+            flat = np.ravel_multi_index(tuple(np.moveaxis(box, -1, 0)), grid.shape)
+        below = is_below(flat_values[flat], level, grid.voxel)
+        covered += int(np.count_nonzero(below.any(axis=1) & ~below.all(axis=1)))
     return covered / len(nearest)
+
+
+def is_below(values: np.ndarray, level: float, voxel: float) -> np.ndarray:
+    """Boolean: whether ``values`` (float32 model units, or ``quantise``d int8 codes of a grid
+    of ``voxel``) lie below ``level`` (model units). For codes, one comparison with the first
+    code at or above the level (the codes' values rise with the code), not a float copy."""
+    if values.dtype != np.int8:
+        return values < np.float32(level)
+    code_values = QUANTISED_SHARES * np.float32(QUANTISED_RANGE * voxel)
+    first_not_below = int(np.searchsorted(code_values, np.float32(level), side="left")) - 128
+    return values.astype(np.int16) < first_not_below
 
 
 def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,

@@ -29,6 +29,11 @@ def sphere_encoding(engine, sphere) -> Encoding:
 
 
 @pytest.fixture(scope="module")
+def fp32_engine() -> Engine:
+    return Engine(threads=2, decoder_precision="fp32")
+
+
+@pytest.fixture(scope="module")
 def sphere_mesh_32(engine, sphere_encoding):
     return engine.mesh(sphere_encoding, 32)
 
@@ -61,9 +66,12 @@ def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, r
     "sphere",
     pytest.param("torus", marks=pytest.mark.xfail(strict=True, reason=KNOWN_DEFECT)),
     pytest.param("holed_box", marks=pytest.mark.xfail(strict=True, reason=KNOWN_DEFECT))])
-def test_synthetic_shapes_keep_their_topology(engine, shape_name, request):
+def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
+    """On the checkpoint's own arithmetic: int8's activation scales are per decoder run, so a
+    borderline handle can come and go with how the queries fall into batches (torus: Euler
+    -4, -2 or 0 at batch sizes 4096, 512 and 1024 with the 160k model; fp32: -2 at all)."""
     shape = request.getfixturevalue(shape_name)
-    mesh = engine.mesh(engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
+    mesh = fp32_engine.mesh(fp32_engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives
 
 
@@ -323,6 +331,19 @@ def test_chunked_encoding_equals_one_chunk(engine, sphere, monkeypatch):
                     chunked.point_features + chunked.cell_features + chunked.cell_projections):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     assert len(whole.cell_features[-1]) - 1 == np.count_nonzero(whole.cell_rows[-1]) > 1
+
+
+def test_batches_decoded_side_by_side_equal_one_worker(engine, sphere_encoding):
+    """Decoder batches run in parallel, each on one thread: every query's value is the one a
+    single worker gives, in its own place (the queries span several batches and a ragged last)."""
+    serial = Engine(threads=1)
+    assert serial.workers == 1 and engine.workers == 2
+    count = 3 * engine_module.DECODE_BATCH + 77
+    queries = np.random.default_rng(5).uniform(-0.6, 0.6, (count, 3))
+    parallel_sdf = engine.sdf(sphere_encoding, queries)
+    np.testing.assert_array_equal(parallel_sdf, serial.sdf(sphere_encoding, queries))
+    radius = np.linalg.norm(queries, axis=1)  # the unit sphere's radius is 0.5
+    assert (parallel_sdf[radius < 0.4] < 0).all() and (parallel_sdf[radius > 0.6] > 0).all()
 
 
 @pytest.fixture

@@ -83,7 +83,7 @@ def test_decoder_algebra_is_exact_in_torch(model):
 
 
 def test_cell_max_outside_the_graph_equals_the_models(model):
-    """``CellMaxima`` (sort + reduceat, chunk by chunk) equals training's scatter max."""
+    """``CellMaxima`` (sort + a max per cell, chunk by chunk) equals training's scatter max."""
     rng = np.random.default_rng(2)
     points = rng.uniform(-0.9, 0.9, (3000, 3)).astype(np.float32)
     features = np.maximum(rng.normal(size=(3000, 16)), 0).astype(np.float32)

@@ -361,6 +361,22 @@ def test_voxel_set_holds_what_a_boolean_grid_does():
     mask.reshape(-1)[flat] = True
     np.testing.assert_array_equal(voxels.dense(), mask)
     assert voxels.sum() == mask.sum()
+    np.testing.assert_array_equal(voxels.indices(), np.flatnonzero(mask))
+    assert meshing.VoxelSet((2, 3, 4)).indices().size == 0
+
+
+@pytest.mark.parametrize("skip_border", [False, True])
+@pytest.mark.parametrize("reach", [1, 2])
+def test_near_voxel_index_is_the_band_of_near_voxels(skip_border, reach):
+    """The sorted flat indices equal the boolean band, with points outside the grid too."""
+    grid = meshing.Grid(origin=np.zeros(3), voxel=0.1, shape=(12, 9, 15))
+    points = np.random.default_rng(4).uniform(-0.3, 1.6, (300, 3))
+    band = meshing.near_voxels(grid, points, reach=reach)
+    if skip_border:
+        band &= ~meshing.border_mask(grid.shape)
+    index = meshing.near_voxel_index(grid, points, reach=reach, skip_border=skip_border)
+    np.testing.assert_array_equal(index, np.flatnonzero(band))
+    assert 0 < len(index) < grid.size
 
 
 def test_quantised_values_keep_their_sign_and_are_finest_at_the_surface():
@@ -419,3 +435,14 @@ def test_meshing_takes_a_level_that_covers_the_points_when_zero_misses_them():
     on_sphere = 0.4 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
     assert meshing.point_coverage(grid, sphere, on_sphere, 0.0) == 1.0
     assert meshing.covering_level(grid, sphere, on_sphere) == 0.0
+
+
+@pytest.mark.parametrize("level_voxels", [0.0, 0.5, 1.0, -0.7, 2.5])
+def test_is_below_on_int8_codes_agrees_with_their_model_units(level_voxels):
+    voxel = 0.014
+    codes = np.arange(-128, 128).astype(np.int8)
+    level = np.float32(level_voxels * voxel)
+    np.testing.assert_array_equal(meshing.is_below(codes, level, voxel),
+                                  meshing.as_model_units(codes, voxel) < level)
+    floats = meshing.as_model_units(codes, voxel)
+    np.testing.assert_array_equal(meshing.is_below(floats, level, voxel), floats < level)
