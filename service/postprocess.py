@@ -38,19 +38,14 @@ class PostProcess:
         faces = np.asarray(faces, np.int64)
         if len(faces) == 0:
             return vertices, faces
-        adjacency = vertex_adjacency(faces, len(vertices))
         if self.min_component_share > 0:
-            kept_vertices, faces = drop_small_components(vertices, faces,
-                                                         self.min_component_share, adjacency)
-            if len(kept_vertices) != len(vertices):   # pieces dropped: the graph changed
-                adjacency = vertex_adjacency(faces, len(kept_vertices))
-            vertices = kept_vertices
+            vertices, faces = drop_small_components(vertices, faces, self.min_component_share)
         if self.taubin_iterations > 0:
             mesh = trimesh.Trimesh(vertices, faces, process=False)
             trimesh.smoothing.filter_taubin(
                 mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
                 iterations=self.taubin_iterations,
-                laplacian_operator=umbrella_operator(adjacency))
+                laplacian_operator=umbrella_operator(vertex_adjacency(faces, len(vertices))))
             vertices = np.asarray(mesh.vertices, np.float64)
         return vertices, faces
 
@@ -79,20 +74,27 @@ def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
     return (sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency.astype(np.float64)).tocsr()
 
 
-def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float,
-                          adjacency: sparse.csr_matrix | None = None
+def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float
                           ) -> tuple[np.ndarray, np.ndarray]:
     """The mesh without the connected components whose area is below ``min_share`` of the
     largest component's area; unused vertices are removed, face order and winding are kept.
 
-    Components connect through shared vertices (scipy's ``connected_components``): on marching
-    cubes output, whose vertices each sit on one grid edge, that is the same as through edges.
-    ``adjacency`` is ``vertex_adjacency`` of the mesh, when the caller has it already.
+    Components connect through shared vertices (scipy's ``connected_components`` on the
+    directed graph of the faces' half-edges, taken as undirected: half the entries of
+    ``vertex_adjacency``): on marching cubes output, whose vertices each sit on one grid edge,
+    that is the same as through edges. Areas are summed only when there are several components.
     """
-    if adjacency is None:
-        adjacency = vertex_adjacency(faces, len(vertices))
-    _, labels = csgraph.connected_components(adjacency, directed=False)
+    faces32 = faces.astype(np.int32)
+    half_edges = sparse.csr_matrix(
+        (np.ones(faces32.size, np.int8), (faces32.reshape(-1),
+                                          np.roll(faces32, -1, axis=1).reshape(-1))),
+        shape=(len(vertices), len(vertices)))
+    del faces32
+    _, labels = csgraph.connected_components(half_edges, directed=True, connection="weak")
+    del half_edges
     face_label = labels[faces[:, 0]]
+    if len(np.unique(face_label)) < 2:
+        return vertices, faces
     first = vertices[faces[:, 0]]
     face_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - first,
                                               vertices[faces[:, 2]] - first), axis=1)
