@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="keep the raw marching-cubes mesh: no Taubin smoothing, tiny "
                           "disconnected pieces kept")
     rec.add_argument("--threads", type=int, default=None,
-                     help="onnxruntime threads (default: all cores)")
+                     help="encoder chunks and decoder batches run side by side, one thread "
+                          "each (default: all cores)")
     rec.add_argument("--precision", choices=sorted(DECODER_GRAPHS),
                      default=DEFAULT_DECODER_PRECISION,
                      help="decoder graph: fp32 or int8 (faster, within the benchmark's tolerance)")

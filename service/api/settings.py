@@ -22,7 +22,8 @@ class Settings(BaseSettings):
         None, description="Folder with encoder.onnx, decoder.onnx and model.json; "
                           "None: the graphs shipped in the package.")
     threads: int | None = Field(
-        None, ge=1, description="onnxruntime intra-op threads per engine call; None: all cores.")
+        None, ge=1, description="encoder chunks and decoder batches run side by side per engine "
+        "call, one thread each; None: all cores.")
     decoder_precision: Literal["fp32", "int8"] = Field(
         DEFAULT_DECODER_PRECISION,
         description="Decoder graph: fp32, or int8 (faster; see bench/NOTES.md).")
