@@ -1,13 +1,16 @@
 """Training-step speed: the first model's step against today's, in one run.
 
-    python -m bench.train_speed --steps 6 [--compile]
+    python -m bench.train_speed --steps 6 [--compile] [--processes 2]
 
 Every step trains the same network (same initial weights) on the same synthetic batch (B clouds
 of P points on random spheres, Q queries, in-cell kNN from ``service.features``); the variants
 alternate so that load on the machine hits them alike. *reference*: ``training/model.py`` as of
 commit ``REFERENCE_COMMIT`` (read with git), eager, Adam: the step the first model was trained
 with. *current*: today's ``training.model``, eager, fused Adam: ``training.train``'s step.
-*compiled* (``--compile``): the current step under ``torch.compile``. All in bf16 autocast.
+*compiled* (``--compile``): the current step under ``torch.compile``. *current ×N processes*
+(``--processes N``): the current step data-parallel as ``training.train --processes N`` runs
+it (``training.parallel``: N single-threaded processes on B/N clouds each, gradients averaged),
+timed after the others in the same run. All in bf16 autocast.
 Warm-up steps (and compilation) are not timed. Prints a table, writes
 ``bench/results/train_speed.json``.
 """
@@ -18,6 +21,7 @@ import json
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 import types
 from pathlib import Path
@@ -27,6 +31,7 @@ import torch
 
 from bench.testsets import RESULTS
 from service.features import InCellKNN
+from training import parallel
 from training.model import SurfR, surfr_loss
 
 
@@ -64,7 +69,8 @@ def reference_model_class(commit: str = REFERENCE_COMMIT) -> type:
     return module.SurfR
 
 
-def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0):
+def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0,
+              data_parallel: bool = False):
     torch.manual_seed(seed)
     model = model_class()  # same seed, same construction order: the same initial weights
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=fused)
@@ -76,9 +82,41 @@ def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0):
         loss, _ = surfr_loss(model, sign_logit.float(), magnitude.float(), sdf)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if data_parallel:
+            parallel.average_gradients(model)
         optimizer.step()
         return float(loss)
     return step
+
+
+def _data_parallel_steps(rank: int, processes: int, args: argparse.Namespace,
+                         rendezvous: Path, out: Path) -> None:
+    """One process of the data-parallel timing: its share of the batch, one thread; rank 0
+    writes the step times."""
+    parallel.start(rank, processes, rendezvous)
+    torch.set_num_threads(1)
+    batch = synthetic_batch(args.batch // processes, args.points, args.queries, seed=rank)
+    step = make_step(SurfR, fused=True, compiled=False, data_parallel=True)
+    step(*batch)
+    step(*batch)
+    times = []
+    for _ in range(args.steps):
+        start = time.perf_counter()
+        step(*batch)
+        times.append(time.perf_counter() - start)
+    if rank == 0:
+        out.write_text(json.dumps(times))
+    parallel.stop()
+
+
+def time_data_parallel(args: argparse.Namespace) -> list[float]:
+    """Step times of the current step in ``args.processes`` data-parallel processes."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "times.json"
+        torch.multiprocessing.spawn(_data_parallel_steps, nprocs=args.processes,
+                                    args=(args.processes, args, Path(folder) / "rendezvous",
+                                          out))
+        return json.loads(out.read_text())
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -89,6 +127,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--queries", type=int, default=1000)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
+    parser.add_argument("--processes", type=int, default=0,
+                        help="also time the current step data-parallel in this many processes")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     batch = synthetic_batch(args.batch, args.points, args.queries)
@@ -108,14 +148,19 @@ def main(argv: list[str] | None = None) -> None:
             start = time.perf_counter()
             step(*batch)
             times[name].append(time.perf_counter() - start)
+    if args.processes > 1:
+        name = f"current x{args.processes} processes"
+        times[name] = time_data_parallel(args)
+        compile_s[name] = None  # in the children, not timed
     result = {"batch": args.batch, "points": args.points, "queries": args.queries,
               "threads": args.threads, "warmup_s": compile_s, "steps": {}}
-    print(f"{'step':<10} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
+    print(f"{'step':<22} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
     for name, values in times.items():
         median = statistics.median(values)
         result["steps"][name] = {"median_s": median, "samples_per_s": args.batch / median,
                                  "times_s": values}
-        print(f"{name:<10} {median:9.3f} {args.batch / median:10.1f} {compile_s[name]:10.1f}")
+        warmup = "-" if compile_s[name] is None else f"{compile_s[name]:.1f}"
+        print(f"{name:<22} {median:9.3f} {args.batch / median:10.1f} {warmup:>10}")
     reference = statistics.median(times["reference"])
     result["speedup"] = {name: reference / statistics.median(values)
                          for name, values in times.items() if name != "reference"}

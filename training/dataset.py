@@ -78,12 +78,15 @@ class ShardSet:
         return sum(len(g["points"]) for g in self.groups.values())
 
     def sample_batch(self, rng: np.random.Generator, batch_size: int,
-                     augment: bool = True) -> Batch:
+                     augment: bool = True, count_rng: np.random.Generator | None = None) -> Batch:
         """``batch_size`` random samples of one point count (chosen in proportion to how many
-        samples have it), each under a random cube symmetry when ``augment``."""
+        samples have it, with ``count_rng`` when given: data-parallel processes share it, so
+        their batches have the same point count and their steps take alike), each under a
+        random cube symmetry when ``augment``."""
         counts = sorted(self.groups)
         sizes = np.array([len(self.groups[c]["points"]) for c in counts], dtype=np.float64)
-        group = self.groups[counts[int(rng.choice(len(counts), p=sizes / sizes.sum()))]]
+        chooser = rng if count_rng is None else count_rng
+        group = self.groups[counts[int(chooser.choice(len(counts), p=sizes / sizes.sum()))]]
         index = np.sort(rng.choice(len(group["points"]), batch_size,
                                    replace=len(group["points"]) < batch_size))
         arrays = {key: group[key][index] for key in ARRAYS}

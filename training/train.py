@@ -19,6 +19,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from training import parallel
 from training.dataset import Batch, ShardSet
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss
 from training.samples import DEFAULT_VAL_MESHES
@@ -52,6 +54,7 @@ class TrainConfig:
     compile: bool = False             # torch.compile (inductor); dynamic shapes gave NaN losses (bench/NOTES.md)
     augment: bool = True              # random cube symmetries (training.dataset)
     threads: int = 2
+    processes: int = 2                # data-parallel processes (training.parallel), threads split
     seed: int = 0
     val_every_s: float = 600.0
     refresh_every_s: float = 120.0    # pick up shards that generation wrote meanwhile
@@ -100,10 +103,15 @@ def save_checkpoint(path: Path, model: SurfR, optimizer, state: dict, cfg: Train
 
 
 class Prefetcher:
-    """Assembles batches in a thread so the step never waits for numpy indexing."""
+    """Assembles batches in a thread so the step never waits for numpy indexing.
 
-    def __init__(self, data: ShardSet, rng: np.random.Generator, cfg: TrainConfig):
-        self.data, self.rng, self.cfg = data, rng, cfg
+    ``batch_size`` samples per batch (a process's share of the global batch); ``count_rng``
+    (shared by the data-parallel processes) picks each batch's point count."""
+
+    def __init__(self, data: ShardSet, rng: np.random.Generator, batch_size: int,
+                 augment: bool, count_rng: np.random.Generator | None = None):
+        self.data, self.rng, self.count_rng = data, rng, count_rng
+        self.batch_size, self.augment = batch_size, augment
         self.queue: queue.Queue[Batch] = queue.Queue(maxsize=3)
         self.lock = threading.Lock()
         threading.Thread(target=self._run, daemon=True).start()
@@ -111,7 +119,8 @@ class Prefetcher:
     def _run(self) -> None:
         while True:
             with self.lock:
-                batch = self.data.sample_batch(self.rng, self.cfg.batch_size, self.cfg.augment)
+                batch = self.data.sample_batch(self.rng, self.batch_size, self.augment,
+                                               self.count_rng)
             self.queue.put(batch)
 
     def next(self) -> Batch:
@@ -155,29 +164,56 @@ def build_model(cfg: TrainConfig, ckpt_path: Path):
 
 
 def train(cfg: TrainConfig) -> None:
-    torch.set_num_threads(cfg.threads)
+    """Train in this process, or in ``cfg.processes`` data-parallel ones (``training.parallel``:
+    each takes an equal share of every batch on ``threads // processes`` threads; rank 0
+    validates, logs and saves)."""
+    if cfg.processes <= 1:
+        train_process(0, cfg)
+        return
+    if cfg.batch_size % cfg.processes:
+        raise ValueError(f"batch size {cfg.batch_size} does not split over {cfg.processes} "
+                         "processes")
+    rendezvous = Path(cfg.out) / ".rendezvous"
+    rendezvous.parent.mkdir(parents=True, exist_ok=True)
+    rendezvous.unlink(missing_ok=True)
+    torch.multiprocessing.spawn(train_process, args=(cfg,), nprocs=cfg.processes, join=True)
+
+
+def train_process(rank: int, cfg: TrainConfig) -> None:
+    """One training process: the whole run when ``cfg.processes`` is 1, else rank ``rank``."""
+    parallel_run = cfg.processes > 1
+    lead = rank == 0
+    if parallel_run:
+        logging.basicConfig(level=logging.INFO if lead else logging.WARNING,
+                            format="%(asctime)s %(name)s %(message)s")
+        parallel.start(rank, cfg.processes, Path(cfg.out) / ".rendezvous")
+    torch.set_num_threads(max(1, cfg.threads // cfg.processes))
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = out / "checkpoint.pt", out / "train_log.jsonl"
     model, optimizer, state = build_model(cfg, ckpt_path)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    if parallel_run:
+        parallel.broadcast_parameters(model)
     data = ShardSet([Path(p) for p in cfg.data.split(",")])
-    val = build_validation(Path(cfg.val_meshes))
-    log.info("%d training samples (point counts %s), %d validation clouds, %d parameters",
-             len(data), sorted(data.groups), len(val), sum(p.numel() for p in model.parameters()))
+    if lead:
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        val = build_validation(Path(cfg.val_meshes))
+        log.info("%d training samples (point counts %s), %d validation clouds, %d parameters, "
+                 "%d process(es)", len(data), sorted(data.groups), len(val),
+                 sum(p.numel() for p in model.parameters()), cfg.processes)
     forward = torch.compile(model, dynamic=True) if cfg.compile else model
-    batches = Prefetcher(data, np.random.default_rng([cfg.seed, state["steps"]]), cfg)
+    share = cfg.batch_size // cfg.processes
+    batches = Prefetcher(data, np.random.default_rng([cfg.seed, state["steps"], rank]), share,
+                         cfg.augment, np.random.default_rng([cfg.seed, state["steps"], 1 << 20])
+                         if parallel_run else None)
     budget_s = cfg.minutes * 60.0
     last_val = last_refresh = time.monotonic()
     running: list[dict[str, float]] = []
-    bar = tqdm(total=int(budget_s), initial=int(state["elapsed_s"]), unit="s", desc="training")
-    with log_path.open("a") as log_file:
+    bar = tqdm(total=int(budget_s), initial=int(state["elapsed_s"]), unit="s", desc="training",
+               disable=not lead)
+    with (log_path.open("a") if lead else open(os.devnull, "w")) as log_file:
         while state["elapsed_s"] < budget_s:
-            if time.monotonic() - last_refresh > cfg.refresh_every_s:
-                last_refresh = time.monotonic()
-                if batches.refresh():
-                    log.info("now %d training samples", len(data))
             b = batches.next()
             t0 = time.monotonic()
             lr = learning_rate(cfg, state["elapsed_s"], state["steps"])
@@ -189,8 +225,16 @@ def train(cfg: TrainConfig) -> None:
                                      weights=cfg.loss)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if parallel_run:
+                parallel.average_gradients(model)
             optimizer.step()
             dt = time.monotonic() - t0
+            validate_now = (state["elapsed_s"] + dt >= budget_s
+                            or time.monotonic() - last_val > cfg.val_every_s)
+            refresh_now = time.monotonic() - last_refresh > cfg.refresh_every_s
+            if parallel_run:  # every process follows rank 0's clock and decisions
+                dt, validate_now, refresh_now = parallel.rank_zero_says(dt, validate_now,
+                                                                        refresh_now)
             state["elapsed_s"] += dt
             state["steps"] += 1
             state["samples_seen"] += cfg.batch_size
@@ -207,10 +251,12 @@ def train(cfg: TrainConfig) -> None:
                 log_file.write(json.dumps(row) + "\n")
                 log_file.flush()
                 running = []
-            done = state["elapsed_s"] >= budget_s
-            if done or time.monotonic() - last_val > cfg.val_every_s:
+            if refresh_now:
+                last_refresh = time.monotonic()
+                if batches.refresh() and lead:
+                    log.info("now %d training samples", len(data))
+            if validate_now and lead:
                 figures = validate(model, val)
-                last_val = time.monotonic()
                 log_file.write(json.dumps({"samples_seen": state["samples_seen"],
                                            "elapsed_s": round(state["elapsed_s"], 1),
                                            **figures}) + "\n")
@@ -223,14 +269,18 @@ def train(cfg: TrainConfig) -> None:
                     save_checkpoint(out / "best.pt", model, optimizer, state, cfg)
                 save_checkpoint(ckpt_path, model, optimizer, state, cfg)
                 plot_curves(log_path, out / "training_curves.png")
+            if validate_now:
+                last_val = time.monotonic()
     bar.close()
+    if parallel_run:
+        parallel.stop()
 
 
 def main(argv: list[str] | None = None) -> None:
     defaults = TrainConfig()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for name in ("data", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
-                 "min_lr", "warmup_steps", "threads", "seed", "val_every_s"):
+                 "min_lr", "warmup_steps", "threads", "processes", "seed", "val_every_s"):
         value = getattr(defaults, name)
         parser.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     parser.add_argument("--no-bf16", action="store_true", help="train in float32")

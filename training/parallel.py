@@ -1,0 +1,58 @@
+"""Data-parallel training on the CPU: N processes of one thread each, gradients averaged.
+
+A training step on 2 cores spends half its time in memory-bound elementwise work (BatchNorm,
+ReLU, dtype copies) that torch spreads poorly over threads; two single-threaded processes on half
+the batch each do more samples per second than one process on both cores (bench/NOTES.md,
+session 4). Every process holds the same weights: they start from rank 0's, and each step
+averages the gradients (one all-reduce of one flat buffer, gloo), so the identical optimizer
+steps keep them identical.
+"""
+from __future__ import annotations
+
+import datetime
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+GROUP_TIMEOUT = datetime.timedelta(hours=2)
+"""How long a process waits at a collective: rank 0 validates and saves checkpoints while the
+others wait at the next step's all-reduce."""
+
+
+def start(rank: int, processes: int, rendezvous: Path) -> None:
+    """Join the group of ``processes`` through the file ``rendezvous`` (removed beforehand by
+    the parent; every process of one run must name the same file)."""
+    dist.init_process_group("gloo", init_method=f"file://{rendezvous.resolve()}", rank=rank,
+                            world_size=processes, timeout=GROUP_TIMEOUT)
+
+
+def stop() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def broadcast_parameters(model: torch.nn.Module) -> None:
+    """Every process takes rank 0's parameters and buffers."""
+    for tensor in list(model.parameters()) + list(model.buffers()):
+        dist.broadcast(tensor.data, src=0)
+
+
+def average_gradients(model: torch.nn.Module) -> None:
+    """Replace each parameter's gradient by its mean over the processes."""
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
+
+
+def rank_zero_says(*values: float) -> list[float]:
+    """``values`` as rank 0 has them, on every process (decisions every rank must share: the
+    schedule's clock, when to validate, when to stop)."""
+    tensor = torch.tensor(values, dtype=torch.float64)
+    dist.broadcast(tensor, src=0)
+    return tensor.tolist()
