@@ -21,7 +21,7 @@ import onnxruntime as ort
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
 from service import contract
 from service.artifacts import DECODER_GRAPHS, load_artifacts
-from service.engine import Engine
+from service.engine import Engine, cloud_feed
 from service.features import InCellKNN
 
 
@@ -50,12 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     queries = (encoding.points[rng.integers(0, len(encoding.points), args.queries)]
                + rng.normal(0, 0.01, (args.queries, 3))).astype(np.float32)
     neighbours = InCellKNN(encoding.points, k=engine.k, scales=engine.scales).query(queries)
-    shared = {contract.POINTS: encoding.points}
-    for i, s in enumerate(engine.scales):
-        shared[contract.point_features(s)] = encoding.point_features[i]
-        shared[contract.cell_rows(s)] = encoding.cell_rows[i]
-        shared[contract.cell_features(s)] = encoding.cell_features[i]
-        shared[contract.cell_projections(s)] = encoding.cell_projections[i]
+    shared = cloud_feed(encoding, engine.scales)
 
     def feeds(batch: int) -> list[dict[str, np.ndarray]]:
         out = []

@@ -332,12 +332,7 @@ class Engine:
         """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches run side by
         side (``workers``); adds the wall seconds of kNN and decoding to ``timer``, split
         between the two stages in proportion to the time the workers spent on each."""
-        feed = {contract.POINTS: encoding.points}
-        for i, s in enumerate(self.scales):
-            feed[contract.point_features(s)] = encoding.point_features[i]
-            feed[contract.cell_rows(s)] = encoding.cell_rows[i]
-            feed[contract.cell_features(s)] = encoding.cell_features[i]
-            feed[contract.cell_projections(s)] = encoding.cell_projections[i]
+        feed = cloud_feed(encoding, self.scales)
         index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)
 
@@ -375,6 +370,17 @@ class Engine:
                              f"engine runs {self.model_version}: encode the cloud again")
         if len(encoding.point_features) != len(self.scales):
             raise InputError("the encoding does not match the model's scales: encode again")
+
+
+def cloud_feed(encoding: Encoding, scales: tuple[int, ...]) -> dict[str, np.ndarray]:
+    """The decoder graph's inputs that depend on the cloud alone (every batch shares them)."""
+    feed = {contract.POINTS: encoding.points}
+    for i, s in enumerate(scales):
+        feed[contract.point_features(s)] = encoding.point_features[i]
+        feed[contract.cell_rows(s)] = encoding.cell_rows[i]
+        feed[contract.cell_features(s)] = encoding.cell_features[i]
+        feed[contract.cell_projections(s)] = encoding.cell_projections[i]
+    return feed
 
 
 class _LazyKNN:
