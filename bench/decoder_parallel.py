@@ -21,16 +21,12 @@ import onnxruntime as ort
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
 from service import contract
 from service.artifacts import DECODER_GRAPHS, load_artifacts
-from service.engine import Engine, cloud_feed
+from service.engine import Engine, cloud_feed, session_options
 from service.features import InCellKNN
 
 
 def session(graph: bytes, threads: int) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
-    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    options.log_severity_level = 3
-    return ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(graph, session_options(threads), providers=["CPUExecutionProvider"])
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -145,25 +145,11 @@ class Engine:
         self.k: int = model.k
         self.decoder_id = f"{self.model_version}/{decoder_precision}"
         """Names the decoder in the value cache: values of another model or precision differ."""
-        self.threads = threads
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads or 0
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        options.log_severity_level = 3  # the encoder's harmless shape-inference warning
-        # Idle pool threads sleep instead of spinning: with the cores shared (training, other
-        # requests) spinning threads take time from working ones; measured 10–18 % faster decoding
-        # on the loaded 2-core machine (bench/NOTES.md, speed log 2).
-        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        per_worker = ort.SessionOptions()  # the encoder and decoder: parallel across chunks
-        for name in ("inter_op_num_threads", "execution_mode", "graph_optimization_level",
-                     "log_severity_level"):
-            setattr(per_worker, name, getattr(options, name))
-        per_worker.intra_op_num_threads = 1
+        per_worker = session_options(1)  # the encoder and decoder: parallel across chunks
+        options = session_options(threads or 0)
         sessions = {}
         try:
             for role, graph, role_options in (("encoder", "encoder", per_worker),
@@ -370,6 +356,21 @@ class Engine:
                              f"engine runs {self.model_version}: encode the cloud again")
         if len(encoding.point_features) != len(self.scales):
             raise InputError("the encoding does not match the model's scales: encode again")
+
+
+def session_options(intra_op_threads: int) -> ort.SessionOptions:
+    """onnxruntime options of the engine's sessions, with ``intra_op_threads`` (0: all cores)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = intra_op_threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3  # the encoder's harmless shape-inference warning
+    # Idle pool threads sleep instead of spinning: with the cores shared (training, other
+    # requests) spinning threads take time from working ones; measured 10–18 % faster decoding
+    # on the loaded 2-core machine (bench/NOTES.md, speed log 2).
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return options
 
 
 def cloud_feed(encoding: Encoding, scales: tuple[int, ...]) -> dict[str, np.ndarray]:

@@ -825,7 +825,7 @@ def is_below(values: np.ndarray, level: float, voxel: float) -> np.ndarray:
     code at or above the level (the codes' values rise with the code), not a float copy."""
     if values.dtype != np.int8:
         return values < np.float32(level)
-    code_values = QUANTISED_SHARES * np.float32(QUANTISED_RANGE * voxel)
+    code_values = as_model_units(_STEPS.astype(np.int8), voxel)  # rising with the code
     first_not_below = int(np.searchsorted(code_values, np.float32(level), side="left")) - 128
     return values.astype(np.int16) < first_not_below
 

@@ -56,15 +56,19 @@ def vertex_adjacency(faces: np.ndarray, num_vertices: int) -> sparse.csr_matrix:
     Built straight from the face array (int32 pairs), because trimesh's cached edge and
     face-adjacency arrays cost ~400 MB on the 1M-face meshes of resolution 512 (bench/NOTES.md).
     """
-    faces = faces.astype(np.int32)
-    tails = faces.reshape(-1)                              # edges 0→1, 1→2, 2→0 and reversed
-    heads = np.roll(faces, -1, axis=1).reshape(-1)
+    tails, heads = half_edges(faces)                       # and each reversed
     adjacency = sparse.csr_matrix(
         (np.ones(2 * len(tails), np.float32),
          (np.concatenate([tails, heads]), np.concatenate([heads, tails]))),
         shape=(num_vertices, num_vertices))
     adjacency.data[:] = 1.0                                # interior edges were counted twice
     return adjacency
+
+
+def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int32 tails and heads [3F] of the faces' directed edges 0→1, 1→2, 2→0."""
+    faces = faces.astype(np.int32)
+    return faces.reshape(-1), np.roll(faces, -1, axis=1).reshape(-1)
 
 
 def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
@@ -84,16 +88,14 @@ def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: fl
     ``vertex_adjacency``): on marching cubes output, whose vertices each sit on one grid edge,
     that is the same as through edges. Areas are summed only when there are several components.
     """
-    faces32 = faces.astype(np.int32)
-    half_edges = sparse.csr_matrix(
-        (np.ones(faces32.size, np.int8), (faces32.reshape(-1),
-                                          np.roll(faces32, -1, axis=1).reshape(-1))),
-        shape=(len(vertices), len(vertices)))
-    del faces32
-    _, labels = csgraph.connected_components(half_edges, directed=True, connection="weak")
-    del half_edges
+    tails, heads = half_edges(faces)
+    graph = sparse.csr_matrix((np.ones(len(tails), np.int8), (tails, heads)),
+                              shape=(len(vertices), len(vertices)))
+    del tails, heads
+    _, labels = csgraph.connected_components(graph, directed=True, connection="weak")
+    del graph
     face_label = labels[faces[:, 0]]
-    if len(np.unique(face_label)) < 2:
+    if face_label.min() == face_label.max():
         return vertices, faces
     first = vertices[faces[:, 0]]
     face_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - first,
