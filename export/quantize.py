@@ -16,6 +16,7 @@ import json
 import logging
 import tempfile
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import onnx
@@ -33,6 +34,13 @@ INT8_GRAPH = "decoder_int8"
 
 FLOAT_MIN_OUTPUTS = 8
 """Layers with fewer output features than this stay float32 (the head's 64 → 2 output layer)."""
+
+FLOAT_LAYERS: tuple[str, ...] = ("/rest/Gemm/MatMul", "/rest_1/Gemm/MatMul",
+                                 "/rest_2/Gemm/MatMul", "/head/head.6/Gemm/MatMul")
+"""MatMuls that stay float32 by measurement (``bench.int8_layers``): the three token projections
+(their inputs mix cell-local coordinates with features, which one per-tensor uint8 range cannot
+hold: they cause 6 in 7 of int8's sign flips near the surface) and the head's 128 → 64 layer
+(half the remaining |ΔSDF|); about a tenth of the decoder's FLOPs."""
 
 
 def gemm_to_matmul_add(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -80,14 +88,20 @@ def small_matmuls(model: onnx.ModelProto) -> list[str]:
             and initializers[node.input[1]].dims[-1] < FLOAT_MIN_OUTPUTS]
 
 
-def quantize_decoder(decoder: Path, out: Path) -> Path:
-    """Write the int8 decoder of the float32 graph ``decoder`` to ``out`` and return ``out``."""
+def quantize_decoder(decoder: Path, out: Path,
+                     keep_float: Sequence[str] = FLOAT_LAYERS) -> Path:
+    """Write the int8 decoder of the float32 graph ``decoder`` to ``out`` and return ``out``;
+    the MatMul nodes named in ``keep_float`` (names after ``gemm_to_matmul_add``) stay float32.
+    ValueError if one of them is not in the graph (an export that renamed its modules)."""
     model = gemm_to_matmul_add(onnx.load(decoder))
+    missing = set(keep_float) - {node.name for node in model.graph.node}
+    if missing:
+        raise ValueError(f"layers to keep float32 not in the decoder graph: {sorted(missing)}")
     with tempfile.TemporaryDirectory() as folder:
         rewritten = Path(folder) / "decoder.matmul.onnx"
         onnx.save(model, rewritten)
         quantize_dynamic(rewritten, out, weight_type=QuantType.QInt8, per_channel=True,
-                         op_types_to_quantize=["MatMul"], nodes_to_exclude=small_matmuls(model),
+                         op_types_to_quantize=["MatMul"], nodes_to_exclude=small_matmuls(model) + list(keep_float),
                          extra_options={"MatMulConstBOnly": True})
     onnx.checker.check_model(onnx.load(out))
     return out

@@ -18,15 +18,12 @@ EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoin
 DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
 """The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
 
-DEFAULT_DECODER_PRECISION = "fp32"
+DEFAULT_DECODER_PRECISION = "int8"
 """What the engine, the CLI and the server run unless told otherwise; chosen by measurement with
-each new model (issue 8: int8 only if it moves famous@128 CD by at most 0.05 on every variant).
-Model 2026.12.15-237712 (bench/NOTES.md, session 4; famous@128, same run): int8 moved CD by
-+0.042 / +0.049 / +0.080 / −0.012 / +0.059 (no / med / max noise, sparse, dense) at 0.6–0.75×
-the time, over the bar on max-noise and dense, so fp32 is the default again (the 160k model's
-int8 had moved CD by −0.034…−0.007). int8 stays one option away (``--precision int8``,
-``SURFR_DECODER_PRECISION=int8``); fp32 values also do not depend on their batch-mates (int8
-quantises activations per decoder run)."""
+each new model (issue 8: int8 only if it moves famous@128 CD by at most 0.05 on every variant;
+figures in bench/NOTES.md). fp32 stays one option away (``--precision fp32``,
+``SURFR_DECODER_PRECISION=fp32``); its values do not depend on their batch-mates (int8 quantises
+activations per decoder run)."""
 
 
 class ModelIntegrityError(RuntimeError):

@@ -266,11 +266,9 @@ def int8_artifacts(tmp_path_factory):
 def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
     """The int8 graph is a quantised copy of the fp32 one, not another network. The graph's SDF
     is a distance head's |d| with the sign head's sign, so they are compared apart: |SDF| within
-    1.5 % of the cloud's size on 99 % of the queries and 4 % on all (int8 weight steps are 1/127
-    of each channel's range, ~1 % through the layers; measured on model 2026.12.15-159632: p99
-    0.8 %, max 2.4 %; on 2026.12.15-237712: p99 1.33 %, max 3.25 %), and the sign the same on
-    98 % of the queries (it flips where the sign logit is near 0, mostly off the surface;
-    measured 1.35 % on the 160k model)."""
+    0.8 % of the cloud's size on 99 % of the queries and 2.5 % on all (int8 weight steps are 1/127
+    of each channel's range; with ``FLOAT_LAYERS`` float, model 2026.12.15-237712 measured p99
+    0.28 %, max 0.82 %), and the sign the same on 99 % of the queries (measured 99.87 %)."""
     fp32 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="fp32")
     int8 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="int8")
     assert int8.model_version == fp32.model_version
@@ -278,9 +276,26 @@ def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
     queries = sphere.points + np.random.default_rng(0).normal(0.0, 0.03, sphere.points.shape)
     reference, quantised = fp32.sdf(encoding, queries), int8.sdf(encoding, queries)
     error = np.abs(np.abs(quantised) - np.abs(reference))  # the sphere's largest side is 1
-    assert np.quantile(error, 0.99) < 0.015 and error.max() < 0.04
-    assert np.mean(np.sign(quantised) == np.sign(reference)) > 0.98
+    assert np.quantile(error, 0.99) < 0.008 and error.max() < 0.025
+    assert np.mean(np.sign(quantised) == np.sign(reference)) > 0.99
     assert not np.array_equal(quantised, reference)
+
+
+def test_int8_decoder_keeps_the_sensitive_layers_float(int8_artifacts, tmp_path):
+    """The token projections and the head's last two layers stay float32 MatMuls; every other
+    MatMul is int8 (MatMulInteger); a layer name the graph lacks is an error, not a silent
+    all-int8 graph."""
+    import onnx
+
+    from export.quantize import FLOAT_LAYERS, quantize_decoder
+
+    nodes = onnx.load(int8_artifacts / "decoder.int8.onnx").graph.node
+    float_matmuls = {node.name for node in nodes if node.op_type == "MatMul"}
+    assert float_matmuls == {*FLOAT_LAYERS, "/head/head.8/Gemm/MatMul"}
+    assert sum(node.op_type == "MatMulInteger" for node in nodes) == 5  # ffn ×2, head ×3
+    with pytest.raises(ValueError, match="not in the decoder graph"):
+        quantize_decoder(int8_artifacts / "decoder.onnx", tmp_path / "bad.onnx",
+                         keep_float=("/no/such/MatMul",))
 
 
 def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts):
