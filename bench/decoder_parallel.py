@@ -20,7 +20,7 @@ import onnxruntime as ort
 
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
 from service import contract
-from service.artifacts import DECODER_GRAPHS, load_artifacts
+from service.artifacts import PRECISION_GRAPHS, load_artifacts
 from service.engine import Engine, cloud_feed, session_options
 from service.features import InCellKNN
 
@@ -59,9 +59,10 @@ def main(argv: list[str] | None = None) -> None:
         return out
 
     pool = ThreadPoolExecutor(args.threads)
-    _, graphs = load_artifacts(None, tuple(DECODER_GRAPHS.values()))
+    decoders = {p: graphs["decoder"] for p, graphs in PRECISION_GRAPHS.items()}
+    _, graphs = load_artifacts(None, tuple(decoders.values()))
     rows = []
-    for precision, graph_name in DECODER_GRAPHS.items():
+    for precision, graph_name in decoders.items():
         one_run = session(graphs[graph_name], args.threads)
         per_worker = session(graphs[graph_name], 1)
         modes = {f"one run, {args.threads} threads":

@@ -211,7 +211,7 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
     engines = {}
     if "surfr" in methods:
         from service.engine import Engine
-        engines = {SURFR_METHODS[p]: Engine(artifacts, decoder_precision=p) for p in precisions}
+        engines = {SURFR_METHODS[p]: Engine(artifacts, precision=p) for p in precisions}
     engine = next(iter(engines.values()), None)
     jobs = [(s, shape) for s in sets for shape in shape_names(data, s, limit)]
     records: list[dict] = []

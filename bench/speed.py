@@ -209,15 +209,16 @@ def main(argv: list[str] | None = None) -> None:
     resolutions = integers(args.resolutions, "resolutions")
     precisions = [p for p in args.precisions.split(",") if p]
 
-    from service.artifacts import DECODER_GRAPHS, load_artifacts
+    from service.artifacts import PRECISION_GRAPHS, load_artifacts
     from service.engine import Engine
-    unknown = sorted(set(precisions) - set(DECODER_GRAPHS))
+    unknown = sorted(set(precisions) - set(PRECISION_GRAPHS))
     if unknown:
-        raise SystemExit(f"--precisions: unknown {unknown}; use {sorted(DECODER_GRAPHS)}")
-    engines = {p: Engine(args.artifacts, threads=args.threads, decoder_precision=p)
+        raise SystemExit(f"--precisions: unknown {unknown}; use {sorted(PRECISION_GRAPHS)}")
+    engines = {p: Engine(args.artifacts, threads=args.threads, precision=p)
                for p in precisions}
-    _, graphs = load_artifacts(args.artifacts, tuple(DECODER_GRAPHS[p] for p in precisions))
-    flops = {p: decoder_flops(graphs[DECODER_GRAPHS[p]]).per_query for p in precisions}
+    decoders = {p: PRECISION_GRAPHS[p]["decoder"] for p in precisions}
+    _, graphs = load_artifacts(args.artifacts, tuple(decoders.values()))
+    flops = {p: decoder_flops(graphs[decoders[p]]).per_query for p in precisions}
     clouds = {shape: load_cloud(cloud_path(args.data, "famous", "no-noise", shape))
               for shape in shape_names(args.data, "famous", args.limit)}
     peak = matmul_peak_gflops()

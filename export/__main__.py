@@ -1,4 +1,4 @@
-"""Export a training checkpoint to the three ONNX graphs, the int8 decoder and the model card.
+"""Export a training checkpoint to the three ONNX graphs, their int8 copies and the model card.
 
     python -m export --checkpoint runs/shipped/checkpoint.pt --out model_artifacts
 
@@ -17,7 +17,7 @@ import onnx
 import torch
 
 from export.card import write_model_card
-from export.quantize import INT8_FILE, INT8_GRAPH, quantize_decoder
+from export.quantize import quantize_graphs
 from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
 from service import contract
 from service.encoding import cell_ids
@@ -131,7 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     model, ckpt = load_checkpoint(args.checkpoint)
     ckpt["log_path"] = args.checkpoint.parent / "train_log.jsonl"
     paths = export_graphs(model, args.out)
-    paths[INT8_GRAPH] = quantize_decoder(paths["decoder"], args.out / INT8_FILE)
+    paths.update(quantize_graphs(args.out, paths))
     extra = json.loads(args.validation.read_text()) if args.validation else None
     card = write_model_card(args.out, model.cfg.to_dict(),
                             sum(p.numel() for p in model.parameters()), ckpt, paths, OPSET, extra)

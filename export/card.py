@@ -1,7 +1,7 @@
 """The model card ``model.json``: this module is its one writer.
 
 ``python -m export`` writes it with the graphs (``write_model_card``), ``python -m
-export.quantize`` records the int8 decoder on it (``record_graph``), and
+export.quantize`` records the int8 graphs on it (``record_graph``), and
 
     python -m export.card --benchmark bench/results/quality.json
 

@@ -1,13 +1,14 @@
-"""An int8 copy of the decoder graph for the CPU: int8 weights, activations quantised per run.
+"""int8 copies of the encoder and decoder graphs for the CPU: int8 weights, activations
+quantised per run.
 
     python -m export.quantize [--artifacts model_artifacts]
 
-Writes ``decoder.int8.onnx`` beside ``decoder.onnx`` and records it on the model card as the
-``decoder_int8`` graph (file and sha256), which ``Engine(decoder_precision="int8")`` loads.
-``python -m export`` makes it too, with the other graphs. DESIGN §4: onnxruntime's
-``quantize_dynamic`` quantises MatMul but not Gemm, so every Gemm (the SDF head) is first
-rewritten as MatMul + Add; the head's last layer (64 → 2, 0.004 % of the FLOPs, its outputs are
-the SDF itself) stays float32.
+Writes ``encoder.int8.onnx`` and ``decoder.int8.onnx`` beside the float32 graphs and records them
+on the model card as the ``encoder_int8`` and ``decoder_int8`` graphs (file and sha256), which
+``Engine(precision="int8")`` loads. ``python -m export`` makes them too, with the other graphs.
+DESIGN §4: onnxruntime's ``quantize_dynamic`` quantises MatMul but not Gemm, so every Gemm is
+first rewritten as MatMul + Add; the layers of ``INT8_GRAPHS``' ``keep_float`` (chosen by
+``bench.int8_layers``) and layers of fewer than ``FLOAT_MIN_OUTPUTS`` outputs stay float32.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import argparse
 import json
 import logging
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -28,19 +30,36 @@ from service.artifacts import CARD_FILE
 
 log = logging.getLogger("surfr.export.quantize")
 
-INT8_FILE = "decoder.int8.onnx"
-INT8_GRAPH = "decoder_int8"
-"""The model card's name for the int8 decoder graph."""
 
 FLOAT_MIN_OUTPUTS = 8
 """Layers with fewer output features than this stay float32 (the head's 64 → 2 output layer)."""
 
-FLOAT_LAYERS: tuple[str, ...] = ("/rest/Gemm/MatMul", "/rest_1/Gemm/MatMul",
-                                 "/rest_2/Gemm/MatMul", "/head/head.6/Gemm/MatMul")
-"""MatMuls that stay float32 by measurement (``bench.int8_layers``): the three token projections
-(their inputs mix cell-local coordinates with features, which one per-tensor uint8 range cannot
-hold: they cause 6 in 7 of int8's sign flips near the surface) and the head's 128 → 64 layer
-(half the remaining |ΔSDF|); about a tenth of the decoder's FLOPs."""
+DECODER_FLOAT_LAYERS: tuple[str, ...] = ("/rest/Gemm/MatMul", "/rest_1/Gemm/MatMul",
+                                         "/rest_2/Gemm/MatMul", "/head/head.6/Gemm/MatMul")
+"""Decoder MatMuls that stay float32 by measurement: the three token projections (their inputs
+mix cell-local coordinates with features, which one per-tensor uint8 range cannot hold) and the
+head's 128 → 64 layer; about a tenth of the decoder's FLOPs."""
+
+ENCODER_FLOAT_LAYERS: tuple[str, ...] = tuple(
+    f"/local/local.{layer}{suffix}/Gemm/MatMul" for suffix in ("", "_1", "_2") for layer in (0, 2))
+"""Encoder MatMuls that stay float32 by measurement: the per-point MLPs of the three scales
+(coordinates in, the decoder's InterpNN features out); the cell MLPs, 85 % of the encoder's
+FLOPs, are int8."""
+
+
+@dataclass(frozen=True)
+class Int8Graph:
+    """Where a float32 graph's int8 copy goes: its file, its card name, its float32 layers."""
+    file: str
+    card_name: str
+    keep_float: tuple[str, ...]
+
+
+INT8_GRAPHS: dict[str, Int8Graph] = {
+    "encoder": Int8Graph("encoder.int8.onnx", "encoder_int8", ENCODER_FLOAT_LAYERS),
+    "decoder": Int8Graph("decoder.int8.onnx", "decoder_int8", DECODER_FLOAT_LAYERS),
+}
+"""The float32 graph's card name → its int8 copy (``service.artifacts.PRECISION_GRAPHS``)."""
 
 
 def gemm_to_matmul_add(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -88,23 +107,30 @@ def small_matmuls(model: onnx.ModelProto) -> list[str]:
             and initializers[node.input[1]].dims[-1] < FLOAT_MIN_OUTPUTS]
 
 
-def quantize_decoder(decoder: Path, out: Path,
-                     keep_float: Sequence[str] = FLOAT_LAYERS) -> Path:
-    """Write the int8 decoder of the float32 graph ``decoder`` to ``out`` and return ``out``;
-    the MatMul nodes named in ``keep_float`` (names after ``gemm_to_matmul_add``) stay float32.
+def quantize_graph(source: Path, out: Path, keep_float: Sequence[str]) -> Path:
+    """Write the int8 copy of the float32 graph ``source`` to ``out`` and return ``out``; the
+    MatMul nodes named in ``keep_float`` (names after ``gemm_to_matmul_add``) stay float32.
     ValueError if one of them is not in the graph (an export that renamed its modules)."""
-    model = gemm_to_matmul_add(onnx.load(decoder))
+    model = gemm_to_matmul_add(onnx.load(source))
     missing = set(keep_float) - {node.name for node in model.graph.node}
     if missing:
-        raise ValueError(f"layers to keep float32 not in the decoder graph: {sorted(missing)}")
+        raise ValueError(f"layers to keep float32 not in {source.name}: {sorted(missing)}")
     with tempfile.TemporaryDirectory() as folder:
-        rewritten = Path(folder) / "decoder.matmul.onnx"
+        rewritten = Path(folder) / "matmul.onnx"
         onnx.save(model, rewritten)
         quantize_dynamic(rewritten, out, weight_type=QuantType.QInt8, per_channel=True,
-                         op_types_to_quantize=["MatMul"], nodes_to_exclude=small_matmuls(model) + list(keep_float),
+                         op_types_to_quantize=["MatMul"],
+                         nodes_to_exclude=small_matmuls(model) + list(keep_float),
                          extra_options={"MatMulConstBOnly": True})
     onnx.checker.check_model(onnx.load(out))
     return out
+
+
+def quantize_graphs(folder: Path, graphs: dict[str, Path]) -> dict[str, Path]:
+    """The int8 copies (card name → path, written to ``folder``) of the float32 ``graphs``
+    (card name → path) that ``INT8_GRAPHS`` names."""
+    return {spec.card_name: quantize_graph(graphs[name], folder / spec.file, spec.keep_float)
+            for name, spec in INT8_GRAPHS.items()}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,10 +141,10 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     card_path = args.artifacts / CARD_FILE
     card = json.loads(card_path.read_text())
-    path = quantize_decoder(args.artifacts / card["graphs"]["decoder"]["file"],
-                            args.artifacts / INT8_FILE)
-    record_graph(card_path, INT8_GRAPH, path)
-    log.info("wrote %s and its sha256 to %s", path, card_path)
+    sources = {name: args.artifacts / card["graphs"][name]["file"] for name in INT8_GRAPHS}
+    for card_name, path in quantize_graphs(args.artifacts, sources).items():
+        record_graph(card_path, card_name, path)
+        log.info("wrote %s and its sha256 to %s", path, card_path)
 
 
 if __name__ == "__main__":

@@ -15,15 +15,17 @@ CARD_FILE = "model.json"
 EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoint.pt "
                "--out model_artifacts")
 
-DECODER_GRAPHS = {"fp32": "decoder", "int8": "decoder_int8"}
-"""The model card's graph for each decoder precision (int8: ``python -m export.quantize``)."""
+PRECISION_GRAPHS = {"fp32": {"encoder": "encoder", "decoder": "decoder"},
+                    "int8": {"encoder": "encoder_int8", "decoder": "decoder_int8"}}
+"""The model card's encoder and decoder graphs for each precision (int8: ``python -m
+export.quantize``); the cells graph is float32 at both."""
 
-DEFAULT_DECODER_PRECISION = "int8"
+DEFAULT_PRECISION = "int8"
 """What the engine, the CLI and the server run unless told otherwise; chosen by measurement with
 each new model (issue 8: int8 only if it moves famous@128 CD by at most 0.05 on every variant;
 figures in bench/NOTES.md). fp32 stays one option away (``--precision fp32``,
-``SURFR_DECODER_PRECISION=fp32``); its values do not depend on their batch-mates (int8 quantises
-activations per decoder run)."""
+``SURFR_PRECISION=fp32``); its values do not depend on their batch-mates (int8 quantises
+activations per graph run)."""
 
 
 class ModelIntegrityError(RuntimeError):
@@ -91,7 +93,7 @@ def load_artifacts(artifacts: Path | Traversable | None = None,
     if missing:
         raise ModelIntegrityError(
             f"the model card {card_file} lists no {', '.join(missing)} graph: export it first "
-            f"({EXPORT_HINT}; python -m export.quantize makes the int8 decoder)")
+            f"({EXPORT_HINT}; python -m export.quantize makes the int8 graphs)")
     graphs = {}
     for name, entry in graphs_on_card.items():
         graph_file = root / entry["file"]

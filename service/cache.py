@@ -185,10 +185,10 @@ class RedisCache:
     _RELEASE_CLAIM = ("if redis.call('get', KEYS[1]) == ARGV[1] then "
                       "return redis.call('del', KEYS[1]) else return 0 end")
 
-    def __init__(self, url: str, model_version: str, ttl_s: int, fallback: MemoryCache,
+    def __init__(self, url: str, graphs_id: str, ttl_s: int, fallback: MemoryCache,
                  timeout_s: float = 1.0, retry_s: float = 5.0,
                  scales: tuple[int, ...] | None = None):
-        self.model_version = model_version
+        self.graphs_id = graphs_id  # Engine.graphs_id: model version and precision
         self.ttl_s = ttl_s
         self.retry_s = retry_s
         self.fallback = fallback
@@ -202,12 +202,12 @@ class RedisCache:
             retry=Retry(NoBackoff(), 0))
 
     def key(self, cloud_id: str) -> str:
-        return f"surfr:encoding:{self.model_version}:{cloud_id}"
+        return f"surfr:encoding:{self.graphs_id}:{cloud_id}"
 
     def values_key(self, cloud_id: str) -> str:
         """Where the cloud's decoded values (``ValueLattice.to_bytes``) live, beside its
         encoding, under the same model version and TTL."""
-        return f"surfr:values:{self.model_version}:{cloud_id}"
+        return f"surfr:values:{self.graphs_id}:{cloud_id}"
 
     def _attach_values(self, cloud_id: str, encoding: Encoding | None,
                        data: bytes | None) -> Encoding | None:
@@ -230,7 +230,7 @@ class RedisCache:
                   action, type(error).__name__, error, self.retry_s)
 
     def claim_key(self, cloud_id: str) -> str:
-        return f"surfr:encoding-claim:{self.model_version}:{cloud_id}"
+        return f"surfr:encoding-claim:{self.graphs_id}:{cloud_id}"
 
     def _pend(self, cloud_id: str, action: str) -> None:
         with self._pending_lock:

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from service.artifacts import DECODER_GRAPHS, DEFAULT_DECODER_PRECISION
+from service.artifacts import PRECISION_GRAPHS, DEFAULT_PRECISION
 from service.errors import InputError
 from service.region import Region
 
@@ -52,8 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--threads", type=int, default=None,
                      help="encoder chunks and decoder batches run side by side, one thread "
                           "each (default: all cores)")
-    rec.add_argument("--precision", choices=sorted(DECODER_GRAPHS),
-                     default=DEFAULT_DECODER_PRECISION,
+    rec.add_argument("--precision", choices=sorted(PRECISION_GRAPHS),
+                     default=DEFAULT_PRECISION,
                      help="decoder graph: fp32 or int8 (faster, within the benchmark's tolerance)")
     rec.add_argument("--artifacts", type=Path, default=None,
                      help="folder with encoder.onnx, decoder.onnx, model.json "
@@ -92,7 +92,7 @@ def reconstruct(args: argparse.Namespace) -> None:
 
     start = time.perf_counter()
     engine = Engine(artifacts=args.artifacts, threads=args.threads,
-                    decoder_precision=args.precision)
+                    precision=args.precision)
     log.info("load graphs: %.3f s", time.perf_counter() - start)
     start = time.perf_counter()
     points = read_cloud(data, in_format)

@@ -22,7 +22,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from service import contract, meshing
-from service.artifacts import (DECODER_GRAPHS, DEFAULT_DECODER_PRECISION, ModelIntegrityError,
+from service.artifacts import (PRECISION_GRAPHS, DEFAULT_PRECISION, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError
@@ -126,25 +126,28 @@ class Engine:
     (``DECODE_BATCH``) run side by side, each single-threaded, and the cell graph's intra-op
     threads.
 
-    ``decoder_precision`` "int8" runs the int8 decoder graph (int8 weights, activations quantised
-    per run; bench/NOTES.md has its speed and its SDF error against fp32) instead of the float32
-    one; the encoder and cell graphs are float32 either way.
+    ``precision`` "int8" runs the int8 encoder and decoder graphs (int8 weights, activations
+    quantised per run; bench/NOTES.md has their speed and SDF error against fp32) instead of the
+    float32 ones; the cell graph is float32 either way.
     """
 
     def __init__(self, artifacts: Path | None = None, threads: int | None = None,
-                 decoder_precision: str = DEFAULT_DECODER_PRECISION):
-        if decoder_precision not in DECODER_GRAPHS:
-            raise ValueError(f"decoder_precision must be one of {sorted(DECODER_GRAPHS)}, "
-                             f"got {decoder_precision!r}")
-        self.decoder_precision = decoder_precision
-        decoder_graph = DECODER_GRAPHS[decoder_precision]
-        self.model_card, graphs = load_artifacts(artifacts, ("encoder", "cells", decoder_graph))
+                 precision: str = DEFAULT_PRECISION):
+        if precision not in PRECISION_GRAPHS:
+            raise ValueError(f"precision must be one of {sorted(PRECISION_GRAPHS)}, "
+                             f"got {precision!r}")
+        self.precision = precision
+        encoder_graph, decoder_graph = (PRECISION_GRAPHS[precision][role]
+                                        for role in ("encoder", "decoder"))
+        self.model_card, graphs = load_artifacts(artifacts,
+                                                 (encoder_graph, "cells", decoder_graph))
         self.model_version: str = str(self.model_card.get("version", "unknown"))
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
         self.k: int = model.k
-        self.decoder_id = f"{self.model_version}/{decoder_precision}"
-        """Names the decoder in the value cache: values of another model or precision differ."""
+        self.graphs_id = f"{self.model_version}/{precision}"
+        """Names the graphs in the caches (encodings, decoded values, ETags): another model's or
+        precision's differ."""
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
@@ -152,7 +155,7 @@ class Engine:
         options = session_options(threads or 0)
         sessions = {}
         try:
-            for role, graph, role_options in (("encoder", "encoder", per_worker),
+            for role, graph, role_options in (("encoder", encoder_graph, per_worker),
                                               ("cells", "cells", options),
                                               ("decoder", decoder_graph, per_worker)):
                 sessions[role] = ort.InferenceSession(graphs[graph], role_options,
@@ -269,7 +272,7 @@ class Engine:
             decode = lambda queries: self._model_sdf(encoding, queries, timer, knn)  # noqa: E731
         else:
             decode, use_cache = self.ensemble_sdf(encoding, ensemble, timer), False
-        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.decoder_id,
+        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.graphs_id,
                                     decode)
         model_vertices, faces, num_queries = meshing.mesh_near_points(
             levels, encoding.points, evaluator, border_outside=region is None, timer=timer)

@@ -384,7 +384,7 @@ class GatedEngine:
     def __init__(self, engine):
         self._engine = engine
         self.model_version = engine.model_version
-        self.decoder_id = engine.decoder_id
+        self.graphs_id, self.precision = engine.graphs_id, engine.precision
         self.entered, self.gate = threading.Event(), threading.Event()
 
     def encode(self, points):

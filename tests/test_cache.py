@@ -82,7 +82,7 @@ def test_lru_byte_count_stays_exact_under_concurrent_puts():
 @pytest.fixture
 def unreachable_redis_cache():
     # A port nothing listens on: every Redis call fails at once with a connection error.
-    cache = RedisCache(f"redis://127.0.0.1:{free_port()}/0", model_version="test", ttl_s=60,
+    cache = RedisCache(f"redis://127.0.0.1:{free_port()}/0", graphs_id="test", ttl_s=60,
                        fallback=MemoryCache(2**30), timeout_s=0.5, retry_s=60)
     yield cache
     cache.close()
@@ -132,11 +132,11 @@ def test_lru_counts_decoded_values_in_its_budget():
 
 
 @pytest.mark.skipif(RedisServer.binary is None, reason="redis-server is not installed")
-def test_redis_keeps_decoded_values_beside_the_encoding_under_the_model_version():
+def test_redis_keeps_decoded_values_beside_the_encoding_under_the_graphs_id():
     server = RedisServer().start()
     try:
         url = f"redis://127.0.0.1:{server.port}/0"
-        cache = RedisCache(url, model_version="v1", ttl_s=60, fallback=MemoryCache(2**30))
+        cache = RedisCache(url, graphs_id="v1/int8", ttl_s=60, fallback=MemoryCache(2**30))
         encoding = make_encoding(40)
         cache.put("a", encoding)
         assert len(cache.get("a").values) == 0
@@ -145,8 +145,11 @@ def test_redis_keeps_decoded_values_beside_the_encoding_under_the_model_version(
                                                      np.array([1, 9, 7], np.int64))
         assert found.tolist() == [True, True, False] and values[:2].tolist() == [-0.25, 0.125]
         assert server.client().ttl(cache.values_key("a")) > 0
-        other_model = RedisCache(url, model_version="v2", ttl_s=60, fallback=MemoryCache(2**30))
-        assert other_model.get("a") is None
+        other_model = RedisCache(url, graphs_id="v2/int8", ttl_s=60, fallback=MemoryCache(2**30))
+        other_precision = RedisCache(url, graphs_id="v1/fp32", ttl_s=60,
+                                     fallback=MemoryCache(2**30))
+        assert other_model.get("a") is None and other_precision.get("a") is None
+        other_precision.close()
         assert cache.delete("a") and not server.client().exists(cache.values_key("a"))
         cache.close()
         other_model.close()

@@ -135,7 +135,7 @@ def test_tampered_graph_exits_1(tmp_path, capsys, cloud):
     artifacts = tmp_path / "artifacts"
     shutil.copytree(REPO / "model_artifacts", artifacts,
                     ignore=shutil.ignore_patterns("__pycache__", "*.py"))
-    graph = artifacts / "encoder.onnx"
+    graph = artifacts / "cells.onnx"  # loaded at every precision
     data = bytearray(graph.read_bytes())
     data[-10] ^= 0xFF
     graph.write_bytes(bytes(data))

@@ -12,13 +12,14 @@ from scipy.spatial import cKDTree
 from conftest import REPO, chamfer_distance, largest_component
 
 from service import engine as engine_module
-from service.artifacts import DEFAULT_DECODER_PRECISION, ModelIntegrityError
+from service.artifacts import DEFAULT_PRECISION, ModelIntegrityError
 from service.encoding import Encoding
 from service.engine import Engine
 from service.errors import InputError
 from service.region import Region
 
-GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "decoder.int8.onnx")
+GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "encoder.int8.onnx",
+               "decoder.int8.onnx")
 
 QUALITY_RESOLUTION = 64
 
@@ -30,7 +31,7 @@ def sphere_encoding(engine, sphere) -> Encoding:
 
 @pytest.fixture(scope="module")
 def fp32_engine() -> Engine:
-    return Engine(threads=2, decoder_precision="fp32")
+    return Engine(threads=2, precision="fp32")
 
 
 @pytest.fixture(scope="module")
@@ -232,15 +233,16 @@ def test_tampered_graph_is_refused(artifacts_copy, graph):
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
-    precision = {"decoder.onnx": "fp32", "decoder.int8.onnx": "int8"}.get(graph)
+    precision = {"encoder.onnx": "fp32", "decoder.onnx": "fp32", "encoder.int8.onnx": "int8",
+                 "decoder.int8.onnx": "int8"}.get(graph)
     with pytest.raises(ModelIntegrityError, match="sha256"):   # the graphs the engine runs
-        Engine(artifacts=artifacts_copy, decoder_precision=precision or DEFAULT_DECODER_PRECISION)
+        Engine(artifacts=artifacts_copy, precision=precision or DEFAULT_PRECISION)
 
 
 def test_missing_graph_is_refused(artifacts_copy):
     (artifacts_copy / "decoder.onnx").unlink()
     with pytest.raises(ModelIntegrityError, match="missing"):
-        Engine(artifacts=artifacts_copy, decoder_precision="fp32")
+        Engine(artifacts=artifacts_copy, precision="fp32")
 
 
 def test_engine_finds_the_graphs_as_package_data():
@@ -253,7 +255,7 @@ def test_engine_finds_the_graphs_as_package_data():
 
 @pytest.fixture(scope="module")
 def int8_artifacts(tmp_path_factory):
-    """A copy of the shipped graphs with the int8 decoder made and recorded on its card."""
+    """A copy of the shipped graphs with the int8 graphs made and recorded on its card."""
     from export.quantize import main as quantize
 
     folder = tmp_path_factory.mktemp("int8")
@@ -264,54 +266,60 @@ def int8_artifacts(tmp_path_factory):
 
 
 def test_int8_decoder_loads_and_matches_fp32(int8_artifacts, sphere):
-    """The int8 graph is a quantised copy of the fp32 one, not another network. The graph's SDF
-    is a distance head's |d| with the sign head's sign, so they are compared apart: |SDF| within
-    0.8 % of the cloud's size on 99 % of the queries and 2.5 % on all (int8 weight steps are 1/127
-    of each channel's range; with ``FLOAT_LAYERS`` float, model 2026.12.15-237712 measured p99
-    0.28 %, max 0.82 %), and the sign the same on 99 % of the queries (measured 99.87 %)."""
-    fp32 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="fp32")
-    int8 = Engine(artifacts=int8_artifacts, threads=2, decoder_precision="int8")
+    """The int8 graphs are quantised copies of the fp32 ones, not another network; each engine
+    encodes the cloud itself. The SDF is a distance head's |d| with the sign head's sign, so they
+    are compared apart: |SDF| within 0.8 % of the cloud's size on 99 % of the queries and 2.5 %
+    on all (int8 weight steps are 1/127 of each channel's range; model 2026.12.15-237712 measured
+    p99 0.30 %, max 0.74 %), and the sign the same on 99 % of the queries (measured 99.87 %)."""
+    fp32 = Engine(artifacts=int8_artifacts, threads=2, precision="fp32")
+    int8 = Engine(artifacts=int8_artifacts, threads=2, precision="int8")
     assert int8.model_version == fp32.model_version
-    encoding = fp32.encode(sphere.points)
     queries = sphere.points + np.random.default_rng(0).normal(0.0, 0.03, sphere.points.shape)
-    reference, quantised = fp32.sdf(encoding, queries), int8.sdf(encoding, queries)
+    reference = fp32.sdf(fp32.encode(sphere.points), queries)
+    quantised = int8.sdf(int8.encode(sphere.points), queries)
     error = np.abs(np.abs(quantised) - np.abs(reference))  # the sphere's largest side is 1
     assert np.quantile(error, 0.99) < 0.008 and error.max() < 0.025
     assert np.mean(np.sign(quantised) == np.sign(reference)) > 0.99
     assert not np.array_equal(quantised, reference)
 
 
-def test_int8_decoder_keeps_the_sensitive_layers_float(int8_artifacts, tmp_path):
-    """The token projections and the head's last two layers stay float32 MatMuls; every other
-    MatMul is int8 (MatMulInteger); a layer name the graph lacks is an error, not a silent
-    all-int8 graph."""
+@pytest.mark.parametrize("graph, float_layers, int8_layers", [
+    ("decoder", {"/head/head.8/Gemm/MatMul"}, 5),   # int8: ffn ×2, head ×3
+    ("encoder", set(), 9)])                          # int8: the cell MLPs, 3 layers × 3 scales
+def test_int8_graphs_keep_the_sensitive_layers_float(int8_artifacts, tmp_path, graph,
+                                                     float_layers, int8_layers):
+    """The layers ``INT8_GRAPHS`` names (and the decoder's 64 → 2 output) stay float32 MatMuls;
+    every other MatMul is int8 (MatMulInteger); a layer name the graph lacks is an error, not a
+    silent all-int8 graph."""
     import onnx
 
-    from export.quantize import FLOAT_LAYERS, quantize_decoder
+    from export.quantize import INT8_GRAPHS, quantize_graph
 
-    nodes = onnx.load(int8_artifacts / "decoder.int8.onnx").graph.node
-    float_matmuls = {node.name for node in nodes if node.op_type == "MatMul"}
-    assert float_matmuls == {*FLOAT_LAYERS, "/head/head.8/Gemm/MatMul"}
-    assert sum(node.op_type == "MatMulInteger" for node in nodes) == 5  # ffn ×2, head ×3
-    with pytest.raises(ValueError, match="not in the decoder graph"):
-        quantize_decoder(int8_artifacts / "decoder.onnx", tmp_path / "bad.onnx",
-                         keep_float=("/no/such/MatMul",))
+    spec = INT8_GRAPHS[graph]
+    nodes = onnx.load(int8_artifacts / spec.file).graph.node
+    assert {node.name for node in nodes if node.op_type == "MatMul"} == {*spec.keep_float,
+                                                                          *float_layers}
+    assert sum(node.op_type == "MatMulInteger" for node in nodes) == int8_layers
+    with pytest.raises(ValueError, match="not in"):
+        quantize_graph(int8_artifacts / f"{graph}.onnx", tmp_path / "bad.onnx",
+                       keep_float=("/no/such/MatMul",))
 
 
-def test_int8_decoder_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts):
-    (artifacts_copy / "decoder.int8.onnx").unlink()
-    with pytest.raises(ModelIntegrityError, match="decoder_int8"):
-        Engine(artifacts=artifacts_copy, decoder_precision="int8")
-    for name in (*GRAPH_FILES, "decoder.int8.onnx", "model.json"):
+@pytest.mark.parametrize("graph", ["encoder", "decoder"])
+def test_int8_graph_is_refused_when_absent_or_tampered(artifacts_copy, int8_artifacts, graph):
+    (artifacts_copy / f"{graph}.int8.onnx").unlink()
+    with pytest.raises(ModelIntegrityError, match=f"{graph}_int8"):
+        Engine(artifacts=artifacts_copy, precision="int8")
+    for name in (*GRAPH_FILES, "model.json"):
         shutil.copy(int8_artifacts / name, artifacts_copy / name)
-    path = artifacts_copy / "decoder.int8.onnx"
+    path = artifacts_copy / f"{graph}.int8.onnx"
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
     with pytest.raises(ModelIntegrityError, match="sha256"):
-        Engine(artifacts=artifacts_copy, decoder_precision="int8")
-    with pytest.raises(ValueError, match="decoder_precision"):
-        Engine(artifacts=artifacts_copy, decoder_precision="fp16")
+        Engine(artifacts=artifacts_copy, precision="int8")
+    with pytest.raises(ValueError, match="precision"):
+        Engine(artifacts=artifacts_copy, precision="fp16")
 
 
 def test_card_without_scales_and_k_is_refused(artifacts_copy):
@@ -335,12 +343,13 @@ def test_graphs_of_other_scales_are_refused(artifacts_copy):
 
 # ------------------------------------------------------------------- chunked encoding, caching
 
-def test_chunked_encoding_equals_one_chunk(engine, sphere, monkeypatch):
+def test_chunked_encoding_equals_one_chunk(fp32_engine, sphere, monkeypatch):
     """The per-cell max is taken outside the graph, chunk by chunk: the same encoding whatever
-    the chunk size (point features may differ in the last float bit between batch sizes)."""
-    whole = engine.encode(sphere.points)
+    the chunk size (point features may differ in the last float bit between batch sizes; fp32:
+    the int8 encoder quantises its activations per chunk)."""
+    whole = fp32_engine.encode(sphere.points)
     monkeypatch.setattr(engine_module, "ENCODE_CHUNK", 1000)
-    chunked = engine.encode(sphere.points)
+    chunked = fp32_engine.encode(sphere.points)
     for a, b in zip(whole.cell_rows, chunked.cell_rows):
         np.testing.assert_array_equal(a, b)
     for a, b in zip(whole.point_features + whole.cell_features + whole.cell_projections,
@@ -393,7 +402,7 @@ def test_region_inside_a_cached_mesh_decodes_little(fresh_encoding):
     the region's own border (where its sign propagation differs) are new. fp32: the int8
     decoder quantises activations per batch, so its values move by ~1% of a voxel with their
     batch-mates (the same surface within that)."""
-    engine = Engine(threads=2, decoder_precision="fp32")
+    engine = Engine(threads=2, precision="fp32")
     engine.mesh(fresh_encoding, 64)
     region = Region.parse((-0.5, -0.5, -0.5, 0.0, 0.0, 0.0))  # half the cloud: lattice 64
     cached = engine.mesh(fresh_encoding, 32, region=region)
@@ -410,5 +419,5 @@ def test_region_inside_a_cached_mesh_decodes_little(fresh_encoding):
 def test_values_of_another_decoder_are_not_used(engine, fresh_encoding):
     engine.mesh(fresh_encoding, 32)
     other = Engine(threads=2)
-    other.decoder_id = f"{other.model_version}/another-precision"
+    other.graphs_id = f"{other.model_version}/another-precision"
     assert other.mesh(fresh_encoding, 32).decoder_queries > 0

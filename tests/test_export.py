@@ -59,7 +59,7 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud):
         points, queries, _ = example_inputs(model, 4000, 3000, seed=7)
     else:
         points, queries = scanned_torus()
-    engine = Engine(threads=2, decoder_precision="fp32")  # the checkpoint's own arithmetic
+    engine = Engine(threads=2, precision="fp32")  # the checkpoint's own arithmetic
     encoding = engine.encode(points)
     model_queries = encoding.normalisation.to_model(queries)
     sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries))

@@ -50,7 +50,7 @@ def upload(client: TestClient, cloud: np.ndarray, **headers) -> dict:
 
 
 def redis_key(body: dict) -> str:
-    return f"surfr:encoding:{body['model_version']}:{body['id']}"
+    return f"surfr:encoding:{body['model_version']}/{body['precision']}:{body['id']}"
 
 
 def tampered(data: bytes, damage: str) -> bytes:

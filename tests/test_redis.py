@@ -90,7 +90,7 @@ def test_redis_holds_the_encoding_under_a_versioned_key_with_ttl(replicas, redis
     cloud = sphere_cloud(300, seed=22)
     body = upload(first.url, npy_bytes(cloud), "npy").json()
     client = redis_server.client()
-    key = f"surfr:encoding:{body['model_version']}:{body['id']}"
+    key = f"surfr:encoding:{body['model_version']}/{body['precision']}:{body['id']}"
     assert 0 < client.ttl(key) <= 600
     encoding = Encoding.from_bytes(client.get(key))
     assert encoding.points.shape == (300, 3)

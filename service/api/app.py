@@ -36,12 +36,12 @@ mesh it at any resolution or region (`GET /v1/clouds/{id}/mesh`) or query signed
 Every error is a JSON body with `status`, `error` and `message`."""
 
 
-def build_cache(settings: Settings, model_version: str,
+def build_cache(settings: Settings, graphs_id: str,
                 scales: tuple[int, ...] | None = None) -> EncodingCache:
     memory = MemoryCache(settings.cache_bytes)
     if settings.redis_url is None:
         return memory
-    return RedisCache(settings.redis_url, model_version, settings.redis_ttl_s, fallback=memory,
+    return RedisCache(settings.redis_url, graphs_id, settings.redis_ttl_s, fallback=memory,
                       timeout_s=settings.redis_timeout_s, retry_s=settings.redis_retry_s,
                       scales=scales)
 
@@ -56,9 +56,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if not logging.getLogger().handlers:  # uvicorn configures only its own loggers
             logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
         engine = Engine(settings.artifacts, threads=settings.threads,
-                        decoder_precision=settings.decoder_precision)
-        cache = build_cache(settings, engine.model_version, engine.scales)
-        app.state.ownership = build_ownership(settings.redis_url, engine.model_version,
+                        precision=settings.precision)
+        cache = build_cache(settings, engine.graphs_id, engine.scales)
+        app.state.ownership = build_ownership(settings.redis_url, engine.graphs_id,
                                               settings.redis_ttl_s, settings.redis_timeout_s)
         app.state.engine, app.state.cache = engine, cache
         app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,

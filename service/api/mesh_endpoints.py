@@ -58,11 +58,11 @@ def parse_region(text: str | None) -> MeshRegion | None:
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
               region: MeshRegion | None, ensemble: int = 1, raw: bool = False) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
-    ``decoder_id`` names the model version and decoder precision). Weak (``W/``): values cached
+    ``graphs_id`` names the model version and decoder precision). Weak (``W/``): values cached
     by an earlier region request may differ from fresh ones in their last float bit (the
     decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
     same bytes."""
-    named = json.dumps([cloud_id, engine.decoder_id, resolution,
+    named = json.dumps([cloud_id, engine.graphs_id, resolution,
                         fmt, None if region is None else str(region), ensemble,
                         "raw" if raw else repr(DEFAULT_POSTPROCESS)])
     return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'

@@ -59,12 +59,12 @@ class MemoryOwnership:
 class RedisOwnership:
     """Owner sets under ``surfr:owners:<model version>:<id>``, expiring with the encoding's TTL."""
 
-    def __init__(self, client: redis.Redis, model_version: str, ttl_s: int):
-        self.client, self.model_version, self.ttl_s = client, model_version, ttl_s
+    def __init__(self, client: redis.Redis, graphs_id: str, ttl_s: int):
+        self.client, self.graphs_id, self.ttl_s = client, graphs_id, ttl_s
         self.fallback = MemoryOwnership()
 
     def _key(self, cloud_id: str) -> str:
-        return f"surfr:owners:{self.model_version}:{cloud_id}"
+        return f"surfr:owners:{self.graphs_id}:{cloud_id}"
 
     def _failed(self, action: str, error: redis.RedisError) -> None:
         log.error("Redis %s of cloud owners failed (%s); using this replica's memory", action,
@@ -97,11 +97,11 @@ class RedisOwnership:
         return int(left)
 
 
-def build_ownership(redis_url: str | None, model_version: str, ttl_s: int,
+def build_ownership(redis_url: str | None, graphs_id: str, ttl_s: int,
                     timeout_s: float) -> Ownership:
     """Owners in Redis when the encodings are (every replica agrees), else in memory."""
     if redis_url is None:
         return MemoryOwnership()
     client = redis.Redis.from_url(redis_url, socket_timeout=timeout_s,
                                   socket_connect_timeout=timeout_s)
-    return RedisOwnership(client, model_version, ttl_s)
+    return RedisOwnership(client, graphs_id, ttl_s)

@@ -40,6 +40,7 @@ class CloudInfo(BaseModel):
     points: int = Field(description="Number of points.")
     bounds: Bounds
     model_version: str
+    precision: str = Field(description="The graphs that encode and decode it: int8 or fp32.")
 
 
 class CloudCreated(CloudInfo):
@@ -88,6 +89,7 @@ class Readiness(BaseModel):
 
     status: Literal["ready", "degraded"]
     model_version: str
+    precision: str = Field(description="The graphs this replica runs: int8 or fp32.")
     cache: CacheStatus
 
 

@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.artifacts import DEFAULT_DECODER_PRECISION
+from service.artifacts import DEFAULT_PRECISION
 
 
 class Settings(BaseSettings):
@@ -24,9 +24,9 @@ class Settings(BaseSettings):
     threads: int | None = Field(
         None, ge=1, description="encoder chunks and decoder batches run side by side per engine "
         "call, one thread each; None: all cores.")
-    decoder_precision: Literal["fp32", "int8"] = Field(
-        DEFAULT_DECODER_PRECISION,
-        description="Decoder graph: fp32, or int8 (faster; see bench/NOTES.md).")
+    precision: Literal["fp32", "int8"] = Field(
+        DEFAULT_PRECISION,
+        description="Encoder and decoder graphs: int8 (faster), or fp32 (see bench/NOTES.md).")
     max_upload_bytes: int = Field(
         64 * 2**20, ge=1, description="Largest request body accepted, in bytes (413 above).")
     max_points: int = Field(

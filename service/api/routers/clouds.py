@@ -84,7 +84,8 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return CloudCreated(id=cloud_id, points=len(points), bounds=bounds_of(points),
-                        model_version=engine.model_version, encode_ms=encode_s * 1000,
+                        model_version=engine.model_version, precision=engine.precision,
+                        encode_ms=encode_s * 1000,
                         cached=cached)
 
 
@@ -95,7 +96,7 @@ async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep, metrics:
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "info")
     return CloudInfo(id=cloud_id, points=len(encoding.points), bounds=encoding_bounds(encoding),
-                     model_version=encoding.model_version)
+                     model_version=encoding.model_version, precision=engine.precision)
 
 
 @router.delete("/{cloud_id}", status_code=204, response_class=Response,

@@ -23,7 +23,7 @@ async def readyz(engine: EngineDep, cache: CacheDep) -> Readiness:
     shared cache is unreachable; the body says why."""
     health = await run_in_threadpool(cache.health)
     return Readiness(status="ready" if health.ok else "degraded",
-                     model_version=engine.model_version,
+                     model_version=engine.model_version, precision=engine.precision,
                      cache=CacheStatus(backend=health.backend, ok=health.ok,
                                        detail=health.detail))
 
