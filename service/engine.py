@@ -174,13 +174,17 @@ class Engine:
 
         The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point
         cell features are folded into the per-cell maxima (``CellMaxima``), and the cells graph
-        then projects the occupied cells once.
+        then projects the occupied cells once. The encoding keeps the points in the order of
+        their cells at the finest scale, not the input's: a chunk then covers few cells (one max
+        per cell's run of rows) and a query's neighbours lie close together in memory.
         """
         timer = StageTimer()
         with timer.stage("encode"):
             points = check_points(points)
             normalisation = Normalisation.fit(points)
             model_points = normalisation.to_model(points)
+            model_points = model_points[np.argsort(cell_ids(model_points, max(self.scales)),
+                                                   kind="stable")]
             widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}
             point_features = [np.empty((len(model_points), widths[contract.point_features(s)]),
                                        dtype=np.float32) for s in self.scales]
@@ -188,16 +192,20 @@ class Engine:
                       for s in self.scales]
 
             def encode_chunk(begin: int) -> list[tuple[np.ndarray, np.ndarray]]:
-                chunk = model_points[begin:begin + ENCODE_CHUNK]
-                outputs = dict(zip(self._encoder_outputs, self._encoder.run(
-                    self._encoder_outputs, {contract.POINTS: chunk})))
-                chunk_maxima = []
+                chunk = np.ascontiguousarray(model_points[begin:begin + ENCODE_CHUNK])
+                # The graph writes the point features straight into the encoding's arrays.
+                binding = self._encoder.io_binding()
+                binding.bind_cpu_input(contract.POINTS, chunk)
                 for i, s in enumerate(self.scales):
-                    point_features[i][begin:begin + len(chunk)] = outputs[
-                        contract.point_features(s)]
-                    chunk_maxima.append(CellMaxima.chunk_maxima(
-                        cell_ids(chunk, s), outputs[contract.cell_point_features(s)]))
-                return chunk_maxima
+                    rows = point_features[i][begin:begin + len(chunk)]
+                    binding.bind_output(contract.point_features(s), "cpu", 0, np.float32,
+                                        list(rows.shape), rows.ctypes.data)
+                    binding.bind_output(contract.cell_point_features(s), "cpu")
+                self._encoder.run_with_iobinding(binding)
+                outputs = dict(zip(self._encoder_outputs, binding.get_outputs()))
+                return [CellMaxima.chunk_maxima(
+                    cell_ids(chunk, s), outputs[contract.cell_point_features(s)].numpy())
+                    for s in self.scales]
 
             for chunk_maxima in self._map(encode_chunk,
                                           range(0, len(model_points), ENCODE_CHUNK)):
