@@ -421,3 +421,16 @@ def test_values_of_another_decoder_are_not_used(engine, fresh_encoding):
     other = Engine(threads=2)
     other.graphs_id = f"{other.model_version}/another-precision"
     assert other.mesh(fresh_encoding, 32).decoder_queries > 0
+
+
+def test_upload_order_does_not_change_the_mesh(fp32_engine, torus):
+    """The encoding keeps its points in cell order, whatever the upload's: a shuffled cloud
+    gives the same points and the same mesh (fp32: the int8 encoder's activation ranges are per
+    chunk, and the points of a cell that a chunk boundary splits depend on the upload order)."""
+    shuffled = torus.points[np.random.default_rng(3).permutation(len(torus.points))]
+    plain, moved = fp32_engine.encode(torus.points), fp32_engine.encode(shuffled)
+    np.testing.assert_array_equal(np.sort(plain.points, axis=0), np.sort(moved.points, axis=0))
+    a, b = fp32_engine.mesh(plain, 48), fp32_engine.mesh(moved, 48)
+    assert len(a.faces) > 100
+    np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
+    np.testing.assert_array_equal(a.faces, b.faces)
