@@ -34,12 +34,13 @@ from bench import poisson
 from bench.metrics import F_SCORE_TAU, NUM_SAMPLES, Scores, SurfaceSamples, score_mesh
 from bench.testsets import (DEFAULT_DATA, RESULTS, SETS, VARIANTS, cloud_path, load_cloud,
                             load_ground_truth, parse_list, shape_names)
+from service.artifacts import DEFAULT_PRECISION
 
 log = logging.getLogger("surfr.bench.quality")
 
 METHODS: tuple[str, ...] = ("surfr", "poisson")
 SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
-"""The rows' method name for each decoder precision."""
+"""The rows' method name for each precision."""
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
 MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4")
@@ -206,7 +207,7 @@ def plot_error_against_time(rows: list[dict], path: Path) -> None:
 
 def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int],
         methods: list[str], limit: int | None,
-        artifacts: Path | None, precisions: tuple[str, ...] = ("fp32",),
+        artifacts: Path | None, precisions: tuple[str, ...] = (DEFAULT_PRECISION,),
         mesh_options: tuple[str, ...] = ("default",)) -> tuple[list[dict], dict]:
     engines = {}
     if "surfr" in methods:
@@ -268,9 +269,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", type=Path, default=None,
                         help="a folder of exported graphs and model.json to benchmark instead of "
                              "the shipped model_artifacts (e.g. a candidate export)")
-    parser.add_argument("--precision", default="fp32",
-                        help="SurfR decoder graphs, in the same run: fp32, int8 or fp32,int8 "
-                             "(rows surfr and surfr-int8)")
+    parser.add_argument("--precision", default=DEFAULT_PRECISION,
+                        help="SurfR graphs, in the same run: fp32, int8 or fp32,int8 (rows surfr "
+                             "and surfr-int8; default: the engine's default)")
     parser.add_argument("--mesh-options", default="default",
                         help="SurfR mesh options, in the same run: default, raw, ensemble4 "
                              "(rows surfr, surfr-raw, surfr-ensemble4)")
