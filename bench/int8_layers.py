@@ -112,6 +112,7 @@ def main(argv: list[str] | None = None) -> None:
         return out
 
     reference = sdfs()
+    near = np.concatenate([np.abs(r) < voxel for r in reference])
     float_session = getattr(engine, role)
     rows = []
     with tempfile.TemporaryDirectory() as folder:
@@ -123,7 +124,6 @@ def main(argv: list[str] | None = None) -> None:
                                                        providers=["CPUExecutionProvider"]))
             quantized = sdfs()
             diff = np.concatenate([np.abs(q - r) for q, r in zip(quantized, reference)])
-            near = np.concatenate([np.abs(r) < voxel for r in reference])
             flips = np.concatenate([np.sign(q) != np.sign(r)
                                     for q, r in zip(quantized, reference)])
             rows.append({"variant": label, "float_layers": keep,

@@ -26,7 +26,7 @@ from onnx import helper, numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from export.card import record_graph
-from service.artifacts import CARD_FILE
+from service.artifacts import CARD_FILE, PRECISION_GRAPHS
 
 log = logging.getLogger("surfr.export.quantize")
 
@@ -56,10 +56,10 @@ class Int8Graph:
 
 
 INT8_GRAPHS: dict[str, Int8Graph] = {
-    "encoder": Int8Graph("encoder.int8.onnx", "encoder_int8", ENCODER_FLOAT_LAYERS),
-    "decoder": Int8Graph("decoder.int8.onnx", "decoder_int8", DECODER_FLOAT_LAYERS),
+    name: Int8Graph(f"{name}.int8.onnx", PRECISION_GRAPHS["int8"][name], keep_float)
+    for name, keep_float in (("encoder", ENCODER_FLOAT_LAYERS), ("decoder", DECODER_FLOAT_LAYERS))
 }
-"""The float32 graph's card name → its int8 copy (``service.artifacts.PRECISION_GRAPHS``)."""
+"""The float32 graph's card name → its int8 copy (card names: ``PRECISION_GRAPHS``)."""
 
 
 def gemm_to_matmul_add(model: onnx.ModelProto) -> onnx.ModelProto:

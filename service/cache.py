@@ -47,7 +47,7 @@ class EncodingCache(Protocol):
 
     def put_values(self, cloud_id: str, encoding: Encoding) -> None:
         """Store the decoded values that meshing added to ``encoding.values`` (counted in the
-        byte budget, kept under the model version); never raises for a backend failure."""
+        byte budget, kept under the graphs id); never raises for a backend failure."""
 
     def contains(self, cloud_id: str) -> bool:
         """Whether ``get`` would find the id now, without transferring the encoding."""
@@ -171,7 +171,7 @@ class RedisCache:
     """Encodings in Redis, shared by every replica, with a sliding TTL.
 
     The value is ``Encoding.to_bytes()`` (compact, versioned, no pickle) under
-    ``surfr:encoding:<model version>:<id>``, so replicas running another model never read it.
+    ``surfr:encoding:<model version>/<precision>:<id>``, so replicas running other graphs never read it.
     When Redis fails, the failure is logged, Redis is left alone for ``retry_s`` seconds, and
     the cache falls back to ``fallback`` (in-process): uploads still succeed and ids uploaded to
     this replica keep meshing; ``health()`` reports degraded until Redis answers again.
@@ -206,7 +206,7 @@ class RedisCache:
 
     def values_key(self, cloud_id: str) -> str:
         """Where the cloud's decoded values (``ValueLattice.to_bytes``) live, beside its
-        encoding, under the same model version and TTL."""
+        encoding, under the same graphs id and TTL."""
         return f"surfr:values:{self.graphs_id}:{cloud_id}"
 
     def _attach_values(self, cloud_id: str, encoding: Encoding | None,

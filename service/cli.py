@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from service.artifacts import PRECISION_GRAPHS, DEFAULT_PRECISION
+from service.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
 from service.errors import InputError
 from service.region import Region
 
@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "each (default: all cores)")
     rec.add_argument("--precision", choices=sorted(PRECISION_GRAPHS),
                      default=DEFAULT_PRECISION,
-                     help="decoder graph: fp32 or int8 (faster, within the benchmark's tolerance)")
+                     help="encoder and decoder graphs: fp32 or int8 (faster, within the benchmark's "
+                          "tolerance)")
     rec.add_argument("--artifacts", type=Path, default=None,
                      help="folder with encoder.onnx, decoder.onnx, model.json "
                           "(default: the graphs shipped with the package)")

@@ -22,7 +22,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from service import contract, meshing
-from service.artifacts import (PRECISION_GRAPHS, DEFAULT_PRECISION, ModelIntegrityError,
+from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError

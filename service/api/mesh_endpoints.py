@@ -44,7 +44,7 @@ Region = Annotated[str | None, Query(
 
 
 MESH_CACHE_CONTROL = "public, no-cache"
-"""A mesh is a pure function of (cloud id, model version, decoder precision, parameters), named
+"""A mesh is a pure function of (cloud id, model version, precision, parameters), named
 by its ETag: caches may keep it but ask again each time (a cheap 304 while the cloud is cached;
 404 once it is deleted or expired, and a new ETag when the model changes)."""
 
@@ -58,7 +58,7 @@ def parse_region(text: str | None) -> MeshRegion | None:
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
               region: MeshRegion | None, ensemble: int = 1, raw: bool = False) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
-    ``graphs_id`` names the model version and decoder precision). Weak (``W/``): values cached
+    ``graphs_id`` names the model version and precision). Weak (``W/``): values cached
     by an earlier region request may differ from fresh ones in their last float bit (the
     decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
     same bytes."""
