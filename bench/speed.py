@@ -12,8 +12,10 @@ Open3D screened Poisson at depth 8 (``bench.poisson``) runs on the same clouds i
 Every figure is the median over clouds × repeats; ratios are of medians in the same run.
 
 ``--big-clouds`` encodes clouds of that many points (the first cloud resampled with jitter) and
-``--peak-resolutions`` meshes the first cloud at those resolutions, each in a fresh process, to
-report its seconds and peak resident memory (``VmHWM``); ``--resolutions ""`` runs only those.
+``--peak-resolutions`` meshes the first cloud at those resolutions, each in a fresh process
+warmed up as the service starts (``Engine.warm_up``), to report its seconds, its peak resident
+memory (``VmHWM``) and the seconds of the same work again in that process; ``--resolutions ""``
+runs only those.
 
 Decoder efficiency: queries/s is decoder queries ÷ decode seconds over the cold meshes; achieved
 GFLOP/s multiplies it by the decoder graph's FLOPs per query (``bench.flops``), divided by the
@@ -134,26 +136,40 @@ def format_table(rows: list[dict], peak_gflops: float, flops: dict[str, float]) 
 
 
 def _peak_child(task: tuple, queue) -> None:
-    """In a fresh process: encode a resampled cloud of ``n`` points, or mesh at a resolution;
-    puts (seconds, peak RSS in MB, extra figures)."""
+    """In a fresh process warmed up as the service starts (``Engine.warm_up``): encode a
+    resampled cloud of ``n`` points, or mesh at a resolution, then the same again with new
+    jitter (an encode) or an empty value cache (a mesh); puts (first seconds, peak RSS in MB
+    after the first, repeat seconds, extra figures)."""
     from service.engine import Engine
+    from service.lattice import ValueLattice
 
     kind, n, points, threads = task
     engine = Engine(threads=threads)
+    engine.warm_up()
     if kind == "encode":
         rng = np.random.default_rng(0)
         jitter = 1e-4 * float(np.ptp(points, axis=0).max())
-        points = points[rng.integers(0, len(points), n)] + rng.normal(0.0, jitter, (n, 3))
-        start = time.perf_counter()
-        engine.encode(points)
-        extra = {}
+        clouds = [points[rng.integers(0, len(points), n)] + rng.normal(0.0, jitter, (n, 3))
+                  for _ in range(2)]
+
+        def work() -> dict:
+            engine.encode(clouds.pop())
+            return {}
     else:
         encoding = engine.encode(points)
-        start = time.perf_counter()
-        result = engine.mesh(encoding, n)
-        extra = {"voxels": int(result.num_queries), "faces": len(result.faces)}
+
+        def work() -> dict:
+            encoding.values = ValueLattice()
+            result = engine.mesh(encoding, n)
+            return {"voxels": int(result.num_queries), "faces": len(result.faces)}
+
+    start = time.perf_counter()
+    extra = work()
     seconds = time.perf_counter() - start
-    queue.put((seconds, peak_resident_mb(), extra))
+    peak = peak_resident_mb()
+    start = time.perf_counter()
+    work()
+    queue.put((seconds, peak, time.perf_counter() - start, extra))
 
 
 def peak_resident_mb() -> float:
@@ -167,15 +183,17 @@ def peak_resident_mb() -> float:
 
 
 def peak_run(kind: str, n: int, points: np.ndarray, threads: int | None) -> dict:
-    """Seconds and peak resident MB of one encode or mesh in a fresh (spawned) process; the
-    peak includes the engine's sessions and, for a mesh, the cloud's encode."""
+    """Seconds and peak resident MB of one encode or mesh in a fresh (spawned) process after
+    the service's warm-up, and the seconds of the same again in that process; the peak includes
+    the engine's sessions and, for a mesh, the cloud's encode."""
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
     child = context.Process(target=_peak_child, args=((kind, n, points, threads), queue))
     child.start()
-    seconds, peak_mb, extra = queue.get()
+    seconds, peak_mb, repeat_seconds, extra = queue.get()
     child.join()
-    return {"kind": kind, "n": n, "seconds": seconds, "peak_mb": peak_mb, **extra}
+    return {"kind": kind, "n": n, "seconds": seconds, "peak_mb": peak_mb,
+            "repeat_seconds": repeat_seconds, **extra}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -251,7 +269,8 @@ def main(argv: list[str] | None = None) -> None:
     print(format_table(rows, peak, flops))
     for entry in peaks:
         print(f"{entry['kind']} {entry['n']}: {entry['seconds']:.2f} s, peak {entry['peak_mb']:.0f}"
-              f" MB (fresh process)")
+              f" MB (fresh process after warm-up); again in that process "
+              f"{entry['repeat_seconds']:.2f} s")
     engine = next(iter(engines.values()))
     result = {
         "meta": {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

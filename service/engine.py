@@ -58,6 +58,14 @@ parameters."""
 DEFAULT_POSTPROCESS = PostProcess()
 """Tiny components dropped and Taubin smoothing on, chosen by measurement (bench/NOTES.md)."""
 
+WARM_UP_POINTS = 4096
+WARM_UP_RESOLUTION = 32
+WARM_UP_TOLERANCE = 0.05
+"""The start-up self-check (``Engine.warm_up``): a sphere of this many points meshed at this
+resolution runs every graph once, so a served process's first request does not pay
+onnxruntime's first-run costs, and a model whose mesh of that unit sphere has a vertex off by more
+than the tolerance (the shipped models: 0.007) fails at start-up."""
+
 COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line;
 one whose third is below this share of the first is a plane (no closed surface: no_surface)."""
@@ -226,6 +234,26 @@ class Engine:
         encoding.timings.update(timer.as_dict())
         log.debug("encoded %d points in %.3f s", len(points), encoding.timings["encode"])
         return encoding
+
+    def warm_up(self) -> float:
+        """Encode and mesh a unit sphere (``WARM_UP_POINTS``, ``WARM_UP_RESOLUTION``) once and
+        return the seconds it took. ModelIntegrityError if the graphs give no surface or a
+        mesh far from the sphere: the process should not serve such a model."""
+        start = time.perf_counter()
+        golden = np.pi * (3.0 - np.sqrt(5.0))
+        z = np.linspace(1.0 - 1.0 / WARM_UP_POINTS, 1.0 / WARM_UP_POINTS - 1.0, WARM_UP_POINTS)
+        ring, angle = np.sqrt(1.0 - z * z), golden * np.arange(WARM_UP_POINTS)
+        sphere = np.stack([ring * np.cos(angle), ring * np.sin(angle), z], axis=1)
+        try:
+            result = self.mesh(self.encode(sphere), WARM_UP_RESOLUTION)
+        except NoSurfaceError as error:
+            raise ModelIntegrityError(f"the model finds no surface on a sphere: {error}") from error
+        radius = np.linalg.norm(result.vertices, axis=1)
+        if not np.all(np.abs(radius - 1.0) < WARM_UP_TOLERANCE):
+            raise ModelIntegrityError(
+                f"the model meshes a unit sphere with vertices at radius {radius.min():.3f}"
+                f"..{radius.max():.3f}: the graphs do not fit this engine")
+        return time.perf_counter() - start
 
     def sdf(self, encoding: Encoding, queries: np.ndarray) -> np.ndarray:
         """Signed distances (float64 [Q], input units, negative inside) at input-frame queries."""

@@ -421,3 +421,16 @@ def test_saturated_service_answers_503_with_retry_after():
             worker.join(timeout=120)
         assert first["response"].status_code == 200
         assert "surfr_rejected_busy_total 1.0" in client.get("/metrics").text
+
+
+def test_a_model_that_fails_its_warm_up_stops_the_service(monkeypatch):
+    from service.api import app as app_module
+
+    class NoSurfaceEngine(app_module.Engine):
+        def warm_up(self) -> float:
+            raise ModelIntegrityError("the model finds no surface on a sphere")
+
+    monkeypatch.setattr(app_module, "Engine", NoSurfaceEngine)
+    with pytest.raises(ModelIntegrityError, match="no surface"):
+        with TestClient(create_app(Settings(threads=1))):
+            pass

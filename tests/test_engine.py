@@ -434,3 +434,29 @@ def test_upload_order_does_not_change_the_mesh(fp32_engine, torus):
     assert len(a.faces) > 100
     np.testing.assert_allclose(a.vertices, b.vertices, atol=1e-6)
     np.testing.assert_array_equal(a.faces, b.faces)
+
+
+class _ModelFrameDecoder:
+    """Stands in for the decoder session: an analytic SDF of the model-frame queries."""
+
+    def __init__(self, sdf):
+        self.sdf = sdf
+
+    def run(self, outputs, feed):
+        return [self.sdf(feed["queries"]).astype(np.float32)]
+
+
+def test_warm_up_meshes_the_sphere_with_the_shipped_model():
+    engine = Engine(threads=2)
+    assert engine.warm_up() > 0.0
+
+
+@pytest.mark.parametrize("sdf, message", [
+    (lambda q: np.ones(len(q)), "no surface"),                          # everything outside
+    (lambda q: np.linalg.norm(q, axis=1) - 0.84, "radius"),  # 7 % inside the points (at 0.90)
+])
+def test_warm_up_refuses_a_model_that_cannot_mesh_a_sphere(sdf, message):
+    engine = Engine(threads=1)
+    engine._decoder = _ModelFrameDecoder(sdf)
+    with pytest.raises(ModelIntegrityError, match=message):
+        engine.warm_up()

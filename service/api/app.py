@@ -1,7 +1,7 @@
 """The FastAPI app: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
 
-The lifespan loads the engine (both ONNX graphs, hash-checked) once per process and opens the
-encoding cache: Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
+The lifespan loads the engine (its ONNX graphs, hash-checked) once per process, warms it up on
+a sphere (``Engine.warm_up``, unless ``SURFR_WARM_UP=false``) and opens the encoding cache: Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
 """
 from __future__ import annotations
 
@@ -57,6 +57,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             logging.basicConfig(level=logging.INFO, format=LOG_FORMAT)
         engine = Engine(settings.artifacts, threads=settings.threads,
                         precision=settings.precision)
+        if settings.warm_up:
+            log.info("engine warmed up in %.2f s", engine.warm_up())
         cache = build_cache(settings, engine.graphs_id, engine.scales)
         app.state.ownership = build_ownership(settings.redis_url, engine.graphs_id,
                                               settings.redis_ttl_s, settings.redis_timeout_s)

@@ -27,6 +27,10 @@ class Settings(BaseSettings):
     precision: Literal["fp32", "int8"] = Field(
         DEFAULT_PRECISION,
         description="Encoder and decoder graphs: int8 (faster), or fp32 (see bench/NOTES.md).")
+    warm_up: bool = Field(
+        True, description="At start-up, encode and mesh a sphere once (Engine.warm_up): the "
+                          "first request does not pay the graphs' first-run costs, and a model "
+                          "that cannot mesh a sphere stops the process before it serves.")
     max_upload_bytes: int = Field(
         64 * 2**20, ge=1, description="Largest request body accepted, in bytes (413 above).")
     max_points: int = Field(
