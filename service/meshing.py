@@ -496,13 +496,17 @@ _STEPS = np.arange(-128, 128, dtype=np.float32)
 QUANTISED_SHARES = np.sign(_STEPS) * (_STEPS / 127) ** 2
 """Each int8 step of ``quantise`` (indexed by step + 128) as a signed share of
 ``QUANTISED_RANGE`` voxels (float32)."""
+_BYTE_TO_STEP = (np.arange(256) + 128) % 256
+"""The index into ``QUANTISED_SHARES`` of each byte value of an int8 code (its uint8 view)."""
 
 
 def as_model_units(values: np.ndarray, voxel: float) -> np.ndarray:
     """A level's values as float32 model units: ``quantise``d int8 grids are mapped back,
     float32 grids (the coarsest level's) are returned as they are."""
     if values.dtype == np.int8:
-        return QUANTISED_SHARES[values.astype(np.int16) + 128] * np.float32(QUANTISED_RANGE * voxel)
+        # one gather from the 256 steps scaled once, indexed by the codes' bytes
+        table = QUANTISED_SHARES * np.float32(QUANTISED_RANGE * voxel)
+        return table[_BYTE_TO_STEP].take(values.view(np.uint8))
     return values
 
 
@@ -583,19 +587,24 @@ def unevaluated_neighbours_across_sign_changes(values: np.ndarray, evaluated: np
     (6-connected) of the voxels ``index`` whose sign differs from theirs: after evaluating
     ``index``, the only new ends of sign changes ``unevaluated_ends_of_sign_changes`` could
     find, at the cost of ``index``'s size instead of the grid's."""
-    shape = values.shape
-    ijk = np.stack(np.unravel_index(index, shape), axis=1)
-    inside = values.flat[index] < 0
+    flat_values = values.reshape(-1)
+    inside = flat_values[index] < 0
     found = []
-    for axis in range(3):
-        for step in (-1, 1):
-            neighbour = ijk.copy()
-            neighbour[:, axis] += step
-            ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
-            flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
-            flat = flat[(values.flat[flat] < 0) != inside[ok]]
-            found.append(flat[~evaluated.contains(flat) & is_member(allowed, flat)])
+    for ok, flat in grid_neighbours(index, values.shape):
+        flat = flat[(flat_values[flat] < 0) != inside[ok]]
+        found.append(flat[~evaluated.contains(flat) & is_member(allowed, flat)])
     return np.unique(np.concatenate(found))
+
+
+def grid_neighbours(index: np.ndarray, shape: tuple[int, ...]):
+    """For each of the 6 face neighbours (−1 and +1 along each axis): which of the flat voxel
+    indices ``index`` (C order) have that neighbour inside the grid, and its flat indices."""
+    strides = np.cumprod((1, *shape[:0:-1]))[::-1]  # (ny·nz, nz, 1)
+    for axis in range(len(shape)):
+        coordinate = (index // strides[axis]) % shape[axis]
+        for step, edge in ((-1, 0), (1, shape[axis] - 1)):
+            ok = coordinate != edge
+            yield ok, index[ok] + step * int(strides[axis])
 
 
 def is_member(sorted_index: np.ndarray, flat: np.ndarray) -> np.ndarray:
@@ -609,17 +618,11 @@ def is_member(sorted_index: np.ndarray, flat: np.ndarray) -> np.ndarray:
 def has_neighbour_of_other_sign(values: np.ndarray, index: np.ndarray) -> np.ndarray:
     """Boolean [M]: whether voxel ``index[m]`` has a 6-connected neighbour of the other sign
     (an end of an edge marching cubes puts a vertex on)."""
-    shape = values.shape
-    ijk = np.stack(np.unravel_index(index, shape), axis=1)
-    inside = values.flat[index] < 0
+    flat_values = values.reshape(-1)
+    inside = flat_values[index] < 0
     found = np.zeros(len(index), dtype=bool)
-    for axis in range(3):
-        for step in (-1, 1):
-            neighbour = ijk.copy()
-            neighbour[:, axis] += step
-            ok = (neighbour[:, axis] >= 0) & (neighbour[:, axis] < shape[axis])
-            flat = np.ravel_multi_index(tuple(neighbour[ok].T), shape)
-            found[ok] |= (values.flat[flat] < 0) != inside[ok]
+    for ok, flat in grid_neighbours(index, values.shape):
+        found[ok] |= (flat_values[flat] < 0) != inside[ok]
     return found
 
 
@@ -763,15 +766,18 @@ def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
         count += len(position)
     if not face_parts:
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    _, first_index, inverse = np.unique(np.concatenate(keys), return_index=True,
-                                        return_inverse=True)
-    # vertices in the order of their first appearance, faces renumbered onto them
-    order = np.argsort(first_index, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    vertices = np.concatenate(vertex_parts)[first_index[order]]
-    faces = rank[inverse.reshape(-1)][np.concatenate(face_parts)]
-    return vertices * grid.voxel + grid.origin, faces
+    positions = np.concatenate(vertex_parts)
+    # Only a vertex on a plane two blocks share can appear twice: merge those by their edge
+    # key onto their first appearance; every vertex keeps the order of its first appearance.
+    canonical = np.arange(len(positions))
+    seam = np.flatnonzero(np.any((positions % MARCHING_BLOCK == 0) & (positions > 0), axis=1))
+    _, first, inverse = np.unique(np.concatenate(keys)[seam], return_index=True,
+                                  return_inverse=True)
+    canonical[seam] = seam[first[inverse.reshape(-1)]]
+    kept = canonical == np.arange(len(positions))
+    new_index = np.cumsum(kept) - 1
+    faces = new_index[canonical][np.concatenate(face_parts)]
+    return positions[kept] * grid.voxel + grid.origin, faces
 
 
 def edge_keys(position: np.ndarray, shape: tuple[int, ...], first_vertex: int) -> np.ndarray:

@@ -38,14 +38,18 @@ class PostProcess:
         faces = np.asarray(faces, np.int64)
         if len(faces) == 0:
             return vertices, faces
+        adjacency = vertex_adjacency(faces, len(vertices))
         if self.min_component_share > 0:
-            vertices, faces = drop_small_components(vertices, faces, self.min_component_share)
+            vertices, faces, used = drop_small_components(vertices, faces,
+                                                          self.min_component_share, adjacency)
+            if used is not None:  # the kept vertices' edges are all among themselves
+                adjacency = adjacency[used][:, used]
         if self.taubin_iterations > 0:
             mesh = trimesh.Trimesh(vertices, faces, process=False)
             trimesh.smoothing.filter_taubin(
                 mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
                 iterations=self.taubin_iterations,
-                laplacian_operator=umbrella_operator(vertex_adjacency(faces, len(vertices))))
+                laplacian_operator=umbrella_operator(adjacency))
             vertices = np.asarray(mesh.vertices, np.float64)
         return vertices, faces
 
@@ -78,35 +82,40 @@ def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
     return (sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency.astype(np.float64)).tocsr()
 
 
-def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: float,
+                          adjacency: sparse.csr_matrix | None = None
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The mesh without the connected components whose area is below ``min_share`` of the
-    largest component's area; unused vertices are removed, face order and winding are kept.
+    largest component's area, and the boolean mask [V] of the vertices kept (None: all were);
+    unused vertices are removed, face order and winding are kept.
 
-    Components connect through shared vertices (scipy's ``connected_components`` on the
-    directed graph of the faces' half-edges, taken as undirected: half the entries of
-    ``vertex_adjacency``): on marching cubes output, whose vertices each sit on one grid edge,
-    that is the same as through edges. Areas are summed only when there are several components.
+    Components connect through shared vertices (scipy's ``connected_components`` on
+    ``vertex_adjacency``, built here unless given): on marching cubes output, whose vertices
+    each sit on one grid edge, that is the same as through edges. Areas are summed only when
+    there are several components.
     """
-    tails, heads = half_edges(faces)
-    graph = sparse.csr_matrix((np.ones(len(tails), np.int8), (tails, heads)),
-                              shape=(len(vertices), len(vertices)))
-    del tails, heads
-    _, labels = csgraph.connected_components(graph, directed=True, connection="weak")
-    del graph
+    if adjacency is None:
+        adjacency = vertex_adjacency(faces, len(vertices))
+    count, labels = csgraph.connected_components(adjacency, directed=False)
+    if count == 1:
+        return vertices, faces, None
     face_label = labels[faces[:, 0]]
-    if face_label.min() == face_label.max():
-        return vertices, faces
-    first = vertices[faces[:, 0]]
-    face_area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - first,
-                                              vertices[faces[:, 2]] - first), axis=1)
-    del first
-    area = np.bincount(face_label, weights=face_area)
+    area = np.bincount(face_label, weights=face_areas(vertices, faces), minlength=count)
     keep = area >= min_share * area.max()
     if keep.all():
-        return vertices, faces
+        return vertices, faces, None
     faces = faces[keep[face_label]]
-    used = np.zeros(len(vertices), dtype=bool)
-    used[faces.reshape(-1)] = True
+    used = keep[labels]  # a vertex belongs to one component, whose faces all share its fate
     remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces]
+    return vertices[used], remap[faces], used
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area [F] of each triangle (half the norm of the cross product of two of its edges),
+    axis by axis on contiguous columns: 2x faster than ``np.cross`` on [F, 3] rows."""
+    x, y, z = (np.ascontiguousarray(vertices[:, axis]) for axis in range(3))
+    a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
+    ux, uy, uz = x[b] - x[a], y[b] - y[a], z[b] - z[a]
+    vx, vy, vz = x[c] - x[a], y[c] - y[a], z[c] - z[a]
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)

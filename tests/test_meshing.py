@@ -446,3 +446,31 @@ def test_is_below_on_int8_codes_agrees_with_their_model_units(level_voxels):
                                   meshing.as_model_units(codes, voxel) < level)
     floats = meshing.as_model_units(codes, voxel)
     np.testing.assert_array_equal(meshing.is_below(floats, level, voxel), floats < level)
+
+
+def test_grid_neighbours_are_the_six_face_neighbours_inside_the_grid():
+    shape = (5, 7, 4)
+    index = np.arange(int(np.prod(shape)))
+    expected = {v: set() for v in index}
+    for v in index:
+        ijk = np.array(np.unravel_index(v, shape))
+        for axis in range(3):
+            for step in (-1, 1):
+                n = ijk.copy()
+                n[axis] += step
+                if 0 <= n[axis] < shape[axis]:
+                    expected[v].add(int(np.ravel_multi_index(tuple(n), shape)))
+    found = {v: set() for v in index}
+    for ok, flat in meshing.grid_neighbours(index, shape):
+        for v, n in zip(index[ok], flat):
+            found[v].add(int(n))
+    assert found == expected
+
+
+def test_int8_codes_map_to_model_units_through_their_steps():
+    codes = np.arange(-128, 128, dtype=np.int8).reshape(4, 8, 8)[:, 1:6, ::2]  # a strided view
+    units = meshing.as_model_units(codes, 0.25)
+    assert units.dtype == np.float32 and units.shape == codes.shape
+    np.testing.assert_array_equal(
+        units, meshing.QUANTISED_SHARES[codes.astype(np.int16) + 128] * np.float32(
+            meshing.QUANTISED_RANGE * 0.25))

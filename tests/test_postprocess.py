@@ -25,7 +25,7 @@ def noisy_sphere_with_bubble(seed: int = 0) -> tuple[np.ndarray, np.ndarray, int
 
 def test_tiny_components_are_dropped_and_the_shape_kept():
     vertices, faces, big_faces = noisy_sphere_with_bubble()
-    kept_vertices, kept_faces = drop_small_components(vertices, faces, 0.01)
+    kept_vertices, kept_faces, _ = drop_small_components(vertices, faces, 0.01)
     assert len(kept_faces) == big_faces and len(kept_vertices) == kept_faces.max() + 1
     assert np.linalg.norm(kept_vertices, axis=1).max() < 0.6
     np.testing.assert_array_equal(kept_vertices[kept_faces], vertices[faces[:big_faces]])

@@ -54,12 +54,14 @@ class ValCloud:
     truth: SurfaceSamples | None  # samples of ``mesh`` when this cloud's mesh is scored
 
 
-def validation_shapes(val_meshes: Path) -> list[tuple[str, str, trimesh.Trimesh]]:
-    """(name, group, unit-frame mesh) for the val-abc meshes and the fixed procedural shapes."""
+def validation_shapes(val_meshes: Path, group: str = "abc", procedural: bool = True
+                      ) -> list[tuple[str, str, trimesh.Trimesh]]:
+    """(name, group, unit-frame mesh) for the meshes of ``val_meshes`` (in ``group``) and,
+    with ``procedural``, the fixed procedural shapes."""
     rng = np.random.default_rng(VALIDATION_SEED)
-    shapes = [(path.stem, "abc", rotate_and_normalise(load_mesh(path), rng))
+    shapes = [(path.stem, group, rotate_and_normalise(load_mesh(path), rng))
               for path in list_mesh_files(val_meshes)]
-    for family, make in FAMILIES.items():
+    for family, make in FAMILIES.items() if procedural else ():
         made = 0
         while made < PROCEDURAL_PER_FAMILY:
             try:
@@ -72,12 +74,17 @@ def validation_shapes(val_meshes: Path) -> list[tuple[str, str, trimesh.Trimesh]
     return shapes
 
 
-def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3) -> list[ValCloud]:
-    """Scans, queries and truth of every validation shape at every noise level (seeded)."""
+def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3, mesh_group: str = "abc",
+                     procedural: bool = True,
+                     noise_levels: tuple[float, ...] = NOISE_LEVELS) -> list[ValCloud]:
+    """Scans, queries and truth of every validation shape at every noise level (seeded); the
+    meshes of ``val_meshes`` form ``mesh_group``, the procedural shapes (with ``procedural``)
+    "procedural"."""
     rng = np.random.default_rng(VALIDATION_SEED + 1)
     clouds: list[ValCloud] = []
-    scored = {"abc": 0, "procedural": 0}
-    for name, group, mesh in tqdm(validation_shapes(val_meshes), desc="validation set"):
+    scored = {mesh_group: 0, "procedural": 0}
+    for name, group, mesh in tqdm(validation_shapes(val_meshes, mesh_group, procedural),
+                                  desc="validation set"):
         surface, face = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=rng)
         normals = mesh.face_normals[face]
         offsets = np.concatenate([sign * d * np.ones(SURFACE_SAMPLES)
@@ -87,7 +94,7 @@ def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3) -> list[V
         score_this = scored[group] < mesh_scored_per_group
         scored[group] += score_this
         truth = SurfaceSamples.from_trimesh(mesh) if score_this else None
-        for noise in NOISE_LEVELS:
+        for noise in noise_levels:
             cloud = scan(mesh, SCAN_VIEWS, noise, rng)
             if len(cloud) > MAX_POINTS:
                 cloud = cloud[rng.choice(len(cloud), MAX_POINTS, replace=False)]
@@ -159,8 +166,9 @@ def validate(model: SurfR, clouds: list[ValCloud]) -> dict[str, float]:
     figures["val_sign_clean_0.02"] = float(np.mean(clean_02))
     # an empty mesh is scored as FAILED_MESH_CD, so a model that loses a surface never looks best
     chamfer += [FAILED_MESH_CD] * failures
-    figures["val_mesh_cd"] = float(np.mean(chamfer))
-    figures["val_mesh_nc"] = float(np.mean(normal_consistency)) if chamfer else float("nan")
+    figures["val_mesh_cd"] = float(np.mean(chamfer)) if chamfer else float("nan")
+    figures["val_mesh_nc"] = (float(np.mean(normal_consistency)) if normal_consistency
+                              else float("nan"))
     figures["val_mesh_failures"] = failures
     model.train(was_training)
     return figures

@@ -1,0 +1,110 @@
+"""Where training flattens and why: sign accuracy of a run's checkpoints on shapes it trained on
+against shapes it never saw.
+
+    python -m training.fit_gap runs/v2/best.pt runs/v3/best.pt ... \
+        [--out model_artifacts/training/fit_gap.json] [--png model_artifacts/training/fit_gap.png]
+
+For each checkpoint (x: its samples seen): sign accuracy at ±0.005 and ±0.02 along the true
+normal (``training.validation``) on clean scans of the train-cad meshes (shapes the training data
+holds, scanned anew), of the val-abc meshes (CAD parts never trained on) and of the fixed
+procedural validation shapes (unseen draws of the training families). A gap between seen and
+unseen CAD parts that grows while the unseen figure stays flat says the network is learning the
+training shapes rather than CAD parts in general: more distinct shapes, not more steps, is what
+it needs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from training.model import SurfR, SurfRConfig
+from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
+from training.validation import build_validation, validate
+
+log = logging.getLogger("surfr.training.fit_gap")
+
+GROUPS: dict[str, str] = {"train_cad": "train-cad meshes (trained on)",
+                          "abc": "val-abc meshes (never trained on)",
+                          "procedural": "procedural val shapes (unseen draws)"}
+FIT_OFFSETS: tuple[str, ...] = ("0.005", "0.02")
+
+
+def load_model(path: Path) -> tuple[SurfR, int]:
+    """The checkpoint's network (built from its own config) and its samples seen."""
+    ckpt = torch.load(path, weights_only=False, map_location="cpu")
+    model = SurfR(SurfRConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), int(ckpt["state"]["samples_seen"])
+
+
+def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> list[dict]:
+    """One row per checkpoint (sorted by samples seen): samples_seen and sign_<group>_<d>."""
+    clouds = (build_validation(train_meshes, 0, mesh_group="train_cad", procedural=False,
+                               noise_levels=(0.0,))
+              + build_validation(val_meshes, 0, noise_levels=(0.0,)))
+    rows = []
+    for path in tqdm(checkpoints, desc="checkpoints"):
+        model, seen = load_model(path)
+        figures = validate(model, clouds)
+        rows.append({"checkpoint": str(path), "samples_seen": seen,
+                     **{f"sign_{group}_{d}": figures[f"sign_{group}_clean_{d}"]
+                        for group in GROUPS for d in FIT_OFFSETS}})
+    return sorted(rows, key=lambda row: row["samples_seen"])
+
+
+def plot(rows: list[dict], png: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(FIT_OFFSETS), figsize=(11, 4), sharey=True)
+    seen = [row["samples_seen"] for row in rows]
+    for ax, d in zip(axes, FIT_OFFSETS):
+        for i, (group, label) in enumerate(GROUPS.items()):
+            ax.plot(seen, [row[f"sign_{group}_{d}"] for row in rows], "o-", ms=4,
+                    color=f"C{i}", label=label)
+        ax.set(xlabel="samples seen", title=f"sign accuracy at ±{d}, clean scans")
+    axes[0].set(ylabel="sign accuracy")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def format_table(rows: list[dict]) -> str:
+    keys = [f"sign_{group}_{d}" for d in FIT_OFFSETS for group in GROUPS]
+    lines = ["samples  " + "  ".join(f"{k[5:]:>16}" for k in keys)]
+    lines += [f"{row['samples_seen']:>7}  " + "  ".join(f"{row[k]:16.3f}" for k in keys)
+              for row in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoints", type=Path, nargs="+")
+    parser.add_argument("--train-meshes", type=Path, default=DEFAULT_TRAIN_MESHES)
+    parser.add_argument("--val-meshes", type=Path, default=DEFAULT_VAL_MESHES)
+    parser.add_argument("--out", type=Path, default=Path("model_artifacts/training/fit_gap.json"))
+    parser.add_argument("--png", type=Path, default=Path("model_artifacts/training/fit_gap.png"))
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    missing = [str(p) for p in args.checkpoints if not p.is_file()]
+    if missing:
+        raise SystemExit(f"no such checkpoint: {', '.join(missing)}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rows = fit_gap(args.checkpoints, args.train_meshes, args.val_meshes)
+    print(format_table(rows))
+    args.out.write_text(json.dumps(rows, indent=1))
+    plot(rows, args.png)
+    log.info("wrote %s and %s", args.out, args.png)
+
+
+if __name__ == "__main__":
+    main()
