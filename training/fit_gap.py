@@ -7,10 +7,13 @@ against shapes it never saw.
 For each checkpoint (x: its samples seen): sign accuracy at ±0.005 and ±0.02 along the true
 normal (``training.validation``) on clean scans of the train-cad meshes (shapes the training data
 holds, scanned anew), of the val-abc meshes (CAD parts never trained on) and of the fixed
-procedural validation shapes (unseen draws of the training families). A gap between seen and
-unseen CAD parts that grows while the unseen figure stays flat says the network is learning the
-training shapes rather than CAD parts in general: more distinct shapes, not more steps, is what
-it needs.
+procedural validation shapes (unseen draws of the training families); over all queries, and over
+the unambiguous ones: those whose nearest surface is their own sample's (distance to the mesh
+within ``CLEAR_TOLERANCE`` of the offset), where the offset's side is surely the truth (on a
+part thinner than 2d, or near an edge, s − d·n may lie nearer another face or outside). A gap
+between seen and unseen CAD parts that grows while the unseen figure stays flat says the network
+is learning the training shapes rather than CAD parts in general: more distinct shapes, not more
+steps, is what it needs.
 """
 from __future__ import annotations
 
@@ -25,14 +28,16 @@ from tqdm import tqdm
 
 from training.model import SurfR, SurfRConfig
 from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
-from training.validation import build_validation, validate
+from training.validation import TorchSDF, ValCloud, build_validation
 
 log = logging.getLogger("surfr.training.fit_gap")
 
 GROUPS: dict[str, str] = {"train_cad": "train-cad meshes (trained on)",
                           "abc": "val-abc meshes (never trained on)",
                           "procedural": "procedural val shapes (unseen draws)"}
-FIT_OFFSETS: tuple[str, ...] = ("0.005", "0.02")
+FIT_OFFSETS: tuple[float, ...] = (0.005, 0.02)
+CLEAR_TOLERANCE = 0.1
+"""A query is unambiguous when its distance to the mesh is within this share of its offset."""
 
 
 def load_model(path: Path) -> tuple[SurfR, int]:
@@ -43,18 +48,40 @@ def load_model(path: Path) -> tuple[SurfR, int]:
     return model.eval(), int(ckpt["state"]["samples_seen"])
 
 
+def unambiguous(cloud: ValCloud) -> np.ndarray:
+    """Boolean [Q]: the queries whose distance to the true mesh is their offset (± the
+    tolerance), i.e. whose nearest surface is the one they were offset from."""
+    import open3d as o3d
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(cloud.mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(cloud.mesh.faces, np.uint32)))
+    queries = cloud.normalisation.to_input(cloud.queries).astype(np.float32)
+    distance = scene.compute_distance(o3d.core.Tensor(queries)).numpy()
+    return np.abs(distance - np.abs(cloud.offset)) < CLEAR_TOLERANCE * np.abs(cloud.offset)
+
+
 def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> list[dict]:
-    """One row per checkpoint (sorted by samples seen): samples_seen and sign_<group>_<d>."""
+    """One row per checkpoint (sorted by samples seen): samples_seen, sign_<group>_<d> (all
+    queries) and clear_<group>_<d> (the unambiguous ones), means over the group's clouds."""
     clouds = (build_validation(train_meshes, 0, mesh_group="train_cad", procedural=False,
                                noise_levels=(0.0,))
               + build_validation(val_meshes, 0, noise_levels=(0.0,)))
+    clear = [unambiguous(cloud) for cloud in clouds]
     rows = []
     for path in tqdm(checkpoints, desc="checkpoints"):
         model, seen = load_model(path)
-        figures = validate(model, clouds)
+        hits: dict[str, list[float]] = {}
+        for cloud, is_clear in zip(clouds, clear):
+            with torch.no_grad():
+                correct = (TorchSDF(model, cloud.points)(cloud.queries) > 0) == (cloud.offset > 0)
+            for d in FIT_OFFSETS:
+                at_d = np.isclose(np.abs(cloud.offset), d)
+                hits.setdefault(f"sign_{cloud.group}_{d:g}", []).append(correct[at_d].mean())
+                if (at_d & is_clear).any():
+                    hits.setdefault(f"clear_{cloud.group}_{d:g}", []).append(
+                        correct[at_d & is_clear].mean())
         rows.append({"checkpoint": str(path), "samples_seen": seen,
-                     **{f"sign_{group}_{d}": figures[f"sign_{group}_clean_{d}"]
-                        for group in GROUPS for d in FIT_OFFSETS}})
+                     **{key: float(np.mean(v)) for key, v in sorted(hits.items())}})
     return sorted(rows, key=lambda row: row["samples_seen"])
 
 
@@ -66,20 +93,23 @@ def plot(rows: list[dict], png: Path) -> None:
     seen = [row["samples_seen"] for row in rows]
     for ax, d in zip(axes, FIT_OFFSETS):
         for i, (group, label) in enumerate(GROUPS.items()):
-            ax.plot(seen, [row[f"sign_{group}_{d}"] for row in rows], "o-", ms=4,
-                    color=f"C{i}", label=label)
-        ax.set(xlabel="samples seen", title=f"sign accuracy at ±{d}, clean scans")
+            ax.plot(seen, [row[f"clear_{group}_{d:g}"] for row in rows], "o-", ms=4,
+                    color=f"C{i}", label=f"{label}, unambiguous")
+            ax.plot(seen, [row[f"sign_{group}_{d:g}"] for row in rows], "o:", ms=3,
+                    color=f"C{i}", alpha=0.6, label=f"{label}, all")
+        ax.set(xlabel="samples seen", title=f"sign accuracy at ±{d:g}, clean scans")
     axes[0].set(ylabel="sign accuracy")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
 
 
 def format_table(rows: list[dict]) -> str:
-    keys = [f"sign_{group}_{d}" for d in FIT_OFFSETS for group in GROUPS]
-    lines = ["samples  " + "  ".join(f"{k[5:]:>16}" for k in keys)]
-    lines += [f"{row['samples_seen']:>7}  " + "  ".join(f"{row[k]:16.3f}" for k in keys)
+    keys = [f"{kind}_{group}_{d:g}" for d in FIT_OFFSETS for kind in ("clear", "sign")
+            for group in GROUPS]
+    lines = ["samples  " + " ".join(f"{k:>20}" for k in keys)]
+    lines += [f"{row['samples_seen']:>7}  " + " ".join(f"{row[k]:20.3f}" for k in keys)
               for row in rows]
     return "\n".join(lines)
 
