@@ -68,6 +68,10 @@ def learning_rate(cfg: TrainConfig, elapsed_s: float, steps: int) -> float:
     return warmup * (cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress)))
 
 
+LOSS_SMOOTHING = 50
+"""Log rows (of 10 steps each) in the running mean drawn over the training loss."""
+
+
 def plot_curves(log_path: Path, png_path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -76,7 +80,14 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
     train = [r for r in rows if "loss" in r]
     val = [r for r in rows if "val_mesh_cd" in r]
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4.2))
-    ax1.plot([r["samples_seen"] for r in train], [r["loss"] for r in train], lw=0.6)
+    seen_train, loss = [r["samples_seen"] for r in train], np.array([r["loss"] for r in train])
+    ax1.plot(seen_train, loss, lw=0.4, alpha=0.5, label="per 10 steps")
+    window = min(LOSS_SMOOTHING, len(loss))
+    if window > 1:
+        smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
+        ax1.plot(seen_train[window - 1:], smooth, lw=1.5, color="C1",
+                 label=f"mean of {window * 10} steps")
+        ax1.legend(fontsize=7)
     ax1.set(xlabel="samples seen", ylabel="training loss", yscale="log", title="training loss")
     seen = [r["samples_seen"] for r in val]
     for key, label in (("sign_abc_clean_0.02", "val-abc clean ±0.02"),
@@ -89,6 +100,15 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
     ax2.legend(fontsize=7)
     ax3.plot(seen, [r["val_mesh_cd"] for r in val], "s-", color="C3")
     ax3.set(xlabel="samples seen", ylabel="CD×100 (mesh at 64)", title="validation meshes")
+    # each session resumes with the learning rate back at its peak: mark where it jumps
+    lr = [r.get("lr", np.nan) for r in train]
+    restarts = [train[i]["samples_seen"] for i in range(1, len(lr) - 1)
+                if lr[i - 1] >= lr[i] < lr[i + 1]]
+    for ax in (ax1, ax2, ax3):
+        for i, at in enumerate(restarts):
+            ax.axvline(at, color="0.6", ls=":", lw=1, label="lr restart" if i == 0 else None)
+    if restarts:
+        ax3.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
