@@ -18,6 +18,7 @@ from api_support import npy_bytes, ply_bytes, sphere_cloud, xyz_bytes
 from service.api.app import create_app
 from service.api.dependencies import get_engine
 from service.api.settings import Settings
+from service.artifacts import ModelIntegrityError
 
 MAX_POINTS = 3000
 MAX_UPLOAD_BYTES = 1 << 20
