@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from training.model import SurfR, SurfRConfig
 from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
+from training.train import thousands
 from training.validation import TorchSDF, ValCloud, build_validation
 
 log = logging.getLogger("surfr.training.fit_gap")
@@ -98,6 +99,7 @@ def plot(rows: list[dict], png: Path) -> None:
             ax.plot(seen, [row[f"sign_{group}_{d:g}"] for row in rows], "o:", ms=3,
                     color=f"C{i}", alpha=0.6, label=f"{label}, all")
         ax.set(xlabel="samples seen", title=f"sign accuracy at ±{d:g}, clean scans")
+        ax.xaxis.set_major_formatter(thousands)
     axes[0].set(ylabel="sign accuracy")
     axes[0].legend(fontsize=7)
     fig.tight_layout()

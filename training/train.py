@@ -68,6 +68,10 @@ def learning_rate(cfg: TrainConfig, elapsed_s: float, steps: int) -> float:
     return warmup * (cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress)))
 
 
+def thousands(samples: float, _position: int | None = None) -> str:
+    """A tick label of a sample count, in thousands: 400k."""
+    return f"{samples / 1000:.0f}k"
+
 LOSS_SMOOTHING = 50
 """Log rows (of 10 steps each) in the running mean drawn over the training loss."""
 
@@ -109,6 +113,8 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
             ax.axvline(at, color="0.6", ls=":", lw=1, label="lr restart" if i == 0 else None)
     if restarts:
         ax3.legend(fontsize=7)
+    for ax in (ax1, ax2, ax3):
+        ax.xaxis.set_major_formatter(thousands)
     fig.tight_layout()
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
