@@ -22,20 +22,11 @@ from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnor
 from service import contract
 from service.encoding import cell_ids
 from service.features import InCellKNN
-from training.model import SurfR, SurfRConfig
+from training.model import SurfR, load_checkpoint
 
 OPSET = 18
 GRAPH_FILES = {"encoder": "encoder.onnx", "cells": "cells.onnx", "decoder": "decoder.onnx"}
 log = logging.getLogger("surfr.export")
-
-
-def load_checkpoint(path: Path) -> tuple[SurfR, dict]:
-    """The trained model (eval mode), built from the checkpoint's own config, and the
-    checkpoint's metadata."""
-    ckpt = torch.load(path, weights_only=False, map_location="cpu")
-    model = SurfR(SurfRConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
 
 
 def example_inputs(model: SurfR, num_points: int = 2000, num_queries: int = 500, seed: int = 0):

@@ -38,6 +38,8 @@ class PostProcess:
         faces = np.asarray(faces, np.int64)
         if len(faces) == 0:
             return vertices, faces
+        if self.min_component_share <= 0 and self.taubin_iterations <= 0:
+            return vertices, faces
         adjacency = vertex_adjacency(faces, len(vertices))
         if self.min_component_share > 0:
             vertices, faces, used = drop_small_components(vertices, faces,
@@ -111,8 +113,8 @@ def drop_small_components(vertices: np.ndarray, faces: np.ndarray, min_share: fl
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area [F] of each triangle (half the norm of the cross product of two of its edges),
-    axis by axis on contiguous columns: 2x faster than ``np.cross`` on [F, 3] rows."""
+    """Area [F] of each triangle: half the norm of the cross product of two of its edges,
+    computed axis by axis on contiguous coordinate columns."""
     x, y, z = (np.ascontiguousarray(vertices[:, axis]) for axis in range(3))
     a, b, c = faces[:, 0], faces[:, 1], faces[:, 2]
     ux, uy, uz = x[b] - x[a], y[b] - y[a], z[b] - z[a]

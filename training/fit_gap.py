@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from training.model import SurfR, SurfRConfig
+from training.model import load_checkpoint
 from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
 from training.train import thousands
 from training.validation import TorchSDF, ValCloud, build_validation
@@ -39,14 +39,6 @@ GROUPS: dict[str, str] = {"train_cad": "train-cad meshes (trained on)",
 FIT_OFFSETS: tuple[float, ...] = (0.005, 0.02)
 CLEAR_TOLERANCE = 0.1
 """A query is unambiguous when its distance to the mesh is within this share of its offset."""
-
-
-def load_model(path: Path) -> tuple[SurfR, int]:
-    """The checkpoint's network (built from its own config) and its samples seen."""
-    ckpt = torch.load(path, weights_only=False, map_location="cpu")
-    model = SurfR(SurfRConfig.from_dict(ckpt["model_config"]))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), int(ckpt["state"]["samples_seen"])
 
 
 def unambiguous(cloud: ValCloud) -> np.ndarray:
@@ -70,11 +62,11 @@ def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> li
     clear = [unambiguous(cloud) for cloud in clouds]
     rows = []
     for path in tqdm(checkpoints, desc="checkpoints"):
-        model, seen = load_model(path)
+        model, ckpt = load_checkpoint(path)
+        seen = int(ckpt["state"]["samples_seen"])
         hits: dict[str, list[float]] = {}
         for cloud, is_clear in zip(clouds, clear):
-            with torch.no_grad():
-                correct = (TorchSDF(model, cloud.points)(cloud.queries) > 0) == (cloud.offset > 0)
+            correct = (TorchSDF(model, cloud.points)(cloud.queries) > 0) == (cloud.offset > 0)
             for d in FIT_OFFSETS:
                 at_d = np.isclose(np.abs(cloud.offset), d)
                 hits.setdefault(f"sign_{cloud.group}_{d:g}", []).append(correct[at_d].mean())

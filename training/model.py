@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 import torch.nn as nn
@@ -206,6 +207,15 @@ class SurfR(nn.Module):
 
     def forward(self, points, queries, knn_index, knn_weight):
         return self.decode(queries, points, self.encode(points), knn_index, knn_weight)
+
+
+def load_checkpoint(path: str | Path) -> tuple[SurfR, dict]:
+    """The trained network of a checkpoint (eval mode), built from the checkpoint's own config,
+    and the checkpoint's contents (``state`` holds ``samples_seen``)."""
+    ckpt = torch.load(path, weights_only=False, map_location="cpu")
+    model = SurfR(SurfRConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
 
 
 @dataclass

@@ -72,6 +72,7 @@ def thousands(samples: float, _position: int | None = None) -> str:
     """A tick label of a sample count, in thousands: 400k."""
     return f"{samples / 1000:.0f}k"
 
+
 LOSS_SMOOTHING = 50
 """Log rows (of 10 steps each) in the running mean drawn over the training loss."""
 

@@ -1,7 +1,8 @@
 """The FastAPI app: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
 
 The lifespan loads the engine (its ONNX graphs, hash-checked) once per process, warms it up on
-a sphere (``Engine.warm_up``, unless ``SURFR_WARM_UP=false``) and opens the encoding cache: Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
+a sphere (``Engine.warm_up``, unless ``SURFR_WARM_UP=false``) and opens the encoding cache:
+Redis when ``SURFR_REDIS_URL`` is set, else an in-process LRU.
 """
 from __future__ import annotations
 

@@ -57,7 +57,8 @@ class MemoryOwnership:
 
 
 class RedisOwnership:
-    """Owner sets under ``surfr:owners:<model version>/<precision>:<id>``, expiring with the encoding's TTL."""
+    """Owner sets under ``surfr:owners:<model version>/<precision>:<id>``, expiring with the
+    encoding's TTL."""
 
     def __init__(self, client: redis.Redis, graphs_id: str, ttl_s: int):
         self.client, self.graphs_id, self.ttl_s = client, graphs_id, ttl_s
