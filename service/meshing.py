@@ -27,6 +27,7 @@ from service.errors import InputError
 from service.features import MODEL_EXTENT
 from service.lattice import KEY_RESOLUTION, key_resolution, pack_keys
 from service.timing import StageTimer
+from service.visibility import DIRECTIONS, open_directions
 
 log = logging.getLogger("surfr.meshing")
 
@@ -57,6 +58,27 @@ BASE_SAMPLES = 32
 (voxels along the model frame's largest side, ``lattice_resolution``); the coarsest grid is
 meshed with the band and sign propagation of ``sign_grid``. Measured on examples/example.ply at 128 (bench/NOTES.md, speed log): a base of
 32 asks the decoder 22 % fewer queries than a base of 64, at the same Chamfer distance."""
+
+MIN_OPEN_DIRECTIONS = 6
+"""A voxel of the coarsest level that the decoder calls inside is outside when at least this many
+of the 26 ``service.visibility.DIRECTIONS`` see the grid border past the band (``seen_empty``):
+webs between parts and sheets in concavities, far from every point. The slot between two long
+parallel parts sees out along 8 directions (the ring of its plane), so the threshold must be
+below 8 to clear it; ``bench.visibility`` on the validation shapes (bench/NOTES.md, session 7)
+measured 6 and 9 alike once ``MAX_FAR_CUT`` guards sparse scans."""
+assert 0 < MIN_OPEN_DIRECTIONS <= len(DIRECTIONS)
+
+MAX_FAR_CUT = 0.2
+"""Share of a seen-through piece's border with the voxels that stay inside which may lie off the
+band (``cuts_near_points``). Without this guard, lines entering the solids of 5-view sparse scans
+through their unseen parts cut dents (validation CD×100 +0.03 to +0.27 on procedural sparse
+scans at thresholds 9 to 4)."""
+
+VISIBILITY_RESOLUTION = BASE_SAMPLES
+"""Lattice resolution of the whole cloud's grid on which lines of sight run (``seen_empty``): the
+coarsest level of every resolution ≥ 64, whose band (voxels of 1/32 of the cloud's extent,
+dilated by one) is closed enough that gaps between the points of a sparse scan let no line
+through."""
 
 FINE_REACH = 1
 """The finer levels evaluate voxels up to this many voxels from a point's voxel: 1, the band of
@@ -436,9 +458,8 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside
     Points2Surf's, close such a hole where the two fronts meet.
     """
     with timer.stage("grid"):
-        known = near_voxels(grid, points)
-        if border_outside:
-            known &= ~border_mask(grid.shape)
+        band = near_voxels(grid, points)
+        known = band & ~border_mask(grid.shape) if border_outside else band
         known_index = np.flatnonzero(known)
 
     values = np.full(grid.shape, np.nan, dtype=np.float32)
@@ -457,7 +478,64 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside
         sign = fill_by_nearest_front(sign)
         unknown = np.isnan(values)
         values[unknown] = sign[unknown] * np.float32(grid.voxel)
+        seen = seen_empty(grid, points, values, band)
+        values[seen] = np.float32(grid.voxel)
+        unknown |= seen
     return values, ~unknown
+
+
+def seen_empty(grid: Grid, points: np.ndarray, values: np.ndarray,
+               band: np.ndarray | None = None) -> np.ndarray:
+    """Boolean grid over ``grid``: the voxels ``values`` calls inside that are visibly empty
+    space, to be turned outside.
+
+    A voxel is seen through when it is no point's own voxel and at least
+    ``MIN_OPEN_DIRECTIONS`` lines of sight from it reach the border of the whole cloud's grid at
+    ``VISIBILITY_RESOLUTION`` past that grid's band (``service.visibility``); the lines run on
+    the whole cloud's grid for every request, so a region and the whole cloud, and every
+    resolution, see the same space. A connected piece of such voxels is kept only where turning
+    it outside leaves its new surface near the points (``cuts_near_points``): a web between two
+    parts borders on their sampled surfaces, while lines that enter a solid through a hole of
+    a sparse scan would cut a dent deep into its unsampled interior.
+    """
+    inside = values < 0
+    inside_index = np.flatnonzero(inside)
+    seen = np.zeros(grid.shape, dtype=bool)
+    if not len(inside_index):
+        return seen
+    sight = cloud_grid(points, VISIBILITY_RESOLUTION)
+    same = (sight.shape, sight.start, sight.step, sight.family) == (
+        grid.shape, grid.start, grid.step, grid.family)
+    sight_band = band if same else near_voxels(sight, points)
+    open_space = open_directions(sight_band) >= MIN_OPEN_DIRECTIONS
+    ijk = nearest_voxel(sight, grid.positions(inside_index)).astype(np.int64)
+    ijk = np.clip(ijk, 0, np.array(sight.shape) - 1)  # regions lie inside the cloud's grid
+    seen.flat[inside_index] = open_space[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    seen &= ~near_voxels(grid, points, reach=0)
+    if not seen.any():
+        return seen
+    return cuts_near_points(seen, inside & ~seen, band)
+
+
+def cuts_near_points(seen: np.ndarray, rest_inside: np.ndarray, band: np.ndarray) -> np.ndarray:
+    """The face-connected pieces of ``seen`` whose face neighbours in ``rest_inside`` (the
+    inside voxels that stay inside: where the new surface runs) lie in ``band`` for all but
+    ``MAX_FAR_CUT`` of them; a piece with no such neighbour (a floating web) is kept."""
+    labels, count = ndimage.label(seen)
+    contacts = np.zeros(count + 1, dtype=np.int64)
+    far = np.zeros(count + 1, dtype=np.int64)
+    for axis in range(3):
+        for here, there in ((slice(1, None), slice(None, -1)), (slice(None, -1), slice(1, None))):
+            a = [slice(None)] * 3
+            b = [slice(None)] * 3
+            a[axis], b[axis] = here, there
+            piece = labels[tuple(b)]
+            contact = rest_inside[tuple(a)] & (piece > 0)
+            contacts += np.bincount(piece[contact], minlength=count + 1)
+            far += np.bincount(piece[contact & ~band[tuple(a)]], minlength=count + 1)
+    keep = far <= MAX_FAR_CUT * contacts
+    keep[0] = False
+    return keep[labels]
 
 
 def coarse_offset(grid: Grid, coarse: Grid) -> np.ndarray:

@@ -141,7 +141,8 @@ def test_signs_survive_a_hole_in_the_band():
     """A scan that never saw the sphere's top leaves a hole of 0.6 of its diameter in the band.
     The interior must stay inside but for a dent under the hole, where the inside and outside
     fronts meet (connected components of the unknown region would join the interior to the
-    outside and turn all of it outside)."""
+    outside and turn all of it outside). Lines of sight enter the interior through the hole too;
+    ``meshing.MAX_FAR_CUT`` keeps them from cutting it open (without it this fails)."""
     mesh = sphere_mesh()
     points = sample_cloud(mesh, 6000, seed=6)
     points = points[points[:, 2] < 0.4]

@@ -11,7 +11,10 @@ weights of a new run from another checkpoint (its network config is forced too),
 optimizer and schedule; its samples seen carry over into the total. Every ``val_every_s``
 seconds ``training.validation`` runs (sign accuracy at fixed offsets, mesh CD at 64), the latest
 state goes to ``checkpoint.pt``, the one with the best validation mesh CD to ``best.pt``, and
-the curves are redrawn.
+the curves are redrawn. With ``ema_decay`` > 0 an exponential moving average of the weights
+(``torch.optim.swa_utils.AveragedModel``, buffers averaged too) is what validation scores and what
+a checkpoint's ``model`` holds; the raw weights the optimizer steps go to ``train_weights`` for
+the resume.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from training import parallel
@@ -58,6 +62,7 @@ class TrainConfig:
     seed: int = 0
     val_every_s: float = 600.0
     refresh_every_s: float = 120.0    # pick up shards that generation wrote meanwhile
+    ema_decay: float = 0.0            # per-step weight EMA, validated and shipped (0: off)
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -121,12 +126,30 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-def save_checkpoint(path: Path, model: SurfR, optimizer, state: dict, cfg: TrainConfig) -> None:
+def save_checkpoint(path: Path, model: SurfR, optimizer, state: dict, cfg: TrainConfig,
+                    ema: AveragedModel | None = None) -> None:
+    """``model`` holds the weights to use (the EMA when there is one), ``train_weights`` the
+    optimizer's own when they differ."""
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "state": state, "train_config": asdict(cfg),
-                "model_config": model.cfg.to_dict()}, tmp)
+    contents = {"model": (ema.module if ema is not None else model).state_dict(),
+                "optimizer": optimizer.state_dict(), "state": state,
+                "train_config": asdict(cfg), "model_config": model.cfg.to_dict()}
+    if ema is not None:
+        contents["train_weights"] = model.state_dict()
+    torch.save(contents, tmp)
     tmp.rename(path)
+
+
+def weight_average(model: SurfR, decay: float, checkpoint: dict | None) -> AveragedModel | None:
+    """The EMA of ``model``'s weights and buffers (None when ``decay`` is 0), continued from a
+    resumed checkpoint's ``model`` weights when it has separate ``train_weights``."""
+    if decay <= 0:
+        return None
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    if checkpoint is not None and "train_weights" in checkpoint:
+        ema.module.load_state_dict(checkpoint["model"])
+        ema.n_averaged.fill_(1)  # continue averaging instead of copying on the next update
+    return ema
 
 
 class Prefetcher:
@@ -166,7 +189,8 @@ def is_better(figures: dict, best: dict | None) -> bool:
 
 
 def build_model(cfg: TrainConfig, ckpt_path: Path):
-    """Model, optimizer, state and best figures: resumed, warm-started or new."""
+    """Model, optimizer, state and the checkpoint it came from (None for a new run): resumed,
+    warm-started or new."""
     state = {"samples_seen": 0, "steps": 0, "elapsed_s": 0.0, "best": None}
     checkpoint = None
     if ckpt_path.exists():
@@ -184,10 +208,10 @@ def build_model(cfg: TrainConfig, ckpt_path: Path):
     model = SurfR(cfg.model)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=True)
     if checkpoint is not None:
-        model.load_state_dict(checkpoint["model"])
+        model.load_state_dict(checkpoint.get("train_weights", checkpoint["model"]))
         if "optimizer" in checkpoint:
             optimizer.load_state_dict(checkpoint["optimizer"])
-    return model, optimizer, state
+    return model, optimizer, state, checkpoint
 
 
 def train(cfg: TrainConfig) -> None:
@@ -219,7 +243,9 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = out / "checkpoint.pt", out / "train_log.jsonl"
-    model, optimizer, state = build_model(cfg, ckpt_path)
+    model, optimizer, state, checkpoint = build_model(cfg, ckpt_path)
+    ema = weight_average(model, cfg.ema_decay, checkpoint) if lead else None
+    del checkpoint
     if parallel_run:
         parallel.broadcast_parameters(model)
     data = ShardSet([Path(p) for p in cfg.data.split(",")])
@@ -255,6 +281,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
             if parallel_run:
                 parallel.average_gradients(model)
             optimizer.step()
+            if ema is not None:
+                ema.update_parameters(model)
             dt = time.monotonic() - t0
             validate_now = (state["elapsed_s"] + dt >= budget_s
                             or time.monotonic() - last_val > cfg.val_every_s)
@@ -283,7 +311,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                 if batches.refresh() and lead:
                     log.info("now %d training samples", len(data))
             if validate_now and lead:
-                figures = validate(model, val)
+                figures = validate(ema.module if ema is not None else model, val)
                 log_file.write(json.dumps({"samples_seen": state["samples_seen"],
                                            "elapsed_s": round(state["elapsed_s"], 1),
                                            **figures}) + "\n")
@@ -293,8 +321,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                          figures["val_mesh_cd"], figures["val_mesh_failures"])
                 if is_better(figures, state["best"]):
                     state["best"] = {"samples_seen": state["samples_seen"], **figures}
-                    save_checkpoint(out / "best.pt", model, optimizer, state, cfg)
-                save_checkpoint(ckpt_path, model, optimizer, state, cfg)
+                    save_checkpoint(out / "best.pt", model, optimizer, state, cfg, ema)
+                save_checkpoint(ckpt_path, model, optimizer, state, cfg, ema)
                 plot_curves(log_path, out / "training_curves.png")
             if validate_now:
                 last_val = time.monotonic()
@@ -307,7 +335,8 @@ def main(argv: list[str] | None = None) -> None:
     defaults = TrainConfig()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for name in ("data", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
-                 "min_lr", "warmup_steps", "threads", "processes", "seed", "val_every_s"):
+                 "min_lr", "warmup_steps", "threads", "processes", "seed", "val_every_s",
+                 "ema_decay"):
         value = getattr(defaults, name)
         parser.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     parser.add_argument("--no-bf16", action="store_true", help="train in float32")

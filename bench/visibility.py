@@ -1,0 +1,96 @@
+"""The line-of-sight rule of meshing (``meshing.seen_empty``) against its threshold, on held-apart
+validation shapes, not the test sets.
+
+    python -m bench.visibility [--thresholds 27,4,6,8,9,11] [--resolution 128] [--groups abc,procedural]
+
+Shapes: ``training.validation``'s (the val-abc meshes and its fixed procedural organic, genus,
+thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned three ways with
+the benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views,
+σ 0.01, at most 3,000 points). Each cloud is encoded once by the shipped graphs (``Engine``) and
+meshed at every ``MIN_OPEN_DIRECTIONS`` (a threshold above 26 turns the rule off); the decoder's
+values are reused between thresholds through the cloud's value cache, which the rule does not
+touch. Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from bench.metrics import Scores, SurfaceSamples, score_mesh
+from bench.testsets import RESULTS
+from service import meshing
+from service.engine import Engine
+from service.errors import NoSurfaceError
+from training.samples import DEFAULT_VAL_MESHES
+from training.scanner import scan
+from training.validation import VALIDATION_SEED, validation_shapes
+
+SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01, 3000)}
+"""Scan set-ups: views, noise σ (unit frame), most points kept."""
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--thresholds", default="27,4,6,8,9,11")
+    parser.add_argument("--resolution", type=int, default=128)
+    parser.add_argument("--groups", default="abc,procedural")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=RESULTS / "visibility.json")
+    args = parser.parse_args(argv)
+    thresholds = [int(t) for t in args.thresholds.split(",")]
+    groups = args.groups.split(",")
+    engine = Engine(threads=args.threads)
+    rng = np.random.default_rng(VALIDATION_SEED + 7)
+    shapes = [s for s in validation_shapes(DEFAULT_VAL_MESHES, procedural="procedural" in groups)
+              if s[1] in groups]
+    rows = []
+    for name, group, mesh in tqdm(shapes, desc="shapes"):
+        truth = SurfaceSamples.from_trimesh(mesh)
+        for scan_name, (views, noise, most) in SCANS.items():
+            cloud = scan(mesh, views, noise, rng)
+            if len(cloud) > most:
+                cloud = cloud[rng.choice(len(cloud), most, replace=False)]
+            encoding = engine.encode(cloud)
+            for threshold in thresholds:
+                meshing.MIN_OPEN_DIRECTIONS = threshold
+                try:
+                    result = engine.mesh(encoding, args.resolution)
+                    scores = score_mesh(result.vertices, result.faces, truth)
+                except NoSurfaceError as error:
+                    scores = Scores.failed_because(str(error))
+                rows.append({"shape": name, "group": group, "scan": scan_name,
+                             "points": len(cloud), "threshold": threshold,
+                             "chamfer_x100": scores.chamfer_x100,
+                             "normal_consistency": scores.normal_consistency,
+                             "failure": scores.failure})
+    table = defaultdict(list)
+    for row in rows:
+        table[(row["threshold"], row["group"], row["scan"])].append(row)
+    columns = [(g, s) for g in groups for s in SCANS]
+    print("threshold  " + "  ".join(f"{g}/{s:<8}" for g, s in columns) + "  (CD×100 / NC)")
+    means = []
+    for threshold in thresholds:
+        cells = []
+        for group, scan_name in columns:
+            picked = table[(threshold, group, scan_name)]
+            ok = [r for r in picked if r["failure"] is None]
+            cd = float(np.mean([r["chamfer_x100"] for r in ok])) if ok else float("nan")
+            nc = float(np.mean([r["normal_consistency"] for r in ok])) if ok else float("nan")
+            means.append({"threshold": threshold, "group": group, "scan": scan_name,
+                          "chamfer_x100": cd, "normal_consistency": nc,
+                          "failures": len(picked) - len(ok), "clouds": len(picked)})
+            cells.append(f"{cd:6.3f}/{nc:.3f}" + (f" ({len(picked) - len(ok)}F)"
+                                                   if len(ok) < len(picked) else ""))
+        print(f"{threshold:>9}  " + "  ".join(f"{c:<16}" for c in cells))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"resolution": args.resolution, "means": means,
+                                    "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,106 @@
+"""Lines of sight to the grid border (``service.visibility``) and the webs they remove from a
+mesh (``meshing.seen_empty``), with a stand-in decoder that fills the gap between two parts."""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import chamfer_distance, sample_cloud
+
+from service import meshing
+from service.features import Normalisation
+from service.timing import StageTimer
+from service.visibility import DIRECTIONS, blocked_ahead, open_directions
+
+
+def test_there_are_the_26_directions_of_a_box():
+    assert len(DIRECTIONS) == 26 and len(set(DIRECTIONS)) == 26
+    assert all(max(map(abs, d)) == 1 for d in DIRECTIONS)
+
+
+@pytest.mark.parametrize("direction", DIRECTIONS)
+def test_blocked_ahead_is_a_walk_along_the_direction(direction):
+    blocked = np.random.default_rng(sum(i * 3 ** k for k, i in enumerate(direction)) + 13
+                                    ).random((7, 9, 8)) < 0.12
+    expected = np.zeros_like(blocked)
+    for voxel in itertools.product(*map(range, blocked.shape)):
+        step = np.array(voxel) + direction
+        while np.all(step >= 0) and np.all(step < blocked.shape):
+            if blocked[tuple(step)]:
+                expected[voxel] = True
+                break
+            step += direction
+    np.testing.assert_array_equal(blocked_ahead(blocked, direction), expected)
+
+
+def test_inside_a_closed_shell_nothing_is_open_and_outside_it_much_is():
+    blocked = np.zeros((20, 20, 20), dtype=bool)
+    blocked[5:15, 5:15, 5:15] = True
+    blocked[6:14, 6:14, 6:14] = False          # a hollow cube, walls one voxel thick
+    count = open_directions(blocked)
+    assert count[6:14, 6:14, 6:14].max() == 0
+    assert count[2, 10, 10] == 26 - 9            # beside a face: the 9 directions into it blocked
+    assert (open_directions(np.zeros((5, 5, 5), dtype=bool)) == 26).all()
+
+
+LEG_CENTRES = np.array([[-0.25, 0.0, 0.0], [0.25, 0.0, 0.0]])
+LEG_HALF = np.array([0.08, 0.08, 0.5])
+WEB_CLEARANCE = 0.04
+
+
+def two_legs() -> trimesh.Trimesh:
+    """Two parallel rods 0.16 × 0.16 × 1, 0.34 apart, like legs side by side (largest side 1,
+    centred: already in the unit frame)."""
+    legs = [trimesh.creation.box(extents=2 * LEG_HALF) for _ in LEG_CENTRES]
+    for leg, centre in zip(legs, LEG_CENTRES):
+        leg.apply_translation(centre)
+    return trimesh.util.concatenate(legs)
+
+
+def legs_sdf(web: bool):
+    """The rods' signed distance (negative inside), and with ``web`` a decoder's mistake: the
+    slab between the rods called inside where it is over WEB_CLEARANCE from both (near the
+    points the decoder is right; farther out, what it says is a guess)."""
+    def box_sdf(x, centre):
+        q = np.abs(x - centre) - LEG_HALF
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+
+    def sdf(x):
+        d = np.minimum(box_sdf(x, LEG_CENTRES[0]), box_sdf(x, LEG_CENTRES[1]))
+        if web:
+            between = np.all(np.abs(x) < [LEG_CENTRES[1, 0], LEG_HALF[1], LEG_HALF[2]], axis=1)
+            d = np.where(between & (d > WEB_CLEARANCE), -d, d)
+        return d
+
+    return sdf
+
+
+@pytest.mark.parametrize("resolution", [64, 128])
+def test_a_web_between_two_legs_is_seen_through_and_removed(resolution):
+    mesh = two_legs()
+    points = sample_cloud(mesh, 6000, seed=4)
+    norm = Normalisation.fit(points)
+    model_points = norm.to_model(points)
+
+    def meshed(web: bool) -> trimesh.Trimesh:
+        unit_sdf = legs_sdf(web)
+        evaluate = meshing.at_positions(
+            lambda q: (unit_sdf(norm.to_input(q)) * norm.scale).astype(np.float32))
+        levels = meshing.cloud_levels(model_points, resolution)
+        vertices, faces, _ = meshing.mesh_near_points(levels, model_points, evaluate, True,
+                                                      StageTimer())
+        return trimesh.Trimesh(norm.to_input(vertices), faces, process=False)
+
+    clean, webbed = meshed(False), meshed(True)
+    voxel = 1.0 / resolution
+    floor = chamfer_distance(mesh, mesh, seed=1)
+    assert len(clean.split(only_watertight=False)) == 2
+    assert chamfer_distance(clean, mesh) < floor + voxel
+    # the web was decoded inside between the legs; lines of sight along the legs and across
+    # the gap's open sides turn it outside again
+    parts = webbed.split(only_watertight=False)
+    assert sum(part.area > 0.01 * webbed.area for part in parts) == 2  # crumbs: PostProcess's
+    assert chamfer_distance(webbed, mesh) < floor + voxel
+    assert webbed.area < 1.02 * clean.area, (webbed.area, clean.area)
