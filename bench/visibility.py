@@ -1,15 +1,17 @@
 """The line-of-sight rule of meshing (``meshing.seen_empty``) against its threshold, on held-apart
 validation shapes, not the test sets.
 
-    python -m bench.visibility [--thresholds 27,4,6,8,9,11] [--resolution 128] [--groups abc,procedural]
+    python -m bench.visibility [--settings 27/1,4/1,6/1,9/1,4/0.2,6/0.2,9/0.2] [--resolution 128]
+                               [--groups abc,procedural]
 
 Shapes: ``training.validation``'s (the val-abc meshes and its fixed procedural organic, genus,
 thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned three ways with
 the benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views,
 σ 0.01, at most 3,000 points). Each cloud is encoded once by the shipped graphs (``Engine``) and
-meshed at every ``MIN_OPEN_DIRECTIONS`` (a threshold above 26 turns the rule off); the decoder's
-values are reused between thresholds through the cloud's value cache, which the rule does not
-touch. Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
+meshed at every setting ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT`` (a threshold above 26 turns the rule
+off, a far-cut share of 1 its guard); the decoder's values are reused between settings through
+the cloud's value cache, which the rule does not touch.
+Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
 """
 from __future__ import annotations
 
@@ -36,13 +38,15 @@ SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--thresholds", default="27,4,6,8,9,11")
+    parser.add_argument("--settings", default="27/1,4/1,6/1,9/1,4/0.2,6/0.2,9/0.2",
+                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT pairs")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "visibility.json")
     args = parser.parse_args(argv)
-    thresholds = [int(t) for t in args.thresholds.split(",")]
+    settings = [(int(t), float(f))
+                for t, f in (pair.split("/") for pair in args.settings.split(","))]
     groups = args.groups.split(",")
     engine = Engine(threads=args.threads)
     rng = np.random.default_rng(VALIDATION_SEED + 7)
@@ -56,37 +60,37 @@ def main(argv: list[str] | None = None) -> None:
             if len(cloud) > most:
                 cloud = cloud[rng.choice(len(cloud), most, replace=False)]
             encoding = engine.encode(cloud)
-            for threshold in thresholds:
-                meshing.MIN_OPEN_DIRECTIONS = threshold
+            for setting in settings:
+                meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT = setting
                 try:
                     result = engine.mesh(encoding, args.resolution)
                     scores = score_mesh(result.vertices, result.faces, truth)
                 except NoSurfaceError as error:
                     scores = Scores.failed_because(str(error))
                 rows.append({"shape": name, "group": group, "scan": scan_name,
-                             "points": len(cloud), "threshold": threshold,
+                             "points": len(cloud), "setting": "%d/%g" % setting,
                              "chamfer_x100": scores.chamfer_x100,
                              "normal_consistency": scores.normal_consistency,
                              "failure": scores.failure})
     table = defaultdict(list)
     for row in rows:
-        table[(row["threshold"], row["group"], row["scan"])].append(row)
+        table[(row["setting"], row["group"], row["scan"])].append(row)
     columns = [(g, s) for g in groups for s in SCANS]
-    print("threshold  " + "  ".join(f"{g}/{s:<8}" for g, s in columns) + "  (CD×100 / NC)")
+    print("setting    " + "  ".join(f"{g}/{s:<8}" for g, s in columns) + "  (CD×100 / NC)")
     means = []
-    for threshold in thresholds:
+    for setting in ("%d/%g" % setting for setting in settings):
         cells = []
         for group, scan_name in columns:
-            picked = table[(threshold, group, scan_name)]
+            picked = table[(setting, group, scan_name)]
             ok = [r for r in picked if r["failure"] is None]
             cd = float(np.mean([r["chamfer_x100"] for r in ok])) if ok else float("nan")
             nc = float(np.mean([r["normal_consistency"] for r in ok])) if ok else float("nan")
-            means.append({"threshold": threshold, "group": group, "scan": scan_name,
+            means.append({"setting": setting, "group": group, "scan": scan_name,
                           "chamfer_x100": cd, "normal_consistency": nc,
                           "failures": len(picked) - len(ok), "clouds": len(picked)})
             cells.append(f"{cd:6.3f}/{nc:.3f}" + (f" ({len(picked) - len(ok)}F)"
                                                    if len(ok) < len(picked) else ""))
-        print(f"{threshold:>9}  " + "  ".join(f"{c:<16}" for c in cells))
+        print(f"{setting:>9}  " + "  ".join(f"{c:<16}" for c in cells))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"resolution": args.resolution, "means": means,
                                     "rows": rows}, indent=1))

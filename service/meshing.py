@@ -10,7 +10,9 @@ by 3³, and those beside them that sign propagation cannot decide) and sign prop
 grid is evaluated only at the ends of the edges where the signs interpolated from the coarser one
 change. Every other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes
 places triangles at evaluated zero crossings, or halfway between two unknown voxels where the
-propagated signs meet (across a hole in the band).
+propagated signs meet (across a hole in the band). On the coarsest grid, inside voxels that many
+lines of sight to the border pass without meeting a point are turned outside (``seen_empty``,
+``service.visibility``): the decoder's webs between nearby parts.
 """
 from __future__ import annotations
 
@@ -135,6 +137,15 @@ FAR_FIELD_FACTOR = 2
 """Voxels per side of the cells on which the far field's nearest assigned voxel is found: the
 ring is two voxels deep and the band at least three, so a cell beside the band never holds voxels
 assigned on both of its sides."""
+
+
+def rules_id() -> str:
+    """The constants that decide which mesh the same decoded values give, as one string: a
+    mesh's ETag names them, so a client never keeps a mesh that a changed rule would make
+    differently (the model version alone does not say that)."""
+    return (f"base {BASE_SAMPLES}, reach {FINE_REACH}, "
+            f"sight {MIN_OPEN_DIRECTIONS}/{len(DIRECTIONS)} cut {MAX_FAR_CUT} "
+            f"at {VISIBILITY_RESOLUTION}")
 
 
 @dataclass(frozen=True)
@@ -451,6 +462,9 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside
     CD 0.0123 (sampling floor 0.0119), one component, for 83% more decoder queries (25% at 64,
     300% at 256, where 8k points leave the band full of gaps); without the undecided queries
     CD 0.0155 and 14 components.
+
+    Last, inside voxels in visibly empty space turn outside (``seen_empty``: lines of sight to
+    the border that pass no point), with a magnitude of one voxel and counted as not evaluated.
 
     Why not connected components of the unknown region, one sign per component by vote: faster
     still, but scans leave holes in the band where no point was seen, and one hole joins the

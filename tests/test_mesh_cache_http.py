@@ -80,3 +80,13 @@ def test_etag_answers_if_none_match_with_304(client, cloud_id):
     gone = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
                       headers={"If-None-Match": etag})
     assert gone.status_code == 404
+
+
+def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
+    """The same cloud, model and parameters meshed under other rules is another mesh."""
+    from service import meshing
+    etag = mesh(client, cloud_id, format="glb").headers["etag"]
+    monkeypatch.setattr(meshing, "MIN_OPEN_DIRECTIONS", meshing.MIN_OPEN_DIRECTIONS + 1)
+    changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
+                         headers={"If-None-Match": etag})
+    assert changed.status_code == 200 and changed.headers["etag"] != etag

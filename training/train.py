@@ -351,7 +351,15 @@ def main(argv: list[str] | None = None) -> None:
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
                       augment=not args.no_augment,
                       model=SurfRConfig(feature_transform=args.feature_transform))
+    if cfg.bf16 and not native_bf16():
+        log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "
+                    "times slower than float32 here; consider --no-bf16")
     train(cfg)
+
+
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16)."""
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 
 if __name__ == "__main__":
