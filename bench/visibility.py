@@ -1,15 +1,16 @@
 """The line-of-sight rule of meshing (``meshing.seen_empty``) against its threshold, on held-apart
 validation shapes, not the test sets.
 
-    python -m bench.visibility [--settings 27/1,4/1,6/1,9/1,4/0.2,6/0.2,9/0.2] [--resolution 128]
-                               [--groups abc,procedural]
+    python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
+                               [--resolution 128] [--groups abc,procedural]
 
 Shapes: ``training.validation``'s (the val-abc meshes and its fixed procedural organic, genus,
 thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned three ways with
 the benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views,
 σ 0.01, at most 3,000 points). Each cloud is encoded once by the shipped graphs (``Engine``) and
-meshed at every setting ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT`` (a threshold above 26 turns the rule
-off, a far-cut share of 1 its guard); the decoder's values are reused between settings through
+meshed at every setting ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES`` (a threshold
+above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule); the
+decoder's values are reused between settings through
 the cloud's value cache, which the rule does not touch.
 Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
 """
@@ -38,15 +39,16 @@ SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--settings", default="27/1,4/1,6/1,9/1,4/0.2,6/0.2,9/0.2",
-                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT pairs")
+    parser.add_argument("--settings",
+                        default="27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1",
+                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES triples")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "visibility.json")
     args = parser.parse_args(argv)
-    settings = [(int(t), float(f))
-                for t, f in (pair.split("/") for pair in args.settings.split(","))]
+    settings = [(int(t), float(f), bool(int(c)))
+                for t, f, c in (triple.split("/") for triple in args.settings.split(","))]
     groups = args.groups.split(",")
     engine = Engine(threads=args.threads)
     rng = np.random.default_rng(VALIDATION_SEED + 7)
@@ -61,14 +63,15 @@ def main(argv: list[str] | None = None) -> None:
                 cloud = cloud[rng.choice(len(cloud), most, replace=False)]
             encoding = engine.encode(cloud)
             for setting in settings:
-                meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT = setting
+                (meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT,
+                 meshing.FILL_HIDDEN_CAVITIES) = setting
                 try:
                     result = engine.mesh(encoding, args.resolution)
                     scores = score_mesh(result.vertices, result.faces, truth)
                 except NoSurfaceError as error:
                     scores = Scores.failed_because(str(error))
                 rows.append({"shape": name, "group": group, "scan": scan_name,
-                             "points": len(cloud), "setting": "%d/%g" % setting,
+                             "points": len(cloud), "setting": "%d/%g/%d" % setting,
                              "chamfer_x100": scores.chamfer_x100,
                              "normal_consistency": scores.normal_consistency,
                              "failure": scores.failure})
@@ -78,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
     columns = [(g, s) for g in groups for s in SCANS]
     print("setting    " + "  ".join(f"{g}/{s:<8}" for g, s in columns) + "  (CD×100 / NC)")
     means = []
-    for setting in ("%d/%g" % setting for setting in settings):
+    for setting in ("%d/%g/%d" % setting for setting in settings):
         cells = []
         for group, scan_name in columns:
             picked = table[(setting, group, scan_name)]

@@ -76,6 +76,10 @@ band (``cuts_near_points``). Without this guard, lines entering the solids of 5-
 through their unseen parts cut dents (validation CD×100 +0.03 to +0.27 on procedural sparse
 scans at thresholds 9 to 4)."""
 
+FILL_HIDDEN_CAVITIES = True
+"""Outside voxels beyond the band that no line of sight leaves turn inside (``hidden_cavities``):
+the holed box's bubbles under its flat faces (bench/NOTES.md, session 7)."""
+
 VISIBILITY_RESOLUTION = BASE_SAMPLES
 """Lattice resolution of the whole cloud's grid on which lines of sight run (``seen_empty``): the
 coarsest level of every resolution ≥ 64, whose band (voxels of 1/32 of the cloud's extent,
@@ -145,7 +149,7 @@ def rules_id() -> str:
     differently (the model version alone does not say that)."""
     return (f"base {BASE_SAMPLES}, reach {FINE_REACH}, "
             f"sight {MIN_OPEN_DIRECTIONS}/{len(DIRECTIONS)} cut {MAX_FAR_CUT} "
-            f"at {VISIBILITY_RESOLUTION}")
+            f"cavities {FILL_HIDDEN_CAVITIES} at {VISIBILITY_RESOLUTION}")
 
 
 @dataclass(frozen=True)
@@ -463,8 +467,10 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside
     300% at 256, where 8k points leave the band full of gaps); without the undecided queries
     CD 0.0155 and 14 components.
 
-    Last, inside voxels in visibly empty space turn outside (``seen_empty``: lines of sight to
-    the border that pass no point), with a magnitude of one voxel and counted as not evaluated.
+    Last, lines of sight to the border (``open_counts``) overrule the decoder: inside voxels in
+    visibly empty space turn outside (``seen_empty``), and outside voxels beyond the band
+    that no line leaves turn inside (``hidden_cavities``), with a magnitude of
+    one voxel and counted as not evaluated.
 
     Why not connected components of the unknown region, one sign per component by vote: faster
     still, but scans leave holes in the band where no point was seen, and one hole joins the
@@ -492,43 +498,65 @@ def sign_grid(grid: Grid, points: np.ndarray, evaluate: Evaluate, border_outside
         sign = fill_by_nearest_front(sign)
         unknown = np.isnan(values)
         values[unknown] = sign[unknown] * np.float32(grid.voxel)
-        seen = seen_empty(grid, points, values, band)
+        counts, sight_band = open_counts(grid, points, band)
+        seen = seen_empty(grid, points, values, band, counts)
         values[seen] = np.float32(grid.voxel)
         unknown |= seen
+        if FILL_HIDDEN_CAVITIES and (values < 0).any():  # no inside at all: no surface
+            hidden = hidden_cavities(values, band, counts, sight_band)
+            values[hidden] = -np.float32(grid.voxel)
+            unknown |= hidden
     return values, ~unknown
 
 
-def seen_empty(grid: Grid, points: np.ndarray, values: np.ndarray,
-               band: np.ndarray | None = None) -> np.ndarray:
-    """Boolean grid over ``grid``: the voxels ``values`` calls inside that are visibly empty
-    space, to be turned outside.
-
-    A voxel is seen through when it is no point's own voxel and at least
-    ``MIN_OPEN_DIRECTIONS`` lines of sight from it reach the border of the whole cloud's grid at
-    ``VISIBILITY_RESOLUTION`` past that grid's band (``service.visibility``); the lines run on
-    the whole cloud's grid for every request, so a region and the whole cloud, and every
-    resolution, see the same space. A connected piece of such voxels is kept only where turning
-    it outside leaves its new surface near the points (``cuts_near_points``): a web between two
-    parts borders on their sampled surfaces, while lines that enter a solid through a hole of
-    a sparse scan would cut a dent deep into its unsampled interior.
-    """
-    inside = values < 0
-    inside_index = np.flatnonzero(inside)
-    seen = np.zeros(grid.shape, dtype=bool)
-    if not len(inside_index):
-        return seen
+def open_counts(grid: Grid, points: np.ndarray, band: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 over ``grid``: how many of the 26 lines of sight from each voxel reach the border of
+    the whole cloud's grid at ``VISIBILITY_RESOLUTION`` past that grid's band (the count of the
+    nearest voxel there; ``service.visibility``), and whether that voxel is in that band. The
+    lines run on the whole cloud's grid for every request, so a region and the whole cloud, and
+    every resolution, see the same space. ``band`` is ``near_voxels(grid, points)``, reused when
+    ``grid`` is that grid."""
     sight = cloud_grid(points, VISIBILITY_RESOLUTION)
     same = (sight.shape, sight.start, sight.step, sight.family) == (
         grid.shape, grid.start, grid.step, grid.family)
     sight_band = band if same else near_voxels(sight, points)
-    open_space = open_directions(sight_band) >= MIN_OPEN_DIRECTIONS
-    ijk = nearest_voxel(sight, grid.positions(inside_index)).astype(np.int64)
+    counts = open_directions(sight_band)
+    if same:
+        return counts, sight_band
+    ijk = nearest_voxel(sight, grid.positions(np.arange(grid.size))).astype(np.int64)
     ijk = np.clip(ijk, 0, np.array(sight.shape) - 1)  # regions lie inside the cloud's grid
-    seen.flat[inside_index] = open_space[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-    seen &= ~near_voxels(grid, points, reach=0)
+    at = (ijk[:, 0], ijk[:, 1], ijk[:, 2])
+    return counts[at].reshape(grid.shape), sight_band[at].reshape(grid.shape)
+
+
+def seen_empty(grid: Grid, points: np.ndarray, values: np.ndarray, band: np.ndarray,
+               counts: np.ndarray) -> np.ndarray:
+    """Boolean grid over ``grid``: the voxels ``values`` calls inside that are visibly empty
+    space, to be turned outside: no point's own voxel, and at least ``MIN_OPEN_DIRECTIONS`` of
+    their lines of sight (``counts``, ``open_counts``) reach the border. A connected piece of such
+    voxels is kept only where turning it outside leaves its new surface near the points
+    (``cuts_near_points``): a web between two parts borders on their sampled surfaces, while
+    lines that enter a solid through a hole of a sparse scan would cut a dent deep into its
+    unsampled interior."""
+    inside = values < 0
+    seen = inside & (counts >= MIN_OPEN_DIRECTIONS)
     if not seen.any():
         return seen
+    seen &= ~near_voxels(grid, points, reach=0)
     return cuts_near_points(seen, inside & ~seen, band)
+
+
+def hidden_cavities(values: np.ndarray, band: np.ndarray, counts: np.ndarray,
+                    sight_band: np.ndarray) -> np.ndarray:
+    """Boolean grid: the voxels ``values`` calls outside that no line of sight leaves (``counts``
+    0) and that lie beyond the ``band`` and the lines' own (``sight_band``): space enclosed by the scanned surface on every side,
+    which no scan from outside can have seen empty — the decoder's bubbles under flat faces of
+    thick parts. Within the band they are left alone: noisy points enclose outside voxels next
+    to the true surface. ``sign_grid`` fills them only when the decoder called some voxel
+    inside: a decoder that finds no inside at all has found no surface, which meshing reports
+    rather than making one out of the points."""
+    return (values >= 0) & (counts == 0) & ~band & ~sight_band
 
 
 def cuts_near_points(seen: np.ndarray, rest_inside: np.ndarray, band: np.ndarray) -> np.ndarray:

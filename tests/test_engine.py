@@ -39,16 +39,16 @@ def sphere_mesh_32(engine, sphere_encoding):
     return engine.mesh(sphere_encoding, 32)
 
 
-KNOWN_DEFECT = ("models up to 2026.12.15-237712 (238k training samples): spurious sheets and small "
-                "handles near flat faces and in concavities of the holed box (44k model: area 1.55x "
-                "the truth, Euler -104; 238k model: Euler -34); a better-trained model must fix "
-                "this")
+KNOWN_DEFECT = ("models up to 2026.12.15-409952 (410k training samples): small handles near the "
+                "flat faces and in the concavities of the holed box (44k model: Euler -104; 238k "
+                "model: -34; 410k with session 7's line-of-sight rules: -4, expected 0); a "
+                "better-trained model must fix this")
 
 
-@pytest.mark.parametrize("shape_name", [
-    "sphere", "torus",
-    pytest.param("holed_box", marks=pytest.mark.xfail(strict=True, reason=KNOWN_DEFECT))])
+@pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
 def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, request):
+    """The holed box passes since session 7's line-of-sight rules (``meshing.hidden_cavities``
+    fills the decoder's bubbles under its flat faces; CD 0.042 → 0.021 at 64)."""
     shape = request.getfixturevalue(shape_name)
     result = engine.mesh(engine.encode(shape.points), QUALITY_RESOLUTION)
     mesh = result.to_trimesh()

@@ -104,3 +104,25 @@ def test_a_web_between_two_legs_is_seen_through_and_removed(resolution):
     assert sum(part.area > 0.01 * webbed.area for part in parts) == 2  # crumbs: PostProcess's
     assert chamfer_distance(webbed, mesh) < floor + voxel
     assert webbed.area < 1.02 * clean.area, (webbed.area, clean.area)
+
+
+
+def test_hidden_cavities_are_enclosed_outside_voxels_beyond_both_bands():
+    """Outside voxels deep inside a closed shell are filled; those next to the band (noisy
+    points enclose such voxels by the true surface) and those a line leaves are not."""
+    band = np.zeros((24, 24, 24), dtype=bool)
+    band[4:20, 4:20, 4:20] = True
+    band[6:18, 6:18, 6:18] = False              # a closed shell two voxels thick
+    band[4:6, 11:13, 11:13] = False             # and a hole through one of its walls
+    counts = open_directions(band)
+    values = np.ones(band.shape, dtype=np.float32)   # the decoder called everything outside
+    hidden = meshing.hidden_cavities(values, band, counts, band)
+    np.testing.assert_array_equal(hidden, (counts == 0) & ~band)
+    interior = np.zeros(band.shape, dtype=bool)
+    interior[6:18, 6:18, 6:18] = True
+    assert hidden[interior].mean() > 0.5
+    assert hidden[16, 16, 16]                   # a corner off every line through the hole
+    assert not hidden[6:18, 11:13, 11:13].any()  # behind the hole, along its axis: seen
+    assert not hidden[~interior].any()
+    values[12, 14, 14] = -1.0
+    assert not meshing.hidden_cavities(values, band, counts, band)[12, 14, 14]  # already inside
