@@ -1,5 +1,5 @@
-"""The line-of-sight rule of meshing (``meshing.seen_empty``) against its threshold, on held-apart
-validation shapes, not the test sets.
+"""The line-of-sight rules of meshing (``meshing.seen_empty``, ``meshing.hidden_cavities``)
+against their settings, on held-apart validation shapes, not the test sets.
 
     python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
                                [--resolution 128] [--groups abc,procedural]
@@ -10,9 +10,8 @@ the benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sp
 σ 0.01, at most 3,000 points). Each cloud is encoded once by the shipped graphs (``Engine``) and
 meshed at every setting ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES`` (a threshold
 above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule); the
-decoder's values are reused between settings through
-the cloud's value cache, which the rule does not touch.
-Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
+decoder's values are reused between settings through the cloud's value cache, which the rules do
+not touch. Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
 """
 from __future__ import annotations
 

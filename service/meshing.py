@@ -10,9 +10,10 @@ by 3³, and those beside them that sign propagation cannot decide) and sign prop
 grid is evaluated only at the ends of the edges where the signs interpolated from the coarser one
 change. Every other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes
 places triangles at evaluated zero crossings, or halfway between two unknown voxels where the
-propagated signs meet (across a hole in the band). On the coarsest grid, inside voxels that many
-lines of sight to the border pass without meeting a point are turned outside (``seen_empty``,
-``service.visibility``): the decoder's webs between nearby parts.
+propagated signs meet (across a hole in the band). On the coarsest grid, lines of sight to the
+border (``service.visibility``) overrule the decoder: inside voxels that many lines leave without
+meeting a point turn outside (``seen_empty``: webs between nearby parts), and outside voxels
+beyond the band that no line leaves turn inside (``hidden_cavities``: bubbles in thick parts).
 """
 from __future__ import annotations
 
@@ -550,9 +551,10 @@ def seen_empty(grid: Grid, points: np.ndarray, values: np.ndarray, band: np.ndar
 def hidden_cavities(values: np.ndarray, band: np.ndarray, counts: np.ndarray,
                     sight_band: np.ndarray) -> np.ndarray:
     """Boolean grid: the voxels ``values`` calls outside that no line of sight leaves (``counts``
-    0) and that lie beyond the ``band`` and the lines' own (``sight_band``): space enclosed by the scanned surface on every side,
-    which no scan from outside can have seen empty — the decoder's bubbles under flat faces of
-    thick parts. Within the band they are left alone: noisy points enclose outside voxels next
+    0) and that lie beyond the ``band`` and the lines' own (``sight_band``; the same array when
+    the grid is the lines' grid): space enclosed by the scanned surface on every side, which no
+    scan from outside can have seen empty — the decoder's bubbles under flat faces of thick
+    parts. Within the band they are left alone: noisy points enclose outside voxels next
     to the true surface. ``sign_grid`` fills them only when the decoder called some voxel
     inside: a decoder that finds no inside at all has found no surface, which meshing reports
     rather than making one out of the points."""
