@@ -1,6 +1,6 @@
 """Training-step speed: the first model's step against today's, in one run.
 
-    python -m bench.train_speed --steps 6 [--compile] [--processes 2]
+    python -m bench.train_speed --steps 6 [--compile] [--processes 2] [--no-bf16]
 
 Every step trains the same network (same initial weights) on the same synthetic batch (B clouds
 of P points on random spheres, Q queries, in-cell kNN from ``service.features``); the variants
@@ -10,7 +10,9 @@ with. *current*: today's ``training.model``, eager, fused Adam: ``training.train
 *compiled* (``--compile``): the current step under ``torch.compile``. *current ×N processes*
 (``--processes N``): the current step data-parallel as ``training.train --processes N`` runs
 it (``training.parallel``: N single-threaded processes on B/N clouds each, gradients averaged),
-timed after the others in the same run. All in bf16 autocast.
+timed after the others in the same run; with ``--compile`` also compiled in each process.
+All in bf16 autocast, or all in float32 with ``--no-bf16`` (what ``training.train --no-bf16``
+trains in on CPUs without native bf16).
 Warm-up steps (and compilation) are not timed. Prints a table, writes
 ``bench/results/train_speed.json``.
 """
@@ -70,14 +72,14 @@ def reference_model_class(commit: str = REFERENCE_COMMIT) -> type:
 
 
 def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0,
-              data_parallel: bool = False):
+              data_parallel: bool = False, bf16: bool = True):
     torch.manual_seed(seed)
     model = model_class()  # same seed, same construction order: the same initial weights
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, fused=fused)
     forward = torch.compile(model) if compiled else model
 
     def step(points, queries, index, weight, sdf) -> float:
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             _, sign_logit, magnitude = forward(points, queries, index, weight)
         loss, _ = surfr_loss(model, sign_logit.float(), magnitude.float(), sdf)
         optimizer.zero_grad(set_to_none=True)
@@ -90,13 +92,13 @@ def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0,
 
 
 def _data_parallel_steps(rank: int, processes: int, args: argparse.Namespace,
-                         rendezvous: Path, out: Path) -> None:
+                         rendezvous: Path, out: Path, compiled: bool) -> None:
     """One process of the data-parallel timing: its share of the batch, one thread; rank 0
     writes the step times."""
     parallel.start(rank, processes, rendezvous)
     torch.set_num_threads(1)
     batch = synthetic_batch(args.batch // processes, args.points, args.queries, seed=rank)
-    step = make_step(SurfR, fused=True, compiled=False, data_parallel=True)
+    step = make_step(SurfR, fused=True, compiled=compiled, data_parallel=True, bf16=args.bf16)
     step(*batch)
     step(*batch)
     times = []
@@ -109,13 +111,14 @@ def _data_parallel_steps(rank: int, processes: int, args: argparse.Namespace,
     parallel.stop()
 
 
-def time_data_parallel(args: argparse.Namespace) -> list[float]:
-    """Step times of the current step in ``args.processes`` data-parallel processes."""
+def time_data_parallel(args: argparse.Namespace, compiled: bool = False) -> list[float]:
+    """Step times of the current step (compiled or eager) in ``args.processes`` data-parallel
+    processes."""
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "times.json"
         torch.multiprocessing.spawn(_data_parallel_steps, nprocs=args.processes,
                                     args=(args.processes, args, Path(folder) / "rendezvous",
-                                          out))
+                                          out, compiled))
         return json.loads(out.read_text())
 
 
@@ -129,13 +132,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--processes", type=int, default=0,
                         help="also time the current step data-parallel in this many processes")
+    parser.add_argument("--no-bf16", dest="bf16", action="store_false",
+                        help="every variant in float32 instead of bf16 autocast")
+    parser.add_argument("--out", type=Path, default=RESULTS / "train_speed.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     batch = synthetic_batch(args.batch, args.points, args.queries)
-    steps = {"reference": make_step(reference_model_class(), fused=False, compiled=False),
-             "current": make_step(SurfR, fused=True, compiled=False)}
+    steps = {"reference": make_step(reference_model_class(), fused=False, compiled=False,
+                                    bf16=args.bf16),
+             "current": make_step(SurfR, fused=True, compiled=False, bf16=args.bf16)}
     if args.compile:
-        steps["compiled"] = make_step(SurfR, fused=True, compiled=True)
+        steps["compiled"] = make_step(SurfR, fused=True, compiled=True, bf16=args.bf16)
     compile_s = {}
     for name, step in steps.items():  # warm-up (compilation) not timed
         start = time.perf_counter()
@@ -152,8 +159,13 @@ def main(argv: list[str] | None = None) -> None:
         name = f"current x{args.processes} processes"
         times[name] = time_data_parallel(args)
         compile_s[name] = None  # in the children, not timed
+        if args.compile:
+            name = f"compiled x{args.processes} processes"
+            times[name] = time_data_parallel(args, compiled=True)
+            compile_s[name] = None
     result = {"batch": args.batch, "points": args.points, "queries": args.queries,
-              "threads": args.threads, "warmup_s": compile_s, "steps": {}}
+              "threads": args.threads, "precision": "bf16" if args.bf16 else "fp32",
+              "cpu": torch.backends.cpu.get_cpu_capability(), "warmup_s": compile_s, "steps": {}}
     print(f"{'step':<22} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
     for name, values in times.items():
         median = statistics.median(values)
@@ -166,8 +178,8 @@ def main(argv: list[str] | None = None) -> None:
                          for name, values in times.items() if name != "reference"}
     for name, ratio in result["speedup"].items():
         print(f"speed-up of {name} over reference (same run): {ratio:.2f}x")
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "train_speed.json").write_text(json.dumps(result, indent=1))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,17 +1,22 @@
-"""The line-of-sight rules of meshing (``meshing.seen_empty``, ``meshing.hidden_cavities``)
-against their settings, on held-apart validation shapes, not the test sets.
+"""The rules of meshing — lines of sight (``meshing.seen_empty``, ``meshing.hidden_cavities``)
+and the surface level (``meshing.surface_level``) — against their settings, on held-apart
+validation shapes, not the test sets.
 
     python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
                                [--resolution 128] [--groups abc,procedural]
+                               [--scans clean,noisy,sparse,dense,max]
 
 Shapes: ``training.validation``'s (the val-abc meshes and its fixed procedural organic, genus,
-thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned three ways with
-the benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views,
-σ 0.01, at most 3,000 points). Each cloud is encoded once by the shipped graphs (``Engine``) and
-meshed at every setting ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES`` (a threshold
-above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule); the
-decoder's values are reused between settings through the cloud's value cache, which the rules do
-not touch. Prints mean CD×100 / NC per group and scan, writes ``bench/results/visibility.json``.
+thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned with the benchmark's
+scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views, σ 0.01, at most
+3,000 points) by default, and on request *dense* (30 views, σ 0.01, at most 50,000) and *max*
+(10 views, σ 0.05), the dev sets' other set-ups. Each cloud is encoded once by the shipped
+graphs (``Engine``) and meshed at every setting
+``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/MESH_SURFACE_LEVEL]`` (a threshold
+above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule, a fourth
+field 0 the surface level; it is on when left out); the decoder's values are reused between
+settings through the cloud's value cache, which the rules do not touch. Prints mean CD×100 /
+NC per group and scan, writes ``bench/results/visibility.json``.
 """
 from __future__ import annotations
 
@@ -32,8 +37,23 @@ from training.samples import DEFAULT_VAL_MESHES
 from training.scanner import scan
 from training.validation import VALIDATION_SEED, validation_shapes
 
-SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01, 3000)}
+SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01, 3000),
+         "dense": (30, 0.01, 50000), "max": (10, 0.05, 8000)}
 """Scan set-ups: views, noise σ (unit frame), most points kept."""
+
+
+def parse_setting(text: str) -> tuple[int, float, bool, bool]:
+    """``t/f/c`` or ``t/f/c/l`` as (MIN_OPEN_DIRECTIONS, MAX_FAR_CUT, FILL_HIDDEN_CAVITIES,
+    MESH_SURFACE_LEVEL); the surface level is on when left out."""
+    fields = text.split("/")
+    if len(fields) not in (3, 4):
+        raise SystemExit(f"a setting is t/f/c or t/f/c/l, got {text!r}")
+    level = bool(int(fields[3])) if len(fields) == 4 else True
+    return int(fields[0]), float(fields[1]), bool(int(fields[2])), level
+
+
+def label(setting: tuple[int, float, bool, bool]) -> str:
+    return "%d/%g/%d/%d" % setting
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -43,11 +63,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES triples")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
+    parser.add_argument("--scans", default="clean,noisy,sparse", help=f"of {', '.join(SCANS)}")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "visibility.json")
     args = parser.parse_args(argv)
-    settings = [(int(t), float(f), bool(int(c)))
-                for t, f, c in (triple.split("/") for triple in args.settings.split(","))]
+    settings = [parse_setting(text) for text in args.settings.split(",")]
+    scans = {name: SCANS[name] for name in args.scans.split(",")}
     groups = args.groups.split(",")
     engine = Engine(threads=args.threads)
     rng = np.random.default_rng(VALIDATION_SEED + 7)
@@ -56,31 +77,31 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name, group, mesh in tqdm(shapes, desc="shapes"):
         truth = SurfaceSamples.from_trimesh(mesh)
-        for scan_name, (views, noise, most) in SCANS.items():
+        for scan_name, (views, noise, most) in scans.items():
             cloud = scan(mesh, views, noise, rng)
             if len(cloud) > most:
                 cloud = cloud[rng.choice(len(cloud), most, replace=False)]
             encoding = engine.encode(cloud)
             for setting in settings:
                 (meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT,
-                 meshing.FILL_HIDDEN_CAVITIES) = setting
+                 meshing.FILL_HIDDEN_CAVITIES, meshing.MESH_SURFACE_LEVEL) = setting
                 try:
                     result = engine.mesh(encoding, args.resolution)
                     scores = score_mesh(result.vertices, result.faces, truth)
                 except NoSurfaceError as error:
                     scores = Scores.failed_because(str(error))
                 rows.append({"shape": name, "group": group, "scan": scan_name,
-                             "points": len(cloud), "setting": "%d/%g/%d" % setting,
+                             "points": len(cloud), "setting": label(setting),
                              "chamfer_x100": scores.chamfer_x100,
                              "normal_consistency": scores.normal_consistency,
                              "failure": scores.failure})
     table = defaultdict(list)
     for row in rows:
         table[(row["setting"], row["group"], row["scan"])].append(row)
-    columns = [(g, s) for g in groups for s in SCANS]
+    columns = [(g, s) for g in groups for s in scans]
     print("setting    " + "  ".join(f"{g}/{s:<8}" for g, s in columns) + "  (CD×100 / NC)")
     means = []
-    for setting in ("%d/%g/%d" % setting for setting in settings):
+    for setting in map(label, settings):
         cells = []
         for group, scan_name in columns:
             picked = table[(setting, group, scan_name)]

@@ -65,6 +65,9 @@ WARM_UP_TOLERANCE = 0.05
 resolution runs every graph once, so a served process's first request does not pay
 onnxruntime's first-run costs, and a model whose mesh of that unit sphere has a vertex off by more
 than the tolerance (the shipped models: 0.007) fails at start-up."""
+WARM_UP_LEVEL_TOLERANCE = 0.01
+"""The warm-up sphere's surface level may be at most this (input units, 1 % of its radius): a
+healthy model's is under 0.0001 on that clean sphere, and meshing the level hides a wrong one."""
 
 COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line;
@@ -80,9 +83,12 @@ class MeshResult:
     faces: np.ndarray
     timings: dict[str, float]
     num_queries: int = 0
-    """Voxels whose SDF meshing used (decoded now or found in the value cache)."""
+    """Voxels (and points, for the surface level) whose SDF meshing used (decoded now or found
+    in the value cache)."""
     decoder_queries: int = 0
     """Of those, the ones the decoder ran on (the rest came from the value cache)."""
+    surface_level: float = 0.0
+    """The level of the decoder's SDF meshed (input units; ``meshing.surface_level``)."""
 
     def to_trimesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False)
@@ -237,8 +243,9 @@ class Engine:
 
     def warm_up(self) -> float:
         """Encode and mesh a unit sphere (``WARM_UP_POINTS``, ``WARM_UP_RESOLUTION``) once and
-        return the seconds it took. ModelIntegrityError if the graphs give no surface or a
-        mesh far from the sphere: the process should not serve such a model."""
+        return the seconds it took. ModelIntegrityError if the graphs give no surface, a
+        surface level off the points (which meshing would hide) or a mesh far from the sphere:
+        the process should not serve such a model."""
         start = time.perf_counter()
         golden = np.pi * (3.0 - np.sqrt(5.0))
         z = np.linspace(1.0 - 1.0 / WARM_UP_POINTS, 1.0 / WARM_UP_POINTS - 1.0, WARM_UP_POINTS)
@@ -248,6 +255,12 @@ class Engine:
             result = self.mesh(self.encode(sphere), WARM_UP_RESOLUTION)
         except NoSurfaceError as error:
             raise ModelIntegrityError(f"the model finds no surface on a sphere: {error}") from error
+        if abs(result.surface_level) >= WARM_UP_LEVEL_TOLERANCE:
+            raise ModelIntegrityError(
+                f"the model's SDF at the points of a unit sphere has the median "
+                f"{result.surface_level:+.3f}: its surface lies at radius "
+                f"{1.0 - result.surface_level:.3f}, not through the points; the graphs do not "
+                f"fit this engine")
         radius = np.linalg.norm(result.vertices, axis=1)
         if not np.all(np.abs(radius - 1.0) < WARM_UP_TOLERANCE):
             raise ModelIntegrityError(
@@ -256,14 +269,23 @@ class Engine:
         return time.perf_counter() - start
 
     def sdf(self, encoding: Encoding, queries: np.ndarray) -> np.ndarray:
-        """Signed distances (float64 [Q], input units, negative inside) at input-frame queries."""
+        """Signed distances (float64 [Q], input units, negative inside) at input-frame queries:
+        the decoder's SDF less the cloud's surface level, the field whose zero set the meshes
+        are (``meshing.surface_level``)."""
         self._check_encoding(encoding)
         queries = as_xyz(queries, "queries")
         if not np.isfinite(queries).all():
             raise InputError("the queries contain NaN or infinite coordinates")
         timer = StageTimer()
-        model_sdf = self._model_sdf(encoding, encoding.normalisation.to_model(queries), timer,
-                                    _LazyKNN(self, encoding, timer))
+        knn = _LazyKNN(self, encoding, timer)
+
+        def decode(model_queries: np.ndarray) -> np.ndarray:
+            return self._model_sdf(encoding, model_queries, timer, knn)
+
+        evaluator = CachedEvaluator(encoding.values, self.graphs_id, decode)
+        level = self._surface_level(encoding, evaluator)
+        evaluator.commit()
+        model_sdf = decode(encoding.normalisation.to_model(queries)) - np.float32(level)
         return model_sdf.astype(np.float64) / encoding.normalisation.scale
 
     def mesh(self, encoding: Encoding, resolution: int = 128,
@@ -310,8 +332,10 @@ class Engine:
             decode, use_cache = self.ensemble_sdf(encoding, ensemble, timer), False
         evaluator = CachedEvaluator(encoding.values if use_cache else None, self.graphs_id,
                                     decode)
-        model_vertices, faces, num_queries = meshing.mesh_near_points(
-            levels, encoding.points, evaluator, border_outside=region is None, timer=timer)
+        level = self._surface_level(encoding, evaluator)
+        model_vertices, faces, _ = meshing.mesh_near_points(
+            levels, encoding.points, evaluator, border_outside=region is None, timer=timer,
+            level=level)
         evaluator.commit()
         if len(faces) == 0:
             raise NoSurfaceError(
@@ -324,10 +348,12 @@ class Engine:
             vertices = encoding.normalisation.to_input(model_vertices)
         timings = timer.as_dict()
         timings["total"] = sum(timings.values())
-        log.debug("meshed at %d: %d voxels, %d decoded, %d faces, %s", resolution, num_queries,
-                  evaluator.decoded, len(faces), {k: round(v, 3) for k, v in timings.items()})
+        log.debug("meshed at %d: %d voxels, %d decoded, %d faces, %s", resolution,
+                  evaluator.voxels, evaluator.decoded, len(faces),
+                  {k: round(v, 3) for k, v in timings.items()})
         return MeshResult(vertices=vertices, faces=faces, timings=timings,
-                          num_queries=num_queries, decoder_queries=evaluator.decoded)
+                          num_queries=evaluator.voxels, decoder_queries=evaluator.decoded,
+                          surface_level=level / encoding.normalisation.scale)
 
     def ensemble_sdf(self, encoding: Encoding, members: int, timer: StageTimer):
         """A function of model-frame queries [Q, 3] → the mean SDF (model units of
@@ -351,6 +377,13 @@ class Engine:
                 total += self._model_sdf(member, local, timer, knn) / member.normalisation.scale
             return (total / members * encoding.normalisation.scale).astype(np.float32)
         return mean_sdf
+
+    @staticmethod
+    def _surface_level(encoding: Encoding, evaluator: CachedEvaluator) -> float:
+        """The cloud's ``meshing.surface_level`` (model units) under ``evaluator``'s decoder:
+        the same for a whole mesh, a region and the SDF queries of one cloud."""
+        sample = meshing.surface_level_sample(encoding.points)
+        return meshing.surface_level(evaluator.at_points(sample, encoding.points[sample]))
 
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                    knn: _LazyKNN) -> np.ndarray:

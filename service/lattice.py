@@ -8,8 +8,9 @@ is the finest member ``b · 2^e ≤ KEY_RESOLUTION`` of the resolution's family 
 part): every grid of that family and every coarser level has integer coordinates in that unit.
 
 A :class:`ValueLattice` keeps, per decoder (model version and precision) and family, sorted keys
-and their float32 values; :class:`CachedEvaluator` answers a grid's voxels from it and asks the
-decoder only about the rest. The same voxel gets the same value whichever request evaluated it,
+and their float32 values (family ``POINTS_FAMILY`` holds the SDF at the cloud's own points, keyed
+by point index: what ``service.meshing.surface_level`` reads); :class:`CachedEvaluator` answers
+a grid's voxels from it and asks the decoder only about the rest. The same voxel gets the same value whichever request evaluated it,
 so a mesh from cached values is byte-identical to the one computed afresh.
 """
 from __future__ import annotations
@@ -31,6 +32,10 @@ here, and 16 bits per axis hold every coordinate within the model cube and its p
 KEY_BITS = 16
 KEY_OFFSET = 1 << (KEY_BITS - 1)
 """Each axis' coordinate is stored as ``coordinate + KEY_OFFSET`` in KEY_BITS bits of an int64."""
+
+POINTS_FAMILY = 0
+"""The family (no lattice has key resolution 0) whose keys are indices into the encoding's
+points rather than lattice coordinates."""
 
 LATTICE_FORMAT = 1
 """Version of ``ValueLattice.to_bytes``; ``from_bytes`` refuses any other."""
@@ -188,6 +193,23 @@ class CachedEvaluator:
             values[missing] = self.decode(grid.positions(flat_index[missing]))
             self.decoded += len(missing)
             self._new.append((grid.family, keys[missing], values[missing]))
+        return values
+
+    def at_points(self, index: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """The SDF at the cloud's points ``index`` (int64 [M], into the encoding's points),
+        whose model-frame positions are ``positions`` [M, 3]: from the lattice's
+        ``POINTS_FAMILY`` where held, decoded (and committed later) where not."""
+        index = np.asarray(index, dtype=np.int64)
+        self.voxels += len(index)
+        if self.lattice is None:
+            self.decoded += len(index)
+            return np.asarray(self.decode(positions), dtype=np.float32)
+        found, values = self.lattice.lookup(self.decoder, POINTS_FAMILY, index)
+        missing = np.flatnonzero(~found)
+        if len(missing):
+            values[missing] = self.decode(np.asarray(positions)[missing])
+            self.decoded += len(missing)
+            self._new.append((POINTS_FAMILY, index[missing], values[missing]))
         return values
 
     def commit(self) -> int:

@@ -14,6 +14,8 @@ propagated signs meet (across a hole in the band). On the coarsest grid, lines o
 border (``service.visibility``) overrule the decoder: inside voxels that many lines leave without
 meeting a point turn outside (``seen_empty``: webs between nearby parts), and outside voxels
 beyond the band that no line leaves turn inside (``hidden_cavities``: bubbles in thick parts).
+The mesh is the zero set of the decoder's SDF minus the cloud's *surface level*
+(``surface_level``): the median of the SDF at the cloud's own points, where the surface passes.
 """
 from __future__ import annotations
 
@@ -144,13 +146,62 @@ ring is two voxels deep and the band at least three, so a cell beside the band n
 assigned on both of its sides."""
 
 
+MESH_SURFACE_LEVEL = True
+"""Whether meshes are the cloud's ``surface_level`` set of the SDF (True) or its zero set."""
+
+SURFACE_LEVEL_POINTS = 4000
+"""How many of the cloud's points the surface level is read at (``surface_level_sample``): one
+decoder query each, once per cloud and decoder (cached like the lattice values), about 6 % of a
+first mesh at 128."""
+
+MAX_SURFACE_LEVEL = 0.03
+"""Bound (model units, 1/60 of the cloud's largest side) on the surface level's magnitude;
+measured levels lie within ±0.012 (bench/NOTES.md, session 8)."""
+
+_HASH_MULTIPLIERS = np.array([0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D], dtype=np.uint32)
+
+
+def surface_level_sample(points: np.ndarray) -> np.ndarray:
+    """Sorted indices of the ``SURFACE_LEVEL_POINTS`` points (all, when fewer) the surface level
+    is read at: those of the smallest hashes of their float32 coordinates, so the same cloud
+    uploaded in any order reads the same points (in the order of their coordinates, so the
+    decoder sees the same batches too)."""
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    if len(points) <= SURFACE_LEVEL_POINTS:
+        chosen = np.arange(len(points))
+    else:
+        bits = points.view(np.uint32)
+        mixed = bits * _HASH_MULTIPLIERS  # wraps modulo 2³²: a multiplicative hash per axis
+        hashed = mixed[:, 0] ^ (mixed[:, 1] >> np.uint32(7)) ^ (mixed[:, 2] << np.uint32(5))
+        chosen = np.argpartition(hashed, SURFACE_LEVEL_POINTS)[:SURFACE_LEVEL_POINTS]
+    return chosen[np.lexsort(points[chosen].T[::-1])].astype(np.int64)
+
+
+def surface_level(sdf_at_points: np.ndarray) -> float:
+    """The level (model units) to mesh at: the median of the decoder's SDF at the cloud's own
+    points (``surface_level_sample``), within ±``MAX_SURFACE_LEVEL`` (0 with
+    ``MESH_SURFACE_LEVEL`` off).
+
+    The surface passes through the points, so an unbiased decoder's median there is 0 (on noisy
+    clouds too: noise along the rays is symmetric about the surface, and the median needs only
+    the SDF to grow along the normal, not its slope). The network's is not: it calls the points
+    inside by about a quarter of a 128-voxel on 10-view σ 0.01 scans and two thirds under σ 0.05
+    (the max over a cell's points favours its outermost ones), a mesh grown outwards by as
+    much; meshing the median's level takes that back per cloud."""
+    values = np.asarray(sdf_at_points, dtype=np.float64)
+    if not len(values) or not MESH_SURFACE_LEVEL:
+        return 0.0
+    return float(np.clip(np.median(values), -MAX_SURFACE_LEVEL, MAX_SURFACE_LEVEL))
+
+
 def rules_id() -> str:
     """The constants that decide which mesh the same decoded values give, as one string: a
     mesh's ETag names them, so a client never keeps a mesh that a changed rule would make
     differently (the model version alone does not say that)."""
     return (f"base {BASE_SAMPLES}, reach {FINE_REACH}, "
             f"sight {MIN_OPEN_DIRECTIONS}/{len(DIRECTIONS)} cut {MAX_FAR_CUT} "
-            f"cavities {FILL_HIDDEN_CAVITIES} at {VISIBILITY_RESOLUTION}")
+            f"cavities {FILL_HIDDEN_CAVITIES} at {VISIBILITY_RESOLUTION}, "
+            f"surface level {MESH_SURFACE_LEVEL} of {SURFACE_LEVEL_POINTS} points")
 
 
 @dataclass(frozen=True)
@@ -959,24 +1010,28 @@ def is_below(values: np.ndarray, level: float, voxel: float) -> np.ndarray:
 
 
 def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
-                     border_outside: bool,
-                     timer: StageTimer) -> tuple[np.ndarray, np.ndarray, int]:
+                     border_outside: bool, timer: StageTimer,
+                     level: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
     """The whole meshing of DESIGN §5 on ``levels`` (the grid and its coarse-to-fine levels,
-    finest first; see ``coarse_to_fine_grid``): model-frame vertices, faces, and the number of
-    voxels evaluated; adds "marching_cubes" to ``timer``."""
+    finest first; see ``coarse_to_fine_grid``) of the ``level`` set (model units; the cloud's
+    ``surface_level``) of ``evaluate``: model-frame vertices, faces, and the number of voxels
+    evaluated; adds "marching_cubes" to ``timer``. Everything (which voxels are evaluated, sign
+    propagation, lines of sight, the thin-part levels) runs on ``evaluate`` minus ``level``."""
     num_queries = 0
+    level = np.float32(level)
 
     def counted(grid: Grid, flat_index: np.ndarray) -> np.ndarray:
         nonlocal num_queries
         num_queries += len(flat_index)
-        return evaluate(grid, flat_index)
+        values = evaluate(grid, flat_index)
+        return values - level if level else values
 
     grid = levels[0]
     values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
     with timer.stage("marching_cubes"):
-        level = covering_level(grid, values, points)
-        vertices, faces = marching_cubes(grid, values, level=level * grid.voxel)
-        if len(faces) == 0 and border_outside and level == 0.0:
+        coverage_level = covering_level(grid, values, points)
+        vertices, faces = marching_cubes(grid, values, level=coverage_level * grid.voxel)
+        if len(faces) == 0 and border_outside and coverage_level == 0.0:
             # thin parts: no voxel centre lies inside, so mesh the shell THIN_PART_LEVEL voxels
             # around the decoded surface instead of returning nothing
             vertices, faces = marching_cubes(grid, values, level=THIN_PART_LEVEL * grid.voxel)

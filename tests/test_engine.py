@@ -39,12 +39,6 @@ def sphere_mesh_32(engine, sphere_encoding):
     return engine.mesh(sphere_encoding, 32)
 
 
-KNOWN_DEFECT = ("models up to 2026.12.15-409952 (410k training samples): small handles near the "
-                "flat faces and in the concavities of the holed box (44k model: Euler -104; 238k "
-                "model: -34; 410k with session 7's line-of-sight rules: -4, expected 0); a "
-                "better-trained model must fix this")
-
-
 @pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
 def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, request):
     """The holed box passes since session 7's line-of-sight rules (``meshing.hidden_cavities``
@@ -64,13 +58,14 @@ def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, r
     assert chamfer < floor + voxel, f"{shape.name}: CD {chamfer:.4f}, floor {floor:.4f}"
 
 
-@pytest.mark.parametrize("shape_name", [
-    "sphere", "torus",  # the torus's extra handle is gone since model 2026.12.15-237712
-    pytest.param("holed_box", marks=pytest.mark.xfail(strict=True, reason=KNOWN_DEFECT))])
+@pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
 def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
     """On the checkpoint's own arithmetic: int8's activation scales are per decoder run, so a
     borderline handle can come and go with how the queries fall into batches (torus: Euler
-    -4, -2 or 0 at batch sizes 4096, 512 and 1024 with the 160k model; fp32: -2 at all)."""
+    -4, -2 or 0 at batch sizes 4096, 512 and 1024 with the 160k model; fp32: -2 at all).
+    The torus's extra handle is gone since model 2026.12.15-237712; the holed box's small
+    handles near its flat faces since session 8's surface level (Euler -4 before it with
+    session 7's line-of-sight rules, -34 and -104 with older models and no rules)."""
     shape = request.getfixturevalue(shape_name)
     mesh = fp32_engine.mesh(fp32_engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives

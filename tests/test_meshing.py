@@ -475,3 +475,53 @@ def test_int8_codes_map_to_model_units_through_their_steps():
     np.testing.assert_array_equal(
         units, meshing.QUANTISED_SHARES[codes.astype(np.int16) + 128] * np.float32(
             meshing.QUANTISED_RANGE * 0.25))
+
+
+def test_surface_level_takes_back_a_decoder_that_grows_the_shape():
+    """A decoder whose surface lies 0.01 outside the points' sphere (it calls them inside, as
+    the network does on noisy scans): meshing its zero level gives a sphere of radius
+    RADIUS + 0.01; meshing the median of its SDF at the points (``surface_level``) gives RADIUS
+    back. An exact decoder's level is 0, and one whose shift is absurd is bounded."""
+    points = sample_cloud(sphere_mesh(), 6000, seed=4)
+    grown = lambda x: sphere_sdf(x) - 0.01  # noqa: E731
+    norm, model_points, evaluate = model_frame_sdf(grown, points)
+    sample = meshing.surface_level_sample(model_points)
+    assert len(sample) == meshing.SURFACE_LEVEL_POINTS and len(np.unique(sample)) == len(sample)
+    shuffle = np.random.default_rng(0).permutation(len(model_points))
+    np.testing.assert_array_equal(  # the same points, in the same order, whatever the upload's
+        model_points[shuffle][meshing.surface_level_sample(model_points[shuffle])],
+        model_points[sample])
+    level = meshing.surface_level(evaluate(model_points[sample]))
+    assert level == pytest.approx(-0.01 * norm.scale, rel=0.02)
+    levels = meshing.cloud_levels(model_points, 128)
+    radii = {}
+    for name, at in (("zero", 0.0), ("surface", level)):
+        vertices, faces, _ = meshing.mesh_near_points(levels, model_points,
+                                                      meshing.at_positions(evaluate), True,
+                                                      StageTimer(), level=at)
+        radii[name] = np.linalg.norm(norm.to_input(vertices), axis=1)
+    assert abs(np.median(radii["zero"]) - (RADIUS + 0.01)) < 0.002
+    assert abs(np.median(radii["surface"]) - RADIUS) < 0.002
+    _, _, exact = model_frame_sdf(sphere_sdf, points)
+    assert abs(meshing.surface_level(exact(model_points[sample]))) < 1e-3 * norm.scale
+    assert meshing.surface_level(np.full(10, -1.0)) == -meshing.MAX_SURFACE_LEVEL
+    assert meshing.surface_level(np.array([])) == 0.0
+    few = model_points[:5]
+    np.testing.assert_array_equal(np.sort(meshing.surface_level_sample(few)), np.arange(5))
+
+
+def test_points_values_are_cached_per_cloud():
+    """The SDF at the level's points is decoded once: a second read (another resolution, a
+    region) answers from the lattice, and the lattice's bytes carry it."""
+    points = sample_cloud(sphere_mesh(), 3000, seed=5)
+    _, model_points, evaluate = model_frame_sdf(sphere_sdf, points)
+    values = ValueLattice()
+    sample = meshing.surface_level_sample(model_points)
+    first = CachedEvaluator(values, "exact", evaluate)
+    read = first.at_points(sample, model_points[sample])
+    assert first.decoded == len(sample)
+    first.commit()
+    for lattice in (values, ValueLattice.from_bytes(values.to_bytes())):
+        again = CachedEvaluator(lattice, "exact", evaluate)
+        np.testing.assert_array_equal(again.at_points(sample, model_points[sample]), read)
+        assert again.decoded == 0

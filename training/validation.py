@@ -130,10 +130,13 @@ class TorchSDF:
 
 
 def mesh_cloud(sdf: TorchSDF, points: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """Model-frame vertices and faces through the serving meshing code."""
+    """Model-frame vertices and faces through the serving meshing code (the cloud's surface
+    level included)."""
     levels = meshing.cloud_levels(points, resolution)
+    level = meshing.surface_level(sdf(points[meshing.surface_level_sample(points)]))
     vertices, faces, _ = meshing.mesh_near_points(levels, points, meshing.at_positions(sdf),
-                                                  border_outside=True, timer=StageTimer())
+                                                  border_outside=True, timer=StageTimer(),
+                                                  level=level)
     return vertices, faces
 
 
