@@ -16,6 +16,7 @@ against mean time per variant (the paper's Fig. 1), and prints one table per set
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import logging
@@ -43,10 +44,11 @@ SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
 """The rows' method name for each precision."""
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
-MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4")
+MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4", "zero-level")
 """SurfR mesh options measured side by side (``--mesh-options``): the engine's default
-post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), and a 4-rotation ensemble
-(rows ``surfr-ensemble4``)."""
+post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), a 4-rotation ensemble
+(rows ``surfr-ensemble4``), and the zero set of the decoder's SDF instead of the cloud's surface
+level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL`` off)."""
 
 
 def mesh_kwargs(option: str) -> dict:
@@ -57,6 +59,18 @@ def mesh_kwargs(option: str) -> dict:
     if option.startswith("ensemble"):
         return {"ensemble": int(option.removeprefix("ensemble"))}
     return {}
+
+
+@contextlib.contextmanager
+def mesh_rules(option: str):
+    """Meshing's module switches as a ``MESH_OPTIONS`` name needs them, for the block's span."""
+    from service import meshing
+    held = meshing.MESH_SURFACE_LEVEL
+    meshing.MESH_SURFACE_LEVEL = held and option != "zero-level"
+    try:
+        yield
+    finally:
+        meshing.MESH_SURFACE_LEVEL = held
 
 
 def json_safe(value):
@@ -226,8 +240,9 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             for method, surfr_engine in engines.items():
                 for option in mesh_options:
                     name = method if option == "default" else f"{method}-{option}"
-                    found += surfr_records(surfr_engine, points, ground_truth, resolutions, name,
-                                           mesh_kwargs(option))
+                    with mesh_rules(option):
+                        found += surfr_records(surfr_engine, points, ground_truth, resolutions,
+                                               name, mesh_kwargs(option))
             if "poisson" in methods:
                 found.append(poisson_record(points, ground_truth))
             for record in found:
@@ -273,8 +288,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="SurfR graphs, in the same run: fp32, int8 or fp32,int8 (rows surfr "
                              "and surfr-int8; default: the engine's default)")
     parser.add_argument("--mesh-options", default="default",
-                        help="SurfR mesh options, in the same run: default, raw, ensemble4 "
-                             "(rows surfr, surfr-raw, surfr-ensemble4)")
+                        help="SurfR mesh options, in the same run: default, raw, ensemble4, "
+                             "zero-level (rows surfr, surfr-raw, surfr-ensemble4, "
+                             "surfr-zero-level)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)
