@@ -15,7 +15,7 @@ from export.__main__ import (GRAPH_FILES, OPSET, decoder_feed, example_inputs,  
                              export_graphs, load_checkpoint)
 from export.card import sha256  # noqa: E402
 from export.wrappers import DecoderGraph, fold_batchnorm  # noqa: E402
-from service import contract  # noqa: E402
+from service import contract, meshing  # noqa: E402
 from service.encoding import CellMaxima, cell_ids  # noqa: E402
 from service.engine import Engine  # noqa: E402
 from service.features import InCellKNN  # noqa: E402
@@ -52,9 +52,11 @@ def torch_sdf(model, points, queries):
 
 
 @pytest.mark.parametrize("cloud", ["random", "scanned_torus"])
-def test_shipped_graphs_match_the_checkpoint(model, cloud):
+def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     """The engine (chunked encoder graph, per-cell max in numpy, cells graph, decoder graph) on
-    the shipped artifacts against PyTorch: max |Δsdf| ≤ 1e-4, no sign flips."""
+    the shipped artifacts against PyTorch: max |Δsdf| ≤ 1e-4, no sign flips. The decoder's own
+    SDF: without the cloud's surface level, which ``Engine.sdf`` subtracts."""
+    monkeypatch.setattr(meshing, "MESH_SURFACE_LEVEL", False)
     if cloud == "random":
         points, queries, _ = example_inputs(model, 4000, 3000, seed=7)
     else:
