@@ -182,12 +182,12 @@ def surface_level(sdf_at_points: np.ndarray) -> float:
     points (``surface_level_sample``), within ±``MAX_SURFACE_LEVEL`` (0 with
     ``MESH_SURFACE_LEVEL`` off).
 
-    The surface passes through the points, so an unbiased decoder's median there is 0 (on noisy
-    clouds too: noise along the rays is symmetric about the surface, and the median needs only
-    the SDF to grow along the normal, not its slope). The network's is not: it calls the points
-    inside by about a quarter of a 128-voxel on 10-view σ 0.01 scans and two thirds under σ 0.05
-    (the max over a cell's points favours its outermost ones), a mesh grown outwards by as
-    much; meshing the median's level takes that back per cloud."""
+    The surface passes through the points, so a decoder whose zero set does has a median of 0
+    there (on noisy clouds too: noise along the rays is symmetric about the surface). The
+    network's is negative: it calls a little more than half of a noisy cloud's points inside,
+    and its SDF at the median point is about a quarter of a 128-voxel on 10-view σ 0.01 scans
+    and two thirds under σ 0.05; meshing that level instead of 0 shrinks the mesh by as much,
+    which lowers the validation shapes' CD under noise (bench/NOTES.md, session 8)."""
     values = np.asarray(sdf_at_points, dtype=np.float64)
     if not len(values) or not MESH_SURFACE_LEVEL:
         return 0.0
