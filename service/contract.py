@@ -19,6 +19,8 @@ The graphs (DESIGN §4, with the exact algebra of issue 8 across the split):
 """
 from __future__ import annotations
 
+import numpy as np
+
 SCALES: tuple[int, ...] = (1, 4, 16)
 """Grid scales s: the unit cube [-1, 1]^3 is split into s^3 cells at each (paper §4.2)."""
 
@@ -30,6 +32,33 @@ QUERIES = "queries"
 SDF = "sdf"
 SIGN_LOGIT = "sign_logit"
 DECODER_OUTPUTS: tuple[str, ...] = (SDF, SIGN_LOGIT)
+
+SIGN_TEMPERATURE = 2.0
+MIN_SIGN_WEIGHT = 0.25
+"""``served_sdf``'s logit scale (tanh(logit / 2) = 2·P(outside) − 1, the expected sign) and the
+least weight it gives a magnitude (below 0.25 the synthetic torus and holed box of
+``tests/test_engine.py`` gain a handle; bench/NOTES.md, session 8)."""
+
+FIELD_ID = f"sdf x max(|tanh(logit/{SIGN_TEMPERATURE:g})|, {MIN_SIGN_WEIGHT:g})"
+"""Names the field the service reads from the decoder's two outputs: decoded values are cached,
+and meshes tagged, under it."""
+
+
+def served_sdf(sdf: np.ndarray, sign_logit: np.ndarray) -> np.ndarray:
+    """The field the service meshes and answers (float32, the decoder's units): the decoder's
+    SDF weighted by the certainty of its sign, sdf·max(|tanh(sign_logit / 2)|, 0.25).
+
+    The head's magnitude does not reach 0 where its sign flips (about 0.4 of a 128-voxel on a
+    noisy sphere: under uncertainty the L1 loss's best magnitude there is the typical distance
+    to a surface whose place is uncertain), so the SDF jumps there; weighting it by the expected
+    sign makes it nearly continuous across the flip (same sign everywhere, the same value
+    where the sign is certain), which meshing's coarse-to-fine interpolation follows better.
+    The floor keeps the interpolation decisive where the sign is uncertain.
+    """
+    sdf = np.asarray(sdf, dtype=np.float32)
+    weight = np.abs(np.tanh(np.asarray(sign_logit, dtype=np.float32)
+                            / np.float32(SIGN_TEMPERATURE)))
+    return (sdf * np.maximum(weight, np.float32(MIN_SIGN_WEIGHT))).astype(np.float32)
 
 
 def point_features(s: int) -> str:

@@ -241,6 +241,12 @@ class Engine:
         log.debug("encoded %d points in %.3f s", len(points), encoding.timings["encode"])
         return encoding
 
+    @property
+    def values_id(self) -> str:
+        """Names the decoded values in a cloud's value lattice and its meshes' ETags: the graphs
+        and the field read from their outputs (``contract.served_sdf``)."""
+        return f"{self.graphs_id}, {contract.FIELD_ID}"
+
     def warm_up(self) -> float:
         """Encode and mesh a unit sphere (``WARM_UP_POINTS``, ``WARM_UP_RESOLUTION``) once and
         return the seconds it took. ModelIntegrityError if the graphs give no surface, a
@@ -270,8 +276,8 @@ class Engine:
 
     def sdf(self, encoding: Encoding, queries: np.ndarray) -> np.ndarray:
         """Signed distances (float64 [Q], input units, negative inside) at input-frame queries:
-        the decoder's SDF less the cloud's surface level, the field whose zero set the meshes
-        are (``meshing.surface_level``)."""
+        the served field (``contract.served_sdf``) less the cloud's surface level, the field
+        whose zero set the meshes are (``meshing.surface_level``)."""
         self._check_encoding(encoding)
         queries = as_xyz(queries, "queries")
         if not np.isfinite(queries).all():
@@ -282,7 +288,7 @@ class Engine:
         def decode(model_queries: np.ndarray) -> np.ndarray:
             return self._model_sdf(encoding, model_queries, timer, knn)
 
-        evaluator = CachedEvaluator(encoding.values, self.graphs_id, decode)
+        evaluator = CachedEvaluator(encoding.values, self.values_id, decode)
         level = self._surface_level(encoding, evaluator)
         evaluator.commit()
         model_sdf = decode(encoding.normalisation.to_model(queries)) - np.float32(level)
@@ -330,7 +336,7 @@ class Engine:
             decode = lambda queries: self._model_sdf(encoding, queries, timer, knn)  # noqa: E731
         else:
             decode, use_cache = self.ensemble_sdf(encoding, ensemble, timer), False
-        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.graphs_id,
+        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.values_id,
                                     decode)
         level = self._surface_level(encoding, evaluator)
         model_vertices, faces, _ = meshing.mesh_near_points(
@@ -387,8 +393,8 @@ class Engine:
 
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                    knn: _LazyKNN) -> np.ndarray:
-        """Decoder SDF (float32 [Q], model frame) at model-frame queries, in batches run side by
-        side (``workers``); adds the wall seconds of kNN and decoding to ``timer``, split
+        """The served field (``contract.served_sdf`` of the decoder's outputs; float32 [Q],
+        model frame) at model-frame queries, in batches run side by side (``workers``); adds the wall seconds of kNN and decoding to ``timer``, split
         between the two stages in proportion to the time the workers spent on each."""
         feed = cloud_feed(encoding, self.scales)
         index = knn.get()
@@ -403,7 +409,9 @@ class Engine:
                 batch_feed[contract.knn_index(s)] = neighbours.index
                 batch_feed[contract.knn_weight(s)] = neighbours.weight
             searched = time.perf_counter()
-            sdf[begin:begin + len(batch)] = self._decoder.run([contract.SDF], batch_feed)[0]
+            sdf_output, sign_logit = self._decoder.run([contract.SDF, contract.SIGN_LOGIT],
+                                                       batch_feed)
+            sdf[begin:begin + len(batch)] = contract.served_sdf(sdf_output, sign_logit)
             return searched - start, time.perf_counter() - searched
 
         start = time.perf_counter()

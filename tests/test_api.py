@@ -386,6 +386,7 @@ class GatedEngine:
         self._engine = engine
         self.model_version = engine.model_version
         self.graphs_id, self.precision = engine.graphs_id, engine.precision
+        self.values_id = engine.values_id
         self.entered, self.gate = threading.Event(), threading.Event()
 
     def encode(self, points):

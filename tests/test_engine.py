@@ -438,7 +438,8 @@ class _ModelFrameDecoder:
         self.sdf = sdf
 
     def run(self, outputs, feed):
-        return [self.sdf(feed["queries"]).astype(np.float32)]
+        sdf = self.sdf(feed["queries"]).astype(np.float32)
+        return [{"sdf": sdf, "sign_logit": np.sign(sdf) * 100.0}[name] for name in outputs]
 
 
 def test_warm_up_meshes_the_sphere_with_the_shipped_model():

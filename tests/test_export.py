@@ -66,7 +66,8 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     model_queries = encoding.normalisation.to_model(queries)
     sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries))
            * encoding.normalisation.scale)
-    ref_sdf, _ = torch_sdf(model, encoding.points, model_queries)
+    ref_sdf, ref_logit = torch_sdf(model, encoding.points, model_queries)
+    ref_sdf = contract.served_sdf(ref_sdf, ref_logit)  # the field Engine.sdf answers
     assert np.abs(sdf - ref_sdf).max() <= 1e-4
     assert np.array_equal(sdf > 0, ref_sdf > 0)
 

@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from bench.metrics import SurfaceSamples, score_mesh
 from service import meshing
+from service.contract import served_sdf
 from service.features import InCellKNN, Normalisation
 from service.timing import StageTimer
 from training.model import SurfR
@@ -106,7 +107,8 @@ def build_validation(val_meshes: Path, mesh_scored_per_group: int = 3, mesh_grou
 
 
 class TorchSDF:
-    """The network's SDF (model frame) of one cloud, in fp32, batched like the engine."""
+    """The field the service reads from the network (``contract.served_sdf``; model frame) of
+    one cloud, in fp32, batched like the engine."""
 
     def __init__(self, model: SurfR, points: np.ndarray):
         self.model = model
@@ -121,11 +123,11 @@ class TorchSDF:
         for begin in range(0, len(queries), DECODE_BATCH):
             batch = np.ascontiguousarray(queries[begin:begin + DECODE_BATCH], dtype=np.float32)
             neighbours = self.knn.query(batch)
-            sdf, _, _ = self.model.decode(
+            sdf, sign_logit, _ = self.model.decode(
                 torch.from_numpy(batch)[None], self.points, self.encoding,
                 [torch.from_numpy(n.index)[None] for n in neighbours],
                 [torch.from_numpy(n.weight)[None] for n in neighbours])
-            out[begin:begin + len(batch)] = sdf[0].numpy()
+            out[begin:begin + len(batch)] = served_sdf(sdf[0].numpy(), sign_logit[0].numpy())
         return out
 
 

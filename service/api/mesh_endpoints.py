@@ -59,12 +59,12 @@ def parse_region(text: str | None) -> MeshRegion | None:
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
               region: MeshRegion | None, ensemble: int = 1, raw: bool = False) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
-    ``graphs_id`` names the model version and precision, ``meshing.rules_id`` the meshing
-    rules). Weak (``W/``): values cached
+    ``values_id`` names the model version, the precision and the field read from the decoder,
+    ``meshing.rules_id`` the meshing rules). Weak (``W/``): values cached
     by an earlier region request may differ from fresh ones in their last float bit (the
     decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
     same bytes."""
-    named = json.dumps([cloud_id, engine.graphs_id, meshing.rules_id(), resolution,
+    named = json.dumps([cloud_id, engine.values_id, meshing.rules_id(), resolution,
                         fmt, None if region is None else str(region), ensemble,
                         "raw" if raw else repr(DEFAULT_POSTPROCESS)])
     return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'
