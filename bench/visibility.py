@@ -7,11 +7,11 @@ validation shapes, not the test sets.
                                [--scans clean,noisy,sparse,dense,max]
 
 Shapes: ``training.validation``'s (the val-abc meshes and its fixed procedural organic, genus,
-thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned with the benchmark's
-scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views, σ 0.01, at most
-3,000 points) by default, and on request *dense* (30 views, σ 0.01, at most 50,000) and *max*
-(10 views, σ 0.05), the dev sets' other set-ups. Each cloud is encoded once by the shipped
-graphs (``Engine``) and meshed at every setting
+thin, narrow-gap and sheet shapes, drawn with the validation seed), each scanned with the
+benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse* (5 views,
+σ 0.01, at most 3,000 points) by default, and on request *dense* (30 views, σ 0.01, at most
+50,000) and *max* (10 views, σ 0.05), the dev sets' other set-ups. Each cloud is encoded once
+by the shipped graphs (``Engine``) and meshed at every setting
 ``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/MESH_SURFACE_LEVEL]`` (a threshold
 above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule, a fourth
 field 0 the surface level; it is on when left out); the decoder's values are reused between

@@ -394,8 +394,9 @@ class Engine:
     def _model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                    knn: _LazyKNN) -> np.ndarray:
         """The served field (``contract.served_sdf`` of the decoder's outputs; float32 [Q],
-        model frame) at model-frame queries, in batches run side by side (``workers``); adds the wall seconds of kNN and decoding to ``timer``, split
-        between the two stages in proportion to the time the workers spent on each."""
+        model frame) at model-frame queries, in batches run side by side (``workers``); adds
+        the wall seconds of kNN and decoding to ``timer``, split between the two stages in
+        proportion to the time the workers spent on each."""
         feed = cloud_feed(encoding, self.scales)
         index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)

@@ -10,8 +10,9 @@ part): every grid of that family and every coarser level has integer coordinates
 A :class:`ValueLattice` keeps, per decoder (model version and precision) and family, sorted keys
 and their float32 values (family ``POINTS_FAMILY`` holds the SDF at the cloud's own points, keyed
 by point index: what ``service.meshing.surface_level`` reads); :class:`CachedEvaluator` answers
-a grid's voxels from it and asks the decoder only about the rest. The same voxel gets the same value whichever request evaluated it,
-so a mesh from cached values is byte-identical to the one computed afresh.
+a grid's voxels from it and asks the decoder only about the rest. The same voxel gets the same
+value whichever request evaluated it, so a mesh from cached values is byte-identical to the one
+computed afresh.
 """
 from __future__ import annotations
 
@@ -182,34 +183,36 @@ class CachedEvaluator:
 
     def __call__(self, grid, flat_index: np.ndarray) -> np.ndarray:
         flat_index = np.asarray(flat_index)
-        self.voxels += len(flat_index)
-        if self.lattice is None or grid.family is None:
+        if grid.family is None:
+            self.voxels += len(flat_index)
             self.decoded += len(flat_index)
             return np.asarray(self.decode(grid.positions(flat_index)), dtype=np.float32)
-        keys = grid.keys(flat_index)
-        found, values = self.lattice.lookup(self.decoder, grid.family, keys)
-        missing = np.flatnonzero(~found)
-        if len(missing):
-            values[missing] = self.decode(grid.positions(flat_index[missing]))
-            self.decoded += len(missing)
-            self._new.append((grid.family, keys[missing], values[missing]))
-        return values
+        return self._answer(grid.family, grid.keys(flat_index),
+                            lambda rows: grid.positions(flat_index[rows]))
 
     def at_points(self, index: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """The SDF at the cloud's points ``index`` (int64 [M], into the encoding's points),
         whose model-frame positions are ``positions`` [M, 3]: from the lattice's
         ``POINTS_FAMILY`` where held, decoded (and committed later) where not."""
-        index = np.asarray(index, dtype=np.int64)
-        self.voxels += len(index)
+        positions = np.asarray(positions)
+        return self._answer(POINTS_FAMILY, np.asarray(index, dtype=np.int64),
+                            lambda rows: positions[rows])
+
+    def _answer(self, family: int, keys: np.ndarray,
+                positions_of: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+        """Values of ``keys`` in ``family``: the lattice's where held, the decoder's at
+        ``positions_of(rows)`` (model-frame positions of those rows of ``keys``) for the rest,
+        kept for ``commit``. Without a lattice every key is decoded."""
+        self.voxels += len(keys)
         if self.lattice is None:
-            self.decoded += len(index)
-            return np.asarray(self.decode(positions), dtype=np.float32)
-        found, values = self.lattice.lookup(self.decoder, POINTS_FAMILY, index)
+            self.decoded += len(keys)
+            return np.asarray(self.decode(positions_of(np.arange(len(keys)))), dtype=np.float32)
+        found, values = self.lattice.lookup(self.decoder, family, keys)
         missing = np.flatnonzero(~found)
         if len(missing):
-            values[missing] = self.decode(np.asarray(positions)[missing])
+            values[missing] = self.decode(positions_of(missing))
             self.decoded += len(missing)
-            self._new.append((POINTS_FAMILY, index[missing], values[missing]))
+            self._new.append((family, keys[missing], values[missing]))
         return values
 
     def commit(self) -> int:

@@ -106,7 +106,6 @@ def test_a_web_between_two_legs_is_seen_through_and_removed(resolution):
     assert webbed.area < 1.02 * clean.area, (webbed.area, clean.area)
 
 
-
 def test_hidden_cavities_are_enclosed_outside_voxels_beyond_both_bands():
     """Outside voxels deep inside a closed shell are filled; those next to the band (noisy
     points enclose such voxels by the true surface) and those a line leaves are not."""
