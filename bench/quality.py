@@ -44,11 +44,12 @@ SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
 """The rows' method name for each precision."""
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
-MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4", "zero-level")
+MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4", "zero-level", "no-projection")
 """SurfR mesh options measured side by side (``--mesh-options``): the engine's default
 post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), a 4-rotation ensemble
-(rows ``surfr-ensemble4``), and the zero set of the decoder's SDF instead of the cloud's surface
-level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL`` off)."""
+(rows ``surfr-ensemble4``), the zero set of the decoder's SDF instead of the cloud's surface
+level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL`` off), and dense clouds encoded
+as they came (rows ``surfr-no-projection``; ``denoise.PROJECT_DENSE_CLOUDS`` off)."""
 
 
 def mesh_kwargs(option: str) -> dict:
@@ -64,13 +65,14 @@ def mesh_kwargs(option: str) -> dict:
 @contextlib.contextmanager
 def mesh_rules(option: str):
     """Meshing's module switches as a ``MESH_OPTIONS`` name needs them, for the block's span."""
-    from service import meshing
-    held = meshing.MESH_SURFACE_LEVEL
-    meshing.MESH_SURFACE_LEVEL = held and option != "zero-level"
+    from service import denoise, meshing
+    held = meshing.MESH_SURFACE_LEVEL, denoise.PROJECT_DENSE_CLOUDS
+    meshing.MESH_SURFACE_LEVEL = held[0] and option != "zero-level"
+    denoise.PROJECT_DENSE_CLOUDS = held[1] and option != "no-projection"
     try:
         yield
     finally:
-        meshing.MESH_SURFACE_LEVEL = held
+        meshing.MESH_SURFACE_LEVEL, denoise.PROJECT_DENSE_CLOUDS = held
 
 
 def json_safe(value):
@@ -289,8 +291,8 @@ def main(argv: list[str] | None = None) -> None:
                              "and surfr-int8; default: the engine's default)")
     parser.add_argument("--mesh-options", default="default",
                         help="SurfR mesh options, in the same run: default, raw, ensemble4, "
-                             "zero-level (rows surfr, surfr-raw, surfr-ensemble4, "
-                             "surfr-zero-level)")
+                             "zero-level, no-projection (rows surfr, surfr-raw, surfr-ensemble4, "
+                             "surfr-zero-level, surfr-no-projection)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)

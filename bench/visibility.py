@@ -1,6 +1,7 @@
-"""The rules of meshing — lines of sight (``meshing.seen_empty``, ``meshing.hidden_cavities``)
-and the surface level (``meshing.surface_level``) — against their settings, on held-apart
-validation shapes, not the test sets.
+"""The rules of meshing — lines of sight (``meshing.seen_empty``, ``meshing.hidden_cavities``),
+the surface level (``meshing.surface_level``) and the dense clouds' plane projection
+(``service.denoise``) — against their settings, on held-apart validation shapes, not the test
+sets.
 
     python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
                                [--resolution 128] [--groups abc,procedural]
@@ -12,10 +13,11 @@ benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse
 σ 0.01, at most 3,000 points) by default, and on request *dense* (30 views, σ 0.01, at most
 50,000) and *max* (10 views, σ 0.05), the dev sets' other set-ups. Each cloud is encoded once
 by the shipped graphs (``Engine``) and meshed at every setting
-``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/MESH_SURFACE_LEVEL]`` (a threshold
-above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule, a fourth
-field 0 the surface level; it is on when left out); the decoder's values are reused between
-settings through the cloud's value cache, which the rules do not touch. Prints mean CD×100 /
+``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/MESH_SURFACE_LEVEL[/PROJECT_DENSE_CLOUDS]]``
+(a threshold above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule,
+a fourth field 0 the surface level, a fifth 0 the projection; both are on when left out); the
+cloud is encoded once per projection setting, and the decoder's values are reused between the
+other settings through the cloud's value cache, which those rules do not touch. Prints mean CD×100 /
 NC per group and scan, writes ``bench/results/visibility.json``.
 """
 from __future__ import annotations
@@ -30,7 +32,7 @@ from tqdm import tqdm
 
 from bench.metrics import Scores, SurfaceSamples, score_mesh
 from bench.testsets import RESULTS
-from service import meshing
+from service import denoise, meshing
 from service.engine import Engine
 from service.errors import NoSurfaceError
 from training.samples import DEFAULT_VAL_MESHES
@@ -42,25 +44,26 @@ SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01
 """Scan set-ups: views, noise σ (unit frame), most points kept."""
 
 
-def parse_setting(text: str) -> tuple[int, float, bool, bool]:
-    """``t/f/c`` or ``t/f/c/l`` as (MIN_OPEN_DIRECTIONS, MAX_FAR_CUT, FILL_HIDDEN_CAVITIES,
-    MESH_SURFACE_LEVEL); the surface level is on when left out."""
+def parse_setting(text: str) -> tuple[int, float, bool, bool, bool]:
+    """``t/f/c``, ``t/f/c/l`` or ``t/f/c/l/p`` as (MIN_OPEN_DIRECTIONS, MAX_FAR_CUT,
+    FILL_HIDDEN_CAVITIES, MESH_SURFACE_LEVEL, PROJECT_DENSE_CLOUDS); the last two are on when
+    left out."""
     fields = text.split("/")
-    if len(fields) not in (3, 4):
-        raise SystemExit(f"a setting is t/f/c or t/f/c/l, got {text!r}")
-    level = bool(int(fields[3])) if len(fields) == 4 else True
-    return int(fields[0]), float(fields[1]), bool(int(fields[2])), level
+    if len(fields) not in (3, 4, 5):
+        raise SystemExit(f"a setting is t/f/c, t/f/c/l or t/f/c/l/p, got {text!r}")
+    switches = [bool(int(f)) for f in fields[3:]] + [True] * (5 - len(fields))
+    return int(fields[0]), float(fields[1]), bool(int(fields[2])), *switches
 
 
-def label(setting: tuple[int, float, bool, bool]) -> str:
-    return "%d/%g/%d/%d" % setting
+def label(setting: tuple[int, float, bool, bool, bool]) -> str:
+    return "%d/%g/%d/%d/%d" % setting
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--settings",
                         default="27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1",
-                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES triples")
+                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/level[/projection]]")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
     parser.add_argument("--scans", default="clean,noisy,sparse", help=f"of {', '.join(SCANS)}")
@@ -81,10 +84,14 @@ def main(argv: list[str] | None = None) -> None:
             cloud = scan(mesh, views, noise, rng)
             if len(cloud) > most:
                 cloud = cloud[rng.choice(len(cloud), most, replace=False)]
-            encoding = engine.encode(cloud)
+            encodings = {}
+            for projection in sorted({setting[4] for setting in settings}):
+                denoise.PROJECT_DENSE_CLOUDS = projection
+                encodings[projection] = engine.encode(cloud)
             for setting in settings:
                 (meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT,
-                 meshing.FILL_HIDDEN_CAVITIES, meshing.MESH_SURFACE_LEVEL) = setting
+                 meshing.FILL_HIDDEN_CAVITIES, meshing.MESH_SURFACE_LEVEL) = setting[:4]
+                encoding = encodings[setting[4]]
                 try:
                     result = engine.mesh(encoding, args.resolution)
                     scores = score_mesh(result.vertices, result.faces, truth)

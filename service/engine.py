@@ -21,7 +21,7 @@ import onnxruntime as ort
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from service import contract, meshing
+from service import contract, denoise, meshing
 from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
@@ -159,9 +159,9 @@ class Engine:
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
         self.k: int = model.k
-        self.graphs_id = f"{self.model_version}/{precision}"
-        """Names the graphs in the caches (encodings, decoded values, ETags): another model's or
-        precision's differ."""
+        self.graphs_id = f"{self.model_version}/{precision}/{denoise.rule_id()}"
+        """Names the graphs and the input rule (``service.denoise``) in the caches (encodings,
+        decoded values, ETags): another model's, precision's or rule's differ."""
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
@@ -186,7 +186,8 @@ class Engine:
     def encode(self, points: np.ndarray) -> Encoding:
         """Validate an input-frame cloud [P, 3] and encode it (InputError if bad).
 
-        The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point
+        A dense cloud's points are first moved onto their local planes (``service.denoise``);
+        the encoding keeps the moved points. The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point
         cell features are folded into the per-cell maxima (``CellMaxima``), and the cells graph
         then projects the occupied cells once. The encoding keeps the points in the order of
         their cells at the finest scale, not the input's: a chunk then covers few cells (one max
@@ -196,7 +197,8 @@ class Engine:
         with timer.stage("encode"):
             points = check_points(points)
             normalisation = Normalisation.fit(points)
-            model_points = normalisation.to_model(points)
+            model_points = denoise.project_dense_cloud(normalisation.to_model(points),
+                                                       self.workers)
             model_points = model_points[np.argsort(cell_ids(model_points, max(self.scales)),
                                                    kind="stable")]
             widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}

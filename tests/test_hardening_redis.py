@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import RedisServer, npy_bytes, sphere_cloud
+from service import denoise
 from service.api.app import create_app
 from service.api.settings import Settings
 from service.engine import Encoding
@@ -50,7 +51,8 @@ def upload(client: TestClient, cloud: np.ndarray, **headers) -> dict:
 
 
 def redis_key(body: dict) -> str:
-    return f"surfr:encoding:{body['model_version']}/{body['precision']}:{body['id']}"
+    graphs_id = f"{body['model_version']}/{body['precision']}/{denoise.rule_id()}"
+    return f"surfr:encoding:{graphs_id}:{body['id']}"
 
 
 def tampered(data: bytes, damage: str) -> bytes:

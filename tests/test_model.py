@@ -5,7 +5,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from service.features import InCellKNN  # noqa: E402
-from training.model import SurfR, SurfRConfig, surfr_loss  # noqa: E402
+from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss  # noqa: E402
 
 
 def cloud_batch(b=2, p=600, q=200, seed=0):
@@ -141,3 +141,18 @@ def test_training_forward_matches_the_reference_formulation():
             0, neighbour).view(b * q, -1, 64)).squeeze(1)
         torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
         assert torch.isfinite(sdf).all() and sdf.shape == (b, q)
+
+
+def test_expected_sdf_loss_asks_for_a_field_that_crosses_zero():
+    """The expected-SDF term is |tanh(m·tanh(l/2)) − tanh(d)|: 0 for a confident, right answer;
+    for an undecided sign (l = 0) it is the whole |d| whatever the magnitude; off by default."""
+    model = SurfR()
+    sdf = torch.tensor([0.05, -0.03, 0.01, -0.2])
+    confident = surfr_loss(model, 40.0 * torch.sign(sdf), sdf.abs(), sdf)[1]
+    assert confident["expected"] < 1e-6
+    undecided = surfr_loss(model, torch.zeros(4), torch.full((4,), 0.3), sdf)[1]
+    assert abs(undecided["expected"] - torch.tanh(sdf.abs()).mean().item()) < 1e-6
+    logit, magnitude = torch.tensor([3.0, -1.0, 0.5, -2.0]), torch.tensor([0.1, 0.0, 0.2, 0.1])
+    off, parts = surfr_loss(model, logit, magnitude, sdf)
+    on, _ = surfr_loss(model, logit, magnitude, sdf, weights=LossWeights(expected=2.0))
+    assert abs((on - off).item() - 2.0 * parts["expected"]) < 1e-5 and parts["expected"] > 0.01

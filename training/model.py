@@ -18,7 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from service.contract import K, SCALES
+from service.contract import K, SCALES, SIGN_TEMPERATURE
 from service.features import cell_index, cell_local, flat_cell_id
 
 
@@ -223,22 +223,33 @@ class LossWeights:
     magnitude: float = 5.0
     sign: float = 2.0
     regulariser: float = 1e-6
+    expected: float = 0.0   # L1 on the expected SDF m·tanh(l/2) (not the paper's; 0: off)
 
 
 def surfr_loss(model: SurfR, sign_logit: torch.Tensor, magnitude: torch.Tensor,
                sdf_true: torch.Tensor, query_weight: torch.Tensor | None = None,
                weights: LossWeights = LossWeights()) -> tuple[torch.Tensor, dict[str, float]]:
-    """Paper §3.6: λ_mag·|tanh(m) − tanh|d|| + λ_sgn·BCE(l, d > 0) + λ_reg·L1(head weights).
+    """Paper §3.6: λ_mag·|tanh(m) − tanh|d|| + λ_sgn·BCE(l, d > 0) + λ_reg·L1(head weights),
+    plus λ_exp·|tanh(m·tanh(l/2)) − tanh(d)| when ``weights.expected`` > 0.
 
+    The last term is ours: the paper's magnitude alone learns the typical |d| where the
+    surface's place is uncertain, so it stays ~0.4 of a 128-voxel where the sign flips and the
+    SDF jumps there; an L1 on the expected SDF (the field ``service.contract.served_sdf``
+    meshes, without its floor) asks for a signed field that crosses 0 continuously.
     Per-query terms are averaged (optionally weighted by ``query_weight``). Sign convention:
     negative inside, so the logit predicts "outside".
     """
     mag = (torch.tanh(magnitude) - torch.tanh(sdf_true.abs())).abs()
     sgn = F.binary_cross_entropy_with_logits(sign_logit, (sdf_true > 0).float(), reduction="none")
+    expected_sdf = magnitude * torch.tanh(sign_logit / SIGN_TEMPERATURE)
+    exp = (torch.tanh(expected_sdf) - torch.tanh(sdf_true)).abs()
     if query_weight is None:
         query_weight = torch.ones_like(mag)
     norm = query_weight.sum()
-    mag, sgn = (mag * query_weight).sum() / norm, (sgn * query_weight).sum() / norm
+    mag, sgn, exp = ((term * query_weight).sum() / norm for term in (mag, sgn, exp))
     reg = sum(m.weight.abs().sum() for m in model.head if isinstance(m, nn.Linear))
     total = weights.magnitude * mag + weights.sign * sgn + weights.regulariser * reg
-    return total, {"loss": total.item(), "magnitude": mag.item(), "sign": sgn.item()}
+    if weights.expected > 0:
+        total = total + weights.expected * exp
+    return total, {"loss": total.item(), "magnitude": mag.item(), "sign": sgn.item(),
+                   "expected": exp.item()}

@@ -342,14 +342,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-bf16", action="store_true", help="train in float32")
     parser.add_argument("--compile", action="store_true", help="torch.compile the forward pass")
     parser.add_argument("--no-augment", action="store_true", help="no cube symmetries")
+    parser.add_argument("--expected-loss", type=float, default=LossWeights().expected,
+                        help="weight of the L1 on the expected SDF (training.model.surfr_loss)")
     parser.add_argument("--feature-transform", action="store_true",
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    flags = ("no_bf16", "compile", "no_augment", "feature_transform")
+    flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss")
     options = {k: v for k, v in vars(args).items() if k not in flags}
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
-                      augment=not args.no_augment,
+                      augment=not args.no_augment, loss=LossWeights(expected=args.expected_loss),
                       model=SurfRConfig(feature_transform=args.feature_transform))
     if cfg.bf16 and not native_bf16():
         log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "

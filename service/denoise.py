@@ -1,0 +1,78 @@
+"""Dense clouds' points moved onto their local planes before encoding (model frame).
+
+The encoder pools each cell's points by a max, which does not average scanner noise: a
+30-view σ 0.01 scan with 20k–50k points meshes hardly better than a 10-view one of 8k, where
+screened Poisson gains from the density. Projecting each point onto the plane fitted to its
+``PLANE_NEIGHBOURS`` nearest points averages the noise across the surface; on the validation
+shapes' dense scans this lowers CD, while on 8k-point scans the same neighbourhood is 1.5–2.5×
+wider and rounds edges and thin parts instead (bench/NOTES.md, session 9). So the share of the
+move depends on the cloud's density: the median distance from a point to its 32nd nearest one,
+in full up to ``FULL_PROJECTION_SPACING`` and none from ``NO_PROJECTION_SPACING`` on (model
+units; 0.025 and 0.03 of the cloud's largest side), linear between. Clouds of more than
+``PROJECTION_MAX_POINTS`` are left as they came: the rule was measured on scans of up to 50k
+points, and its neighbour search costs ~1 s per 50k points on 2 cores (issue 8's big clouds).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.features import MODEL_EXTENT
+from service.meshing import hashed_sample
+
+PROJECT_DENSE_CLOUDS = True
+"""The rule's switch (``bench.quality --mesh-options no-projection`` measures it off)."""
+PLANE_NEIGHBOURS = 32
+"""Points a local plane is fitted to (the point itself included)."""
+FULL_PROJECTION_SPACING = 0.025 * MODEL_EXTENT
+NO_PROJECTION_SPACING = 0.03 * MODEL_EXTENT
+PROJECTION_MAX_POINTS = 100_000
+SPACING_SAMPLE = 4000
+"""Points (``meshing.hashed_sample``: any upload order reads the same) the density is read at."""
+PROJECTION_CHUNK = 65536
+"""Points whose neighbourhoods are gathered at once: bounds the temporaries (≈ 25 MB)."""
+
+
+def rule_id() -> str:
+    """The rule as a short string, for the names of the encodings it makes (``Engine.graphs_id``,
+    hence the cache keys): neighbours, the two spacings and the largest cloud projected."""
+    if not PROJECT_DENSE_CLOUDS:
+        return "raw"
+    return (f"planes{PLANE_NEIGHBOURS}-{FULL_PROJECTION_SPACING:g}-"
+            f"{NO_PROJECTION_SPACING:g}-{PROJECTION_MAX_POINTS}")
+
+
+def projection_share(points: np.ndarray, tree: cKDTree) -> float:
+    """The share of each point's offset from its local plane that is removed: 1 for a dense
+    cloud, 0 for a sparse one (module docstring), from the median neighbour spacing at
+    ``SPACING_SAMPLE`` points."""
+    if not PROJECT_DENSE_CLOUDS or not PLANE_NEIGHBOURS < len(points) <= PROJECTION_MAX_POINTS:
+        return 0.0
+    sample = points[hashed_sample(points, SPACING_SAMPLE)]
+    distances, _ = tree.query(sample, PLANE_NEIGHBOURS, workers=-1)
+    spacing = float(np.median(distances[:, -1]))
+    return float(np.clip((NO_PROJECTION_SPACING - spacing)
+                         / (NO_PROJECTION_SPACING - FULL_PROJECTION_SPACING), 0.0, 1.0))
+
+
+def project_dense_cloud(points: np.ndarray, workers: int = 1) -> np.ndarray:
+    """Model-frame points [P, 3] → float32 points moved ``projection_share`` of the way onto
+    the least-squares plane of their ``PLANE_NEIGHBOURS`` nearest points (the same array when
+    the share is 0). ``workers``: threads of the neighbour search."""
+    points = np.asarray(points, dtype=np.float32)
+    tree = cKDTree(points)
+    share = projection_share(points, tree)
+    if share <= 0.0:
+        return points
+    moved = np.empty_like(points)
+    for begin in range(0, len(points), PROJECTION_CHUNK):
+        chunk = points[begin:begin + PROJECTION_CHUNK]
+        _, index = tree.query(chunk, PLANE_NEIGHBOURS, workers=workers)
+        neighbours = points[index]                               # [C, k, 3]
+        centre = neighbours.mean(axis=1)
+        spread = neighbours - centre[:, None, :]
+        _, vectors = np.linalg.eigh(spread.transpose(0, 2, 1) @ spread)
+        normal = vectors[:, :, 0]                                # the least-variance axis
+        offset = np.einsum("ci,ci->c", chunk - centre, normal)
+        moved[begin:begin + len(chunk)] = chunk - (share * offset)[:, None] * normal
+    return moved
