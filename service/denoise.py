@@ -42,14 +42,19 @@ def rule_id() -> str:
             f"{NO_PROJECTION_SPACING:g}-{PROJECTION_MAX_POINTS}")
 
 
-def projection_share(points: np.ndarray, tree: cKDTree) -> float:
+def projected_size(count: int) -> bool:
+    """Whether the rule looks at a cloud of ``count`` points at all."""
+    return PROJECT_DENSE_CLOUDS and PLANE_NEIGHBOURS < count <= PROJECTION_MAX_POINTS
+
+
+def projection_share(points: np.ndarray, tree: cKDTree, workers: int = 1) -> float:
     """The share of each point's offset from its local plane that is removed: 1 for a dense
     cloud, 0 for a sparse one (module docstring), from the median neighbour spacing at
     ``SPACING_SAMPLE`` points."""
-    if not PROJECT_DENSE_CLOUDS or not PLANE_NEIGHBOURS < len(points) <= PROJECTION_MAX_POINTS:
+    if not projected_size(len(points)):
         return 0.0
     sample = points[hashed_sample(points, SPACING_SAMPLE)]
-    distances, _ = tree.query(sample, PLANE_NEIGHBOURS, workers=-1)
+    distances, _ = tree.query(sample, PLANE_NEIGHBOURS, workers=workers)
     spacing = float(np.median(distances[:, -1]))
     return float(np.clip((NO_PROJECTION_SPACING - spacing)
                          / (NO_PROJECTION_SPACING - FULL_PROJECTION_SPACING), 0.0, 1.0))
@@ -60,8 +65,10 @@ def project_dense_cloud(points: np.ndarray, workers: int = 1) -> np.ndarray:
     the least-squares plane of their ``PLANE_NEIGHBOURS`` nearest points (the same array when
     the share is 0). ``workers``: threads of the neighbour search."""
     points = np.asarray(points, dtype=np.float32)
+    if not projected_size(len(points)):
+        return points  # no neighbour tree for clouds the rule leaves alone (500k: ~0.5 s)
     tree = cKDTree(points)
-    share = projection_share(points, tree)
+    share = projection_share(points, tree, workers)
     if share <= 0.0:
         return points
     moved = np.empty_like(points)
