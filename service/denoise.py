@@ -8,7 +8,11 @@ shapes' dense scans this lowers CD, while on 8k-point scans the same neighbourho
 wider and rounds edges and thin parts instead (bench/NOTES.md, session 9). So the share of the
 move depends on the cloud's density: the median distance from a point to its 32nd nearest one,
 in full up to ``FULL_PROJECTION_SPACING`` and none from ``NO_PROJECTION_SPACING`` on (model
-units; 0.025 and 0.03 of the cloud's largest side), linear between. Clouds of more than
+units; 0.025 and 0.03 of the cloud's largest side), linear between; and on its noise, since a
+clean cloud has none to average and only loses its thin parts (a clean scan of a cow: its legs
+and horns): the median over the neighbourhoods of √(λ₁/λ₂), the spread off the plane against the
+spread along it, is ≤ 0.35 on clean scans and ≥ 0.53 on σ 0.01 dense ones; none up to
+``NO_PROJECTION_NOISE``, in full from ``FULL_PROJECTION_NOISE``, linear between. Clouds of more than
 ``PROJECTION_MAX_POINTS`` are left as they came: the rule was measured on scans of up to 50k
 points, and its neighbour search costs ~1 s per 50k points on 2 cores (issue 8's big clouds).
 """
@@ -27,6 +31,8 @@ PLANE_NEIGHBOURS = 32
 FULL_PROJECTION_SPACING = 0.025 * MODEL_EXTENT
 NO_PROJECTION_SPACING = 0.03 * MODEL_EXTENT
 PROJECTION_MAX_POINTS = 100_000
+NO_PROJECTION_NOISE = 0.4
+FULL_PROJECTION_NOISE = 0.5
 SPACING_SAMPLE = 4000
 """Points (``meshing.hashed_sample``: any upload order reads the same) the density is read at."""
 PROJECTION_CHUNK = 65536
@@ -38,8 +44,8 @@ def rule_id() -> str:
     hence the cache keys): neighbours, the two spacings and the largest cloud projected."""
     if not PROJECT_DENSE_CLOUDS:
         return "raw"
-    return (f"planes{PLANE_NEIGHBOURS}-{FULL_PROJECTION_SPACING:g}-"
-            f"{NO_PROJECTION_SPACING:g}-{PROJECTION_MAX_POINTS}")
+    return (f"planes{PLANE_NEIGHBOURS}-{FULL_PROJECTION_SPACING:g}-{NO_PROJECTION_SPACING:g}-"
+            f"{NO_PROJECTION_NOISE:g}-{FULL_PROJECTION_NOISE:g}-{PROJECTION_MAX_POINTS}")
 
 
 def projected_size(count: int) -> bool:
@@ -48,16 +54,25 @@ def projected_size(count: int) -> bool:
 
 
 def projection_share(points: np.ndarray, tree: cKDTree, workers: int = 1) -> float:
-    """The share of each point's offset from its local plane that is removed: 1 for a dense
-    cloud, 0 for a sparse one (module docstring), from the median neighbour spacing at
+    """The share of each point's offset from its local plane that is removed: 1 for a dense,
+    noisy cloud, 0 for a sparse or a clean one (module docstring), from the neighbourhoods of
     ``SPACING_SAMPLE`` points."""
     if not projected_size(len(points)):
         return 0.0
     sample = points[hashed_sample(points, SPACING_SAMPLE)]
-    distances, _ = tree.query(sample, PLANE_NEIGHBOURS, workers=workers)
+    distances, index = tree.query(sample, PLANE_NEIGHBOURS, workers=workers)
     spacing = float(np.median(distances[:, -1]))
-    return float(np.clip((NO_PROJECTION_SPACING - spacing)
-                         / (NO_PROJECTION_SPACING - FULL_PROJECTION_SPACING), 0.0, 1.0))
+    density = np.clip((NO_PROJECTION_SPACING - spacing)
+                      / (NO_PROJECTION_SPACING - FULL_PROJECTION_SPACING), 0.0, 1.0)
+    if density <= 0.0:
+        return 0.0
+    neighbours = points[index].astype(np.float64)
+    spread = neighbours - neighbours.mean(axis=1, keepdims=True)
+    variances = np.maximum(np.linalg.eigvalsh(spread.transpose(0, 2, 1) @ spread), 0.0)
+    roughness = float(np.median(np.sqrt(variances[:, 0] / np.maximum(variances[:, 1], 1e-30))))
+    noise = np.clip((roughness - NO_PROJECTION_NOISE)
+                    / (FULL_PROJECTION_NOISE - NO_PROJECTION_NOISE), 0.0, 1.0)
+    return float(density * noise)
 
 
 def project_dense_cloud(points: np.ndarray, workers: int = 1) -> np.ndarray:
