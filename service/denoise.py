@@ -1,4 +1,4 @@
-"""Dense clouds' points moved onto their local planes before encoding (model frame).
+"""Dense, noisy clouds' points moved onto their local planes before encoding (model frame).
 
 The encoder pools each cell's points by a max, which does not average scanner noise: a
 30-view σ 0.01 scan with 20k–50k points meshes hardly better than a 10-view one of 8k, where
@@ -48,6 +48,16 @@ def rule_id() -> str:
             f"{NO_PROJECTION_NOISE:g}-{FULL_PROJECTION_NOISE:g}-{PROJECTION_MAX_POINTS}")
 
 
+def plane_fits(neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares planes of neighbourhoods [C, k, 3]: their centres [C, 3], the variances
+    along their principal axes in ascending order [C, 3] (times k) and those axes [C, 3, 3]
+    (columns; the first is the plane's normal)."""
+    centre = neighbours.mean(axis=1)
+    spread = neighbours - centre[:, None, :]
+    variances, axes = np.linalg.eigh(spread.transpose(0, 2, 1) @ spread)
+    return centre, np.maximum(variances, 0.0), axes
+
+
 def projected_size(count: int) -> bool:
     """Whether the rule looks at a cloud of ``count`` points at all."""
     return PROJECT_DENSE_CLOUDS and PLANE_NEIGHBOURS < count <= PROJECTION_MAX_POINTS
@@ -66,9 +76,7 @@ def projection_share(points: np.ndarray, tree: cKDTree, workers: int = 1) -> flo
                       / (NO_PROJECTION_SPACING - FULL_PROJECTION_SPACING), 0.0, 1.0)
     if density <= 0.0:
         return 0.0
-    neighbours = points[index].astype(np.float64)
-    spread = neighbours - neighbours.mean(axis=1, keepdims=True)
-    variances = np.maximum(np.linalg.eigvalsh(spread.transpose(0, 2, 1) @ spread), 0.0)
+    _, variances, _ = plane_fits(points[index].astype(np.float64))
     roughness = float(np.median(np.sqrt(variances[:, 0] / np.maximum(variances[:, 1], 1e-30))))
     noise = np.clip((roughness - NO_PROJECTION_NOISE)
                     / (FULL_PROJECTION_NOISE - NO_PROJECTION_NOISE), 0.0, 1.0)
@@ -90,11 +98,8 @@ def project_dense_cloud(points: np.ndarray, workers: int = 1) -> np.ndarray:
     for begin in range(0, len(points), PROJECTION_CHUNK):
         chunk = points[begin:begin + PROJECTION_CHUNK]
         _, index = tree.query(chunk, PLANE_NEIGHBOURS, workers=workers)
-        neighbours = points[index]                               # [C, k, 3]
-        centre = neighbours.mean(axis=1)
-        spread = neighbours - centre[:, None, :]
-        _, vectors = np.linalg.eigh(spread.transpose(0, 2, 1) @ spread)
-        normal = vectors[:, :, 0]                                # the least-variance axis
+        centre, _, axes = plane_fits(points[index])
+        normal = axes[:, :, 0]
         offset = np.einsum("ci,ci->c", chunk - centre, normal)
         moved[begin:begin + len(chunk)] = chunk - (share * offset)[:, None] * normal
     return moved
