@@ -10,11 +10,12 @@ move depends on the cloud's density: the median distance from a point to its 32n
 in full up to ``FULL_PROJECTION_SPACING`` and none from ``NO_PROJECTION_SPACING`` on (model
 units; 0.025 and 0.03 of the cloud's largest side), linear between; and on its noise, since a
 clean cloud has none to average and only loses its thin parts (a clean scan of a cow: its legs
-and horns): the median over the neighbourhoods of √(λ₁/λ₂), the spread off the plane against the
-spread along it, is ≤ 0.35 on clean scans and ≥ 0.53 on σ 0.01 dense ones; none up to
-``NO_PROJECTION_NOISE``, in full from ``FULL_PROJECTION_NOISE``, linear between. Clouds of more than
-``PROJECTION_MAX_POINTS`` are left as they came: the rule was measured on scans of up to 50k
-points, and its neighbour search costs ~1 s per 50k points on 2 cores (issue 8's big clouds).
+and horns): the median over the neighbourhoods of √(λ₁/λ₂), the spread off the plane against
+the spread along it, is ≤ 0.35 on clean scans and ≥ 0.53 on σ 0.01 dense ones; none up to
+``NO_PROJECTION_NOISE``, in full from ``FULL_PROJECTION_NOISE``, linear between. Clouds of more
+than ``PROJECTION_MAX_POINTS`` are left as they came: the rule was measured on scans of up to
+50k points, and its neighbour search costs ~1 s per 50k points on 2 cores (issue 8's big
+clouds).
 """
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ PROJECTION_CHUNK = 65536
 
 def rule_id() -> str:
     """The rule as a short string, for the names of the encodings it makes (``Engine.graphs_id``,
-    hence the cache keys): neighbours, the two spacings and the largest cloud projected."""
+    hence the cache keys): neighbours, the two spacings, the two roughnesses and the largest
+    cloud projected."""
     if not PROJECT_DENSE_CLOUDS:
         return "raw"
     return (f"planes{PLANE_NEIGHBOURS}-{FULL_PROJECTION_SPACING:g}-{NO_PROJECTION_SPACING:g}-"

@@ -134,6 +134,12 @@ def check_points(points: object) -> np.ndarray:
     return points
 
 
+def graphs_id(model_version: str, precision: str) -> str:
+    """Names the graphs and the input rule (``service.denoise``) in the caches (encodings,
+    decoded values, ETags): another model's, precision's or rule's differ."""
+    return f"{model_version}/{precision}/{denoise.rule_id()}"
+
+
 class Engine:
     """The three graphs loaded once on the CPU. ``threads`` (None: the cores this process may
     use) is the number of encoder chunks (``ENCODE_CHUNK``) and decoder batches
@@ -159,9 +165,7 @@ class Engine:
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
         self.k: int = model.k
-        self.graphs_id = f"{self.model_version}/{precision}/{denoise.rule_id()}"
-        """Names the graphs and the input rule (``service.denoise``) in the caches (encodings,
-        decoded values, ETags): another model's, precision's or rule's differ."""
+        self.graphs_id = graphs_id(self.model_version, precision)
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
@@ -186,10 +190,11 @@ class Engine:
     def encode(self, points: np.ndarray) -> Encoding:
         """Validate an input-frame cloud [P, 3] and encode it (InputError if bad).
 
-        A dense cloud's points are first moved onto their local planes (``service.denoise``);
-        the encoding keeps the moved points. The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point
-        cell features are folded into the per-cell maxima (``CellMaxima``), and the cells graph
-        then projects the occupied cells once. The encoding keeps the points in the order of
+        A dense, noisy cloud's points are first moved onto their local planes
+        (``service.denoise``); the encoding keeps the moved points. The encoder graph runs on
+        ``ENCODE_CHUNK`` points at a time; each chunk's per-point cell features are folded into
+        the per-cell maxima (``CellMaxima``), and the cells graph then projects the occupied
+        cells once. The encoding keeps the points in the order of
         their cells at the finest scale, not the input's: a chunk then covers few cells (one max
         per cell's run of rows) and a query's neighbours lie close together in memory.
         """

@@ -13,10 +13,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import RedisServer, npy_bytes, sphere_cloud
-from service import denoise
 from service.api.app import create_app
 from service.api.settings import Settings
-from service.engine import Encoding
+from service.engine import Encoding, graphs_id
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")
@@ -51,8 +50,7 @@ def upload(client: TestClient, cloud: np.ndarray, **headers) -> dict:
 
 
 def redis_key(body: dict) -> str:
-    graphs_id = f"{body['model_version']}/{body['precision']}/{denoise.rule_id()}"
-    return f"surfr:encoding:{graphs_id}:{body['id']}"
+    return f"surfr:encoding:{graphs_id(body['model_version'], body['precision'])}:{body['id']}"
 
 
 def tampered(data: bytes, damage: str) -> bytes:

@@ -15,10 +15,9 @@ import trimesh
 from fastapi.testclient import TestClient
 
 from api_support import RedisServer, ServiceProcess, npy_bytes, ply_bytes, sphere_cloud
-from service import denoise
 from service.api.app import create_app
 from service.api.settings import Settings
-from service.engine import Encoding
+from service.engine import Encoding, graphs_id
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")
@@ -91,8 +90,7 @@ def test_redis_holds_the_encoding_under_a_versioned_key_with_ttl(replicas, redis
     cloud = sphere_cloud(300, seed=22)
     body = upload(first.url, npy_bytes(cloud), "npy").json()
     client = redis_server.client()
-    graphs_id = f"{body['model_version']}/{body['precision']}/{denoise.rule_id()}"
-    key = f"surfr:encoding:{graphs_id}:{body['id']}"
+    key = f"surfr:encoding:{graphs_id(body['model_version'], body['precision'])}:{body['id']}"
     assert 0 < client.ttl(key) <= 600
     encoding = Encoding.from_bytes(client.get(key))
     assert encoding.points.shape == (300, 3)
