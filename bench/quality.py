@@ -44,12 +44,14 @@ SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
 """The rows' method name for each precision."""
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
-MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble4", "zero-level", "no-projection")
+MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble2", "ensemble4", "zero-level",
+                                  "no-projection")
 """SurfR mesh options measured side by side (``--mesh-options``): the engine's default
-post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), a 4-rotation ensemble
-(rows ``surfr-ensemble4``), the zero set of the decoder's SDF instead of the cloud's surface
-level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL`` off), and dense clouds encoded
-as they came (rows ``surfr-no-projection``; ``denoise.PROJECT_DENSE_CLOUDS`` off)."""
+post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation
+ensemble (rows ``surfr-ensemble2``, ``surfr-ensemble4``), the zero set of the decoder's SDF
+instead of the cloud's surface level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL``
+off), and dense clouds encoded as they came (rows ``surfr-no-projection``;
+``denoise.PROJECT_DENSE_CLOUDS`` off)."""
 
 
 def mesh_kwargs(option: str) -> dict:
@@ -290,9 +292,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="SurfR graphs, in the same run: fp32, int8 or fp32,int8 (rows surfr "
                              "and surfr-int8; default: the engine's default)")
     parser.add_argument("--mesh-options", default="default",
-                        help="SurfR mesh options, in the same run: default, raw, ensemble4, "
-                             "zero-level, no-projection (rows surfr, surfr-raw, surfr-ensemble4, "
-                             "surfr-zero-level, surfr-no-projection)")
+                        help="SurfR mesh options, in the same run: default, raw, ensemble2, "
+                             "ensemble4, zero-level, no-projection (rows surfr, surfr-raw, "
+                             "surfr-ensembleN, surfr-zero-level, surfr-no-projection)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json",
                         help="the JSON of figures; the PNG goes next to it (default: %(default)s)")
     args = parser.parse_args(argv)

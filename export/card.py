@@ -3,9 +3,9 @@
 ``python -m export`` writes it with the graphs (``write_model_card``), ``python -m
 export.quantize`` records the int8 graphs on it (``record_graph``), and
 
-    python -m export.card --benchmark bench/results/quality.json
+    python -m export.card --benchmark bench/results/quality.json bench/results/quality_abc.json
 
-puts benchmark figures on it without touching the graphs (their hashes stay valid).
+puts benchmark figures (the rows of every run given) on it without touching the graphs (their hashes stay valid).
 """
 from __future__ import annotations
 
@@ -82,24 +82,28 @@ def record_graph(card_path: Path, name: str, graph: Path) -> None:
     Path(card_path).write_text(json.dumps(card, indent=1))
 
 
-def benchmark_summary(quality: dict) -> dict:
-    """Mean figures per set, variant, method and resolution from a ``bench.quality`` JSON."""
+def benchmark_summary(*runs: dict) -> dict:
+    """Mean figures per set, variant, method and resolution from one or more ``bench.quality``
+    JSONs (e.g. the famous and the abc runs), dated by the latest run."""
     rows = [{key: row[key] for key in ("set", "variant", "method", "resolution", "shapes",
                                        "failures")}
             | {key: round(row[key], 4) for key in FIGURES if row.get(key) is not None}
-            for row in quality["means"]]
-    return {"date": quality["meta"]["date"], "machine": quality["meta"]["machine"],
+            for quality in runs for row in quality["means"]]
+    latest = max(runs, key=lambda quality: quality["meta"]["date"])
+    return {"date": latest["meta"]["date"], "machine": latest["meta"]["machine"],
             "metrics": "CD×100, NC, F1@0.01 as ../shared/data/README.md defines them",
             "means": rows}
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--benchmark", type=Path, required=True, help="a bench.quality JSON")
+    parser.add_argument("--benchmark", type=Path, nargs="+", required=True,
+                        help="bench.quality JSONs (their rows are kept side by side)")
     parser.add_argument("--card", type=Path, default=CARD)
     args = parser.parse_args(argv)
     card = json.loads(args.card.read_text())
-    card["benchmark"] = benchmark_summary(json.loads(args.benchmark.read_text()))
+    card["benchmark"] = benchmark_summary(*(json.loads(path.read_text())
+                                            for path in args.benchmark))
     args.card.write_text(json.dumps(card, indent=1))
 
 

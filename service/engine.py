@@ -27,7 +27,7 @@ from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegri
 from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError
 from service.features import InCellKNN, Normalisation
-from service.lattice import CachedEvaluator
+from service.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
 from service.postprocess import PostProcess
 from service.region import Region
 from service.timing import StageTimer
@@ -52,8 +52,10 @@ intermediates per point, ~50 MB per run, whatever the cloud's size (bench/NOTES.
 
 MAX_ENSEMBLE = 8
 ENSEMBLE_SEED = 20261214
-"""Rotations of a test-time ensemble are fixed (seeded), so a mesh stays a pure function of its
-parameters."""
+ENSEMBLE_ROTATIONS = Rotation.random(MAX_ENSEMBLE - 1, random_state=ENSEMBLE_SEED).as_matrix()
+"""The rotations of a test-time ensemble's members after the cloud itself, fixed (seeded) so a
+mesh stays a pure function of its parameters; an ensemble of N takes the first N − 1, so
+ensembles share members (and their cached values)."""
 
 DEFAULT_POSTPROCESS = PostProcess()
 """Tiny components dropped and Taubin smoothing on, chosen by measurement (bench/NOTES.md)."""
@@ -254,6 +256,13 @@ class Engine:
         and the field read from their outputs (``contract.served_sdf``)."""
         return f"{self.graphs_id}, {contract.FIELD_ID}"
 
+    def member_values_id(self, member: int) -> str:
+        """``values_id`` of an ensemble member's SDF: the single model's for member 0 (the
+        cloud as it came), that of ``ENSEMBLE_ROTATIONS[member - 1]``'s copy for the others."""
+        if member == 0:
+            return self.values_id
+        return f"{self.values_id}, ensemble rotation {member} of seed {ENSEMBLE_SEED}"
+
     def warm_up(self) -> float:
         """Encode and mesh a unit sphere (``WARM_UP_POINTS``, ``WARM_UP_RESOLUTION``) once and
         return the seconds it took. ModelIntegrityError if the graphs give no surface, a
@@ -313,8 +322,9 @@ class Engine:
         The whole cloud gives a closed mesh; a region's mesh is open where the surface leaves the
         region. SDF values already in ``encoding.values`` are not decoded again, and new ones
         are added there (``use_cache`` False: neither). ``ensemble`` > 1 averages the SDF of the
-        cloud and of ``ensemble - 1`` rotated copies of it (``ensemble_sdf``; ensemble×
-        the decoding, not value-cached). ``postprocess`` cleans the marching-cubes mesh.
+        cloud and of ``ensemble - 1`` rotated copies of it (``ensemble_evaluator``: each
+        member decodes the voxels it lacks, and keeps its values in ``encoding.values`` under
+        its own name). ``postprocess`` cleans the marching-cubes mesh.
         InputError for a resolution outside 32..512, an ensemble outside 1..MAX_ENSEMBLE or a
         region outside the cloud; NoSurfaceError when the mesh has no faces.
         """
@@ -338,13 +348,14 @@ class Engine:
                 corners = encoding.normalisation.to_model(region.corners()).astype(np.float64)
                 levels = meshing.region_levels(encoding.points, corners[0], corners[1],
                                                resolution)
-        knn = _LazyKNN(self, encoding, timer)
+        lattice = encoding.values if use_cache else None
         if ensemble == 1:
-            decode = lambda queries: self._model_sdf(encoding, queries, timer, knn)  # noqa: E731
+            knn = _LazyKNN(self, encoding, timer)
+            evaluator = CachedEvaluator(
+                lattice, self.values_id,
+                lambda queries: self._model_sdf(encoding, queries, timer, knn))
         else:
-            decode, use_cache = self.ensemble_sdf(encoding, ensemble, timer), False
-        evaluator = CachedEvaluator(encoding.values if use_cache else None, self.values_id,
-                                    decode)
+            evaluator = self.ensemble_evaluator(encoding, ensemble, lattice, timer)
         level = self._surface_level(encoding, evaluator)
         model_vertices, faces, _ = meshing.mesh_near_points(
             levels, encoding.points, evaluator, border_outside=region is None, timer=timer,
@@ -368,28 +379,45 @@ class Engine:
                           num_queries=evaluator.voxels, decoder_queries=evaluator.decoded,
                           surface_level=level / encoding.normalisation.scale)
 
-    def ensemble_sdf(self, encoding: Encoding, members: int, timer: StageTimer):
-        """A function of model-frame queries [Q, 3] → the mean SDF (model units of
-        ``encoding``) of the cloud and ``members - 1`` fixed rotations of it, each encoded on
-        its own: the network is not rotation-equivariant, so its errors partly average out."""
-        rotations = Rotation.random(members - 1, random_state=ENSEMBLE_SEED).as_matrix()
+    def ensemble_evaluator(self, encoding: Encoding, members: int,
+                           lattice: ValueLattice | None, timer: StageTimer) -> MeanEvaluator:
+        """The mean SDF (in ``encoding``'s model units) of the cloud and of ``members - 1``
+        copies of it turned by ``ENSEMBLE_ROTATIONS`` about its centroid, each encoded on its
+        own: the network is not rotation-equivariant, so its errors partly average out. A copy
+        is encoded only when its member has a voxel to decode, so an ensemble answered from
+        ``lattice`` encodes nothing."""
         cloud = encoding.normalisation.to_input(encoding.points)
         centre = cloud.mean(axis=0)
-        members_ = [(np.eye(3), encoding, _LazyKNN(self, encoding, timer))]
-        for rotation in rotations:
-            rotated = self.encode((cloud - centre) @ rotation.T)
-            timer.add("encode", rotated.timings.get("encode", 0.0))
-            members_.append((rotation, rotated, _LazyKNN(self, rotated, timer)))
+        knn = _LazyKNN(self, encoding, timer)
+        evaluators = [CachedEvaluator(lattice, self.values_id,
+                                      lambda queries: self._model_sdf(encoding, queries, timer,
+                                                                      knn))]
+        factors = [1.0]
+        for member, rotation in enumerate(ENSEMBLE_ROTATIONS[:members - 1], start=1):
+            rotated = (cloud - centre) @ rotation.T
+            normalisation = Normalisation.fit(rotated)
+            evaluators.append(CachedEvaluator(lattice, self.member_values_id(member),
+                                              self._member_decode(encoding, rotated, rotation,
+                                                                  centre, timer)))
+            factors.append(encoding.normalisation.scale / normalisation.scale)
+        return MeanEvaluator(evaluators, factors)
 
-        def mean_sdf(queries: np.ndarray) -> np.ndarray:
-            points = encoding.normalisation.to_input(queries) - centre
-            total = np.zeros(len(queries), dtype=np.float64)
-            for rotation, member, knn in members_:
-                moved = points @ rotation.T + (centre if member is encoding else 0.0)
-                local = member.normalisation.to_model(moved)
-                total += self._model_sdf(member, local, timer, knn) / member.normalisation.scale
-            return (total / members * encoding.normalisation.scale).astype(np.float32)
-        return mean_sdf
+    def _member_decode(self, encoding: Encoding, rotated: np.ndarray, rotation: np.ndarray,
+                       centre: np.ndarray, timer: StageTimer):
+        """A function of ``encoding``'s model-frame queries [Q, 3] → the SDF of the rotated
+        copy ``rotated`` of its cloud (that copy's model units), which it encodes at its first
+        call."""
+        member: list[tuple[Encoding, _LazyKNN]] = []
+
+        def decode(queries: np.ndarray) -> np.ndarray:
+            if not member:
+                copy = self.encode(rotated)
+                timer.add("encode", copy.timings.get("encode", 0.0))
+                member.append((copy, _LazyKNN(self, copy, timer)))
+            copy, knn = member[0]
+            moved = (encoding.normalisation.to_input(queries) - centre) @ rotation.T
+            return self._model_sdf(copy, copy.normalisation.to_model(moved), timer, knn)
+        return decode
 
     @staticmethod
     def _surface_level(encoding: Encoding, evaluator: CachedEvaluator) -> float:

@@ -226,3 +226,39 @@ class CachedEvaluator:
                 stored += sum(len(k) for k, _ in parts)
         self._new.clear()
         return stored
+
+
+class MeanEvaluator:
+    """The mean of several :class:`CachedEvaluator`'s answers (a test-time ensemble): member
+    ``i``'s values are multiplied by ``factors[i]`` (its model units into the first member's)
+    before averaging. Each member keeps its own values under its own decoder name, so an
+    ensemble reuses whatever a smaller ensemble or the single model (the first member) decoded
+    for the same voxels. ``voxels`` counts the voxels asked, ``decoded`` the decoder queries
+    of all members."""
+
+    def __init__(self, members: list[CachedEvaluator], factors: list[float]):
+        self.members = members
+        self.factors = factors
+
+    @property
+    def voxels(self) -> int:
+        return self.members[0].voxels
+
+    @property
+    def decoded(self) -> int:
+        return sum(member.decoded for member in self.members)
+
+    def _mean(self, answers: list[np.ndarray]) -> np.ndarray:
+        total = np.zeros(len(answers[0]), dtype=np.float64)
+        for answer, factor in zip(answers, self.factors):
+            total += answer.astype(np.float64) * factor
+        return (total / len(answers)).astype(np.float32)
+
+    def __call__(self, grid, flat_index: np.ndarray) -> np.ndarray:
+        return self._mean([member(grid, flat_index) for member in self.members])
+
+    def at_points(self, index: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        return self._mean([member.at_points(index, positions) for member in self.members])
+
+    def commit(self) -> int:
+        return sum(member.commit() for member in self.members)

@@ -130,3 +130,29 @@ def test_export_writes_single_file_folded_graphs_with_dynamic_sizes(model, tmp_p
                                        zip(contract.decoder_inputs(scales), feed)})[0]
     ref_sdf, _ = torch_sdf(model, points, queries)
     assert np.abs(sdf - ref_sdf).max() <= 1e-4
+
+
+def test_card_benchmark_keeps_the_rows_of_every_run(tmp_path):
+    """``python -m export.card --benchmark A B`` puts both runs' rows on the card, dated by the
+    later run, and leaves the graphs' entries alone."""
+    from export.card import main as card_main
+
+    def run(date: str, set_name: str, cd: float) -> dict:
+        return {"meta": {"date": date, "machine": {"cpus": 2}},
+                "means": [{"set": set_name, "variant": "no-noise", "method": "surfr-int8",
+                           "resolution": 128, "shapes": 3, "failures": 0, "chamfer_x100": cd,
+                           "normal_consistency": 0.9, "f_score": 0.8, "seconds": 1.23456}]}
+    card = tmp_path / "model.json"
+    card.write_text(json.dumps({"version": "x", "graphs": {"decoder": {"sha256": "abc"}}}))
+    paths = []
+    for date, set_name, cd in (("2026-12-18T05:00:00", "famous", 1.5), ("2026-12-18T06:00:00",
+                                                                         "abc", 2.25)):
+        paths.append(tmp_path / f"{set_name}.json")
+        paths[-1].write_text(json.dumps(run(date, set_name, cd)))
+    card_main(["--benchmark", *map(str, paths), "--card", str(card)])
+    written = json.loads(card.read_text())
+    assert written["graphs"] == {"decoder": {"sha256": "abc"}}
+    assert written["benchmark"]["date"] == "2026-12-18T06:00:00"
+    assert [(row["set"], row["chamfer_x100"]) for row in written["benchmark"]["means"]] == [
+        ("famous", 1.5), ("abc", 2.25)]
+    assert written["benchmark"]["means"][0]["seconds"] == 1.2346

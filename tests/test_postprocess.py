@@ -70,6 +70,26 @@ def test_engine_ensemble_meshes_the_shape(engine, sphere):
         single.vertices, ensemble.vertices)
 
 
+def test_ensemble_members_keep_their_values(engine, sphere):
+    """A repeat of an ensemble mesh is answered from the cloud's value lattice (no decoder query,
+    the same bytes as a mesh without the cache); after it, the single model (the ensemble's
+    first member) and a larger ensemble decode only what their members lack."""
+    encoding = engine.encode(sphere.points)
+    first = engine.mesh(encoding, 48, ensemble=2)
+    again = engine.mesh(encoding, 48, ensemble=2)
+    assert first.decoder_queries == 2 * first.num_queries > 0 and again.decoder_queries == 0
+    np.testing.assert_array_equal(again.vertices, first.vertices)
+    np.testing.assert_array_equal(again.faces, first.faces)
+    fresh = engine.mesh(engine.encode(sphere.points), 48, ensemble=2, use_cache=False)
+    np.testing.assert_array_equal(fresh.vertices, first.vertices)
+    single = engine.mesh(encoding, 48)
+    assert single.decoder_queries < 0.5 * single.num_queries   # member 0's values reused
+    larger = engine.mesh(encoding, 48, ensemble=3)
+    assert larger.num_queries <= larger.decoder_queries < 1.5 * larger.num_queries
+    assert not np.array_equal(single.vertices.shape, first.vertices.shape) or not np.allclose(
+        single.vertices, first.vertices)
+
+
 @pytest.mark.parametrize("ensemble", [0, 9, 2.5, True])
 def test_engine_refuses_a_bad_ensemble(engine, sphere, ensemble):
     encoding = engine.encode(sphere.points[:500])
@@ -108,5 +128,8 @@ def test_api_mesh_options_change_the_mesh_and_its_etag(client):
                             force="mesh").is_watertight
     assert len({r.headers["ETag"] for r in answers.values()}) == 3
     assert len({r.content for r in answers.values()}) == 3
+    repeat = client.get(f"/v1/clouds/{cloud_id}/mesh?resolution=40&format=ply&ensemble=2")
+    assert repeat.headers["X-Decoder-Queries"] == "0"            # the ensemble's values cached
+    assert repeat.content == answers["&ensemble=2"].content
     bad = client.get(f"/v1/clouds/{cloud_id}/mesh?resolution=40&ensemble=20")
     assert bad.status_code == 422

@@ -35,7 +35,8 @@ MeshFormat = Annotated[str, Query(
 Ensemble = Annotated[int, Query(
     ge=1, le=MAX_ENSEMBLE,
     description="Average the SDF of this many rotated encodings of the cloud: fewer sign "
-                "errors, smoother surfaces, N× the decoding (not value-cached).")]
+                "errors, smoother surfaces, N× the decoding of each new voxel (each member's "
+                "values are cached; the first member is the single model).")]
 Raw = Annotated[bool, Query(
     description="The raw marching-cubes mesh: no Taubin smoothing, tiny disconnected pieces "
                 "kept.")]
