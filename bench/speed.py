@@ -2,12 +2,14 @@
 
     python -m bench.speed [--data ../shared/data] [--resolutions 64,128,256] [--limit 4]
                           [--repeats 3] [--precisions fp32,int8] [--big-clouds 200000,500000]
-                          [--peak-resolutions 512] [--out bench/results/speed.json]
+                          [--peak-resolutions 512] [--ensemble 2] [--out bench/results/speed.json]
 
 On the first ``--limit`` famous no-noise clouds, ``--repeats`` times each, for each decoder
 precision: encode the cloud, then per resolution R with an empty value cache: mesh (cold =
 encode + mesh), mesh the same again (the same-resolution re-mesh: values from the cache), and
 with the cache emptied again mesh R/2 then time R (R after R/2: only the new values decoded).
+``--ensemble N`` adds the test-time ensemble of N: cold (empty cache), after a single-model mesh
+at R (its first member's values cached: only the rotated members decode) and again.
 Open3D screened Poisson at depth 8 (``bench.poisson``) runs on the same clouds in the same run.
 Every figure is the median over clouds × repeats; ratios are of medians in the same run.
 
@@ -51,10 +53,10 @@ TARGETS: dict[str, float] = {"remesh / cold": 0.15, "after half / cold": 0.6,
 """Issue 8 / DESIGN.md §7: same-run ratios on 2 CPU cores."""
 
 
-def timed_mesh(engine, encoding, resolution: int) -> dict:
+def timed_mesh(engine, encoding, resolution: int, ensemble: int = 1) -> dict:
     """One mesh call: its seconds, stage seconds, voxels used and decoder queries run."""
     start = time.perf_counter()
-    result = engine.mesh(encoding, resolution)
+    result = engine.mesh(encoding, resolution, ensemble=ensemble)
     seconds = time.perf_counter() - start
     stages = {stage: float(result.timings.get(stage, 0.0)) for stage in STAGES}
     stages["other"] = max(seconds - sum(stages.values()), 0.0)
@@ -62,8 +64,9 @@ def timed_mesh(engine, encoding, resolution: int) -> dict:
             "decoder_queries": int(result.decoder_queries), "faces": len(result.faces)}
 
 
-def time_cloud(engine, points: np.ndarray, resolutions: list[int]) -> dict:
-    """Encode once; per resolution the cold, re-mesh and after-half cases (see module doc)."""
+def time_cloud(engine, points: np.ndarray, resolutions: list[int], ensemble: int = 0) -> dict:
+    """Encode once; per resolution the cold, re-mesh and after-half cases and, with
+    ``ensemble`` > 1, the ensemble's cold, after-single and again cases (see module doc)."""
     from service.lattice import ValueLattice
 
     start = time.perf_counter()
@@ -78,6 +81,15 @@ def time_cloud(engine, points: np.ndarray, resolutions: list[int]) -> dict:
         after_half = timed_mesh(engine, encoding, resolution)
         run["resolutions"][str(resolution)] = {"cold_mesh": cold, "remesh": remesh,
                                                "after_half": after_half}
+        if ensemble > 1:
+            encoding.values = ValueLattice()
+            ensemble_cold = timed_mesh(engine, encoding, resolution, ensemble)
+            encoding.values = ValueLattice()
+            engine.mesh(encoding, resolution)
+            run["resolutions"][str(resolution)] |= {
+                "ensemble_cold": ensemble_cold,
+                "ensemble_after_single": timed_mesh(engine, encoding, resolution, ensemble),
+                "ensemble_again": timed_mesh(engine, encoding, resolution, ensemble)}
     return run
 
 
@@ -112,6 +124,12 @@ def summarise(precision: str, runs: list[dict], poisson_seconds: list[float],
             "faces": float(np.median([m["faces"] for m in cold_meshes])),
             "decoder_queries_per_s": queries_per_s, "decoder_gflops": achieved,
             "decoder_share_of_peak": achieved / peak_gflops})
+        if "ensemble_cold" in cases[0]:
+            rows[-1]["ensemble"] = {
+                case: {"seconds": float(np.median([c[case]["seconds"] for c in cases])),
+                       "decoder_queries": float(np.median([c[case]["decoder_queries"]
+                                                           for c in cases]))}
+                for case in ("ensemble_cold", "ensemble_after_single", "ensemble_again")}
     return rows
 
 
@@ -132,6 +150,15 @@ def format_table(rows: list[dict], peak_gflops: float, flops: dict[str, float]) 
             f"{row['after_half']:7.3f} {row['after_half_over_cold']:5.2f} {row['poisson']:8.3f} "
             f"{row['cold_over_poisson']:5.2f} {row['voxels']:7.0f} "
             f"{row['decoder_queries_per_s']:7.0f} {100 * row['decoder_share_of_peak']:5.1f}%")
+    ensembles = [row for row in rows if "ensemble" in row]
+    if ensembles:
+        lines += ["", "ensemble (mesh seconds, ÷ the single model's cold mesh; decoder queries): "
+                  "cold, after a single-model mesh, again"]
+        for row in ensembles:
+            single = row["cold"] - row["encode"]
+            cells = [f"{e['seconds']:6.3f} ({e['seconds'] / single:4.2f}×, "
+                     f"{e['decoder_queries']:7.0f} q)" for e in row["ensemble"].values()]
+            lines.append(f"{row['precision']:>5} {row['resolution']:>4}  " + "   ".join(cells))
     return "\n".join(lines)
 
 
@@ -213,6 +240,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="point counts to encode in fresh processes (seconds, peak MB)")
     parser.add_argument("--peak-resolutions", default="",
                         help="resolutions to mesh in fresh processes (seconds, peak MB)")
+    parser.add_argument("--ensemble", type=int, default=0,
+                        help="also time the test-time ensemble of this many members")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
     args = parser.parse_args(argv)
@@ -251,7 +280,8 @@ def main(argv: list[str] | None = None) -> None:
         for repeat in range(args.repeats):
             for precision, engine in engines.items():
                 runs[precision].append({"shape": shape, "repeat": repeat,
-                                        **time_cloud(engine, points, resolutions)})
+                                        **time_cloud(engine, points, resolutions,
+                                                     args.ensemble)})
                 progress.update()
             if not args.no_poisson:
                 from bench import poisson
