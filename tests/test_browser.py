@@ -177,8 +177,21 @@ def test_upload_shows_mesh_and_slider_remeshes(service, browser):
     assert f"resolution=80" in browser.current_url and "cloud=" in browser.current_url
     screenshot(browser, "mesh-80")
 
+    browser.execute_script("""
+        const select = document.querySelector('#ensemble');
+        select.value = '2';
+        select.dispatchEvent(new Event('change'));""")
+    ensembled = wait_for_mesh_request(browser, 3)
+    assert ensembled["ensemble"] == "2" and ensembled["resolution"] == "80"
+    ensemble_requests = [url for url in browser.execute_script(MESH_REQUESTS_JS)
+                         if "ensemble=2" in url]
+    assert ensemble_requests and "resolution=80" in ensemble_requests[-1]
+    assert "ensemble=2" in browser.current_url
+    assert int(ensembled["faces"]) != int(second["faces"])
+    assert "decoder queries" in browser.find_element(By.ID, "mesh-queries").text
+
     click(browser, "region-apply")  # the default box: the central half of the cloud
-    region = wait_for_mesh_request(browser, 3)
+    region = wait_for_mesh_request(browser, 4)
     region_requests = [url for url in browser.execute_script(MESH_REQUESTS_JS) if "region=" in url]
     assert region_requests and "resolution=80" in region_requests[-1]
     assert int(region["faces"]) != int(second["faces"])
@@ -234,6 +247,12 @@ def test_deep_link_opens_a_cloud_the_service_holds(service, browser):
         assert re.fullmatch(r"decoder queries: [\d,]+", queries.text), queries.text
     else:
         assert not queries.is_displayed()
+    # A link with a quality setting opens with it: the ensemble's mesh, from the same cloud.
+    browser.get(f"{service.url}/?cloud={cloud_id}&resolution=64&ensemble=4")
+    data = wait_for_mesh(browser, 64)
+    assert data["ensemble"] == "4"
+    assert browser.find_element(By.ID, "ensemble").get_attribute("value") == "4"
+    assert [url for url in browser.execute_script(MESH_REQUESTS_JS) if "ensemble=4" in url]
     assert severe_console_entries(browser) == []
 
 

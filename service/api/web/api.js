@@ -96,10 +96,12 @@ export async function uploadCloud(file, onProgress) {
   }
 }
 
-/** The query string of a mesh request; `region` is six numbers or null (the whole cloud). */
-export function meshPath(cloudId, { resolution, format = "glb", region = null }) {
+/** The query string of a mesh request; `region` is six numbers or null (the whole cloud),
+ * `ensemble` the number of rotated encodings averaged (1: the single model). */
+export function meshPath(cloudId, { resolution, format = "glb", region = null, ensemble = 1 }) {
   const query = new URLSearchParams({ resolution: String(resolution), format });
   if (region) query.set("region", region.join(","));
+  if (Number(ensemble) > 1) query.set("ensemble", String(ensemble));
   return `v1/clouds/${encodeURIComponent(cloudId)}/mesh?${query}`;
 }
 

@@ -1,9 +1,11 @@
 // The page: pick or drop a cloud, upload it (progress), show its points, then the mesh; re-mesh
-// on every slider or region change from the cached encoding; downloads; the API key on a 401.
+// on every slider, quality (ensemble) or region change from the cached encoding; downloads; the
+// API key on a 401.
 //
-// Deep link: /?cloud=<id>&resolution=<n>[&region=xmin,ymin,zmin,xmax,ymax,zmax] opens a cloud the
-// service already holds. #viewer carries data-state (empty|uploading|meshing|mesh|error),
-// data-faces, data-vertices, data-resolution and data-mesh-requests for scripts and tests.
+// Deep link: /?cloud=<id>&resolution=<n>[&ensemble=2|4][&region=xmin,ymin,zmin,xmax,ymax,zmax]
+// opens a cloud the service already holds. #viewer carries data-state
+// (empty|uploading|meshing|mesh|error), data-faces, data-vertices, data-resolution,
+// data-ensemble and data-mesh-requests for scripts and tests.
 
 import { ApiError, call, forgetKey, meshPath, onKeyNeeded, parseServerTiming, storedKey,
   storeKey, uploadCloud } from "./api.js";
@@ -17,6 +19,7 @@ const MESH_HEADERS = ["X-Decoder-Queries"];  // shown when the API sends them
 const viewerElement = $("#viewer");
 const viewer = new Viewer(viewerElement);
 const slider = $("#resolution");
+const ensembleSelect = $("#ensemble");
 const regionInputs = ["min", "max"].flatMap((end) => AXES.map((axis) => $(`#region-${axis}${end}`)));
 const state = { cloudId: null, bounds: null, encodeMs: 0, meshAbort: null, meshRequests: 0 };
 
@@ -62,7 +65,7 @@ function fillRegion({ min, max }, values = null) {
 }
 
 function enableControls(enabled) {
-  for (const element of [slider, $("#region-on"), $("#region-apply"), ...regionInputs,
+  for (const element of [slider, ensembleSelect, $("#region-on"), $("#region-apply"), ...regionInputs,
     ...document.querySelectorAll("#downloads button")]) element.disabled = !enabled;
 }
 
@@ -95,6 +98,7 @@ function updateLink() {
   const query = new URLSearchParams({ cloud: state.cloudId, resolution: slider.value });
   const box = region();
   if (box) query.set("region", box.join(","));
+  if (ensembleSelect.value !== "1") query.set("ensemble", ensembleSelect.value);
   history.replaceState(null, "", `?${query}`);
 }
 
@@ -126,6 +130,7 @@ async function remesh() {
   const abort = new AbortController();
   state.meshAbort = abort;
   const resolution = Number(slider.value);
+  const ensemble = Number(ensembleSelect.value);
   const box = region();
   clearError();
   setState("meshing");
@@ -133,7 +138,8 @@ async function remesh() {
   state.meshRequests += 1;
   viewerElement.dataset.meshRequests = String(state.meshRequests);
   try {
-    const response = await call(meshPath(state.cloudId, { resolution, region: box }), { signal: abort.signal });
+    const response = await call(meshPath(state.cloudId, { resolution, region: box, ensemble }),
+      { signal: abort.signal });
     const glb = await response.arrayBuffer();
     if (abort.signal.aborted) return;
     const drawn = await viewer.showMesh(glb);
@@ -145,7 +151,8 @@ async function remesh() {
       ? `cache: hit (${Math.round(state.encodeMs)} ms encode saved)`
       : "cache: hit (encoding reused)";
     $("#mesh-stats").hidden = false;
-    Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution });
+    Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution,
+      ensemble });
     setState("mesh");
     setStatus(`Mesh at ${resolution}${totalMs === null ? "" : ` in ${Math.round(totalMs)} ms`}.`);
     updateLink();
@@ -243,7 +250,8 @@ function showKeyState() {
 async function download(format) {
   clearError();
   try {
-    const response = await call(meshPath(state.cloudId, { resolution: slider.value, format, region: region() }));
+    const response = await call(meshPath(state.cloudId, { resolution: slider.value, format,
+      region: region(), ensemble: ensembleSelect.value }));
     const name = /filename="([^"]+)"/.exec(response.headers.get("Content-Disposition") || "");
     const link = document.createElement("a");
     link.href = URL.createObjectURL(await response.blob());
@@ -276,6 +284,7 @@ function wire() {
 
   slider.addEventListener("input", () => { $("#resolution-value").textContent = slider.value; });
   slider.addEventListener("change", remesh);
+  ensembleSelect.addEventListener("change", remesh);
 
   const layers = () => viewer.setVisible({
     mesh: $("#show-mesh").checked, points: $("#show-points").checked,
@@ -303,6 +312,9 @@ function start() {
     slider.value = String(Math.round(resolution));  // the range input clamps to 32..512
   }
   $("#resolution-value").textContent = slider.value;
+  if ([...ensembleSelect.options].some((option) => option.value === params.get("ensemble"))) {
+    ensembleSelect.value = params.get("ensemble");
+  }
   if (params.get("cloud")) openDeepLink(params);
 }
 
