@@ -84,11 +84,18 @@ def record_graph(card_path: Path, name: str, graph: Path) -> None:
 
 def benchmark_summary(*runs: dict) -> dict:
     """Mean figures per set, variant, method and resolution from one or more ``bench.quality``
-    JSONs (e.g. the famous and the abc runs), dated by the latest run."""
-    rows = [{key: row[key] for key in ("set", "variant", "method", "resolution", "shapes",
-                                       "failures")}
-            | {key: round(row[key], 4) for key in FIGURES if row.get(key) is not None}
-            for quality in runs for row in quality["means"]]
+    JSONs (e.g. the famous and the abc runs), dated by the latest run; a row that an earlier
+    run already gave (the same set, variant, method and resolution) is left out."""
+    rows, seen = [], set()
+    for quality in runs:
+        for row in quality["means"]:
+            name = (row["set"], row["variant"], row["method"], row["resolution"])
+            if name in seen:
+                continue
+            seen.add(name)
+            rows.append({key: row[key] for key in ("set", "variant", "method", "resolution",
+                                                   "shapes", "failures")}
+                        | {key: round(row[key], 4) for key in FIGURES if row.get(key) is not None})
     latest = max(runs, key=lambda quality: quality["meta"]["date"])
     return {"date": latest["meta"]["date"], "machine": latest["meta"]["machine"],
             "metrics": "CD×100, NC, F1@0.01 as ../shared/data/README.md defines them",

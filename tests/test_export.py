@@ -133,8 +133,8 @@ def test_export_writes_single_file_folded_graphs_with_dynamic_sizes(model, tmp_p
 
 
 def test_card_benchmark_keeps_the_rows_of_every_run(tmp_path):
-    """``python -m export.card --benchmark A B`` puts both runs' rows on the card, dated by the
-    later run, and leaves the graphs' entries alone."""
+    """``python -m export.card --benchmark A B A`` puts both runs' rows on the card once each,
+    dated by the later run, and leaves the graphs' entries alone."""
     from export.card import main as card_main
 
     def run(date: str, set_name: str, cd: float) -> dict:
@@ -149,7 +149,7 @@ def test_card_benchmark_keeps_the_rows_of_every_run(tmp_path):
                                                                          "abc", 2.25)):
         paths.append(tmp_path / f"{set_name}.json")
         paths[-1].write_text(json.dumps(run(date, set_name, cd)))
-    card_main(["--benchmark", *map(str, paths), "--card", str(card)])
+    card_main(["--benchmark", *map(str, paths), str(paths[0]), "--card", str(card)])
     written = json.loads(card.read_text())
     assert written["graphs"] == {"decoder": {"sha256": "abc"}}
     assert written["benchmark"]["date"] == "2026-12-18T06:00:00"
