@@ -136,6 +136,14 @@ def check_points(points: object) -> np.ndarray:
     return points
 
 
+def check_ensemble(ensemble: object) -> None:
+    """InputError unless ``ensemble`` is an integer member count from 1 to MAX_ENSEMBLE."""
+    if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or not (
+            1 <= ensemble <= MAX_ENSEMBLE):
+        raise InputError(f"ensemble must be an integer from 1 to {MAX_ENSEMBLE}, "
+                         f"got {ensemble!r}")
+
+
 def graphs_id(model_version: str, precision: str) -> str:
     """Names the graphs and the input rule (``service.denoise``) in the caches (encodings,
     decoded values, ETags): another model's, precision's or rule's differ."""
@@ -290,24 +298,20 @@ class Engine:
                 f"..{radius.max():.3f}: the graphs do not fit this engine")
         return time.perf_counter() - start
 
-    def sdf(self, encoding: Encoding, queries: np.ndarray) -> np.ndarray:
+    def sdf(self, encoding: Encoding, queries: np.ndarray, ensemble: int = 1) -> np.ndarray:
         """Signed distances (float64 [Q], input units, negative inside) at input-frame queries:
-        the served field (``contract.served_sdf``) less the cloud's surface level, the field
-        whose zero set the meshes are (``meshing.surface_level``)."""
+        the served field (``contract.served_sdf``; with ``ensemble`` > 1 the mean of that many
+        members, as ``mesh`` takes it) less the cloud's surface level, the field whose zero set
+        the meshes are (``meshing.surface_level``). InputError for bad queries or ensemble."""
         self._check_encoding(encoding)
+        check_ensemble(ensemble)
         queries = as_xyz(queries, "queries")
         if not np.isfinite(queries).all():
             raise InputError("the queries contain NaN or infinite coordinates")
-        timer = StageTimer()
-        knn = _LazyKNN(self, encoding, timer)
-
-        def decode(model_queries: np.ndarray) -> np.ndarray:
-            return self._model_sdf(encoding, model_queries, timer, knn)
-
-        evaluator = CachedEvaluator(encoding.values, self.values_id, decode)
+        evaluator = self._evaluator(encoding, ensemble, encoding.values, StageTimer())
         level = self._surface_level(encoding, evaluator)
         evaluator.commit()
-        model_sdf = decode(encoding.normalisation.to_model(queries)) - np.float32(level)
+        model_sdf = evaluator.decode(encoding.normalisation.to_model(queries)) - np.float32(level)
         return model_sdf.astype(np.float64) / encoding.normalisation.scale
 
     def mesh(self, encoding: Encoding, resolution: int = 128,
@@ -334,10 +338,7 @@ class Engine:
         if spread[0] <= COLLINEAR_RATIO * spread[2]:
             raise NoSurfaceError("no surface found: the points are coplanar, and a plane "
                                  "bounds no solid; scan the object from more sides")
-        if isinstance(ensemble, bool) or not isinstance(ensemble, (int, np.integer)) or not (
-                1 <= ensemble <= MAX_ENSEMBLE):
-            raise InputError(f"ensemble must be an integer from 1 to {MAX_ENSEMBLE}, "
-                             f"got {ensemble!r}")
+        check_ensemble(ensemble)
         if region is not None and not isinstance(region, Region):
             region = Region.parse(region)
         timer = StageTimer()
@@ -348,14 +349,8 @@ class Engine:
                 corners = encoding.normalisation.to_model(region.corners()).astype(np.float64)
                 levels = meshing.region_levels(encoding.points, corners[0], corners[1],
                                                resolution)
-        lattice = encoding.values if use_cache else None
-        if ensemble == 1:
-            knn = _LazyKNN(self, encoding, timer)
-            evaluator = CachedEvaluator(
-                lattice, self.values_id,
-                lambda queries: self._model_sdf(encoding, queries, timer, knn))
-        else:
-            evaluator = self.ensemble_evaluator(encoding, ensemble, lattice, timer)
+        evaluator = self._evaluator(encoding, ensemble, encoding.values if use_cache else None,
+                                    timer)
         level = self._surface_level(encoding, evaluator)
         model_vertices, faces, _ = meshing.mesh_near_points(
             levels, encoding.points, evaluator, border_outside=region is None, timer=timer,
@@ -378,6 +373,16 @@ class Engine:
         return MeshResult(vertices=vertices, faces=faces, timings=timings,
                           num_queries=evaluator.voxels, decoder_queries=evaluator.decoded,
                           surface_level=level / encoding.normalisation.scale)
+
+    def _evaluator(self, encoding: Encoding, ensemble: int, lattice: ValueLattice | None,
+                   timer: StageTimer) -> CachedEvaluator | MeanEvaluator:
+        """The field meshes and SDF queries read: the single model's (``ensemble`` 1) or the
+        mean of an ensemble's members (``ensemble_evaluator``), values cached in ``lattice``."""
+        if ensemble > 1:
+            return self.ensemble_evaluator(encoding, ensemble, lattice, timer)
+        knn = _LazyKNN(self, encoding, timer)
+        return CachedEvaluator(lattice, self.values_id,
+                               lambda queries: self._model_sdf(encoding, queries, timer, knn))
 
     def ensemble_evaluator(self, encoding: Encoding, members: int,
                            lattice: ValueLattice | None, timer: StageTimer) -> MeanEvaluator:

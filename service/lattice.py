@@ -248,6 +248,11 @@ class MeanEvaluator:
     def decoded(self) -> int:
         return sum(member.decoded for member in self.members)
 
+    def decode(self, positions: np.ndarray) -> np.ndarray:
+        """The mean at model-frame ``positions`` [M, 3] off the lattice (not cached)."""
+        return self._mean([np.asarray(member.decode(positions), dtype=np.float32)
+                           for member in self.members])
+
     def _mean(self, answers: list[np.ndarray]) -> np.ndarray:
         total = np.zeros(len(answers[0]), dtype=np.float64)
         for answer, factor in zip(answers, self.factors):

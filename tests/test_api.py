@@ -171,6 +171,15 @@ def test_sdf_json_and_npy_agree_with_the_engine(client, cloud_id):
         assert response.status_code == 200, response.text
         assert response.json()["count"] == 3
         np.testing.assert_allclose(response.json()["sdf"], expected, rtol=1e-6)
+    ensemble = client.post(f"/v1/clouds/{cloud_id}/sdf", params={"ensemble": 2},
+                           json={"points": queries.tolist()})
+    assert ensemble.status_code == 200, ensemble.text
+    np.testing.assert_allclose(ensemble.json()["sdf"], client.app.state.engine.sdf(
+        client.app.state.cache.get(cloud_id), queries, ensemble=2), rtol=1e-6)
+    assert not np.allclose(ensemble.json()["sdf"], expected, rtol=1e-6, atol=0)
+    refused = client.post(f"/v1/clouds/{cloud_id}/sdf", params={"ensemble": 20},
+                          json={"points": queries.tolist()})
+    assert refused.status_code == 422
 
 
 # ---------------------------------------------------------------------------------- one shot

@@ -90,6 +90,23 @@ def test_ensemble_members_keep_their_values(engine, sphere):
         single.vertices, first.vertices)
 
 
+def test_ensemble_sdf_is_the_field_of_ensemble_meshes(engine, sphere):
+    """``Engine.sdf(..., ensemble=N)`` answers the field an N-ensemble mesh is the zero set of:
+    ~0 at the raw mesh's vertices, negative inside, positive outside, and not the single
+    model's field."""
+    encoding = engine.encode(sphere.points)
+    mesh = engine.mesh(encoding, 48, ensemble=2, postprocess=PostProcess.none())
+    voxel = np.ptp(sphere.points, axis=0).max() / 48
+    at_vertices = engine.sdf(encoding, mesh.vertices, ensemble=2)
+    assert np.median(np.abs(at_vertices)) < 0.05 * voxel
+    assert np.abs(at_vertices - engine.sdf(encoding, mesh.vertices)).max() > 1e-4 * voxel
+    centre_and_outside = np.array([[0.0, 0.0, 0.0], [0.45, 0.45, 0.45]])
+    inside, outside = engine.sdf(encoding, centre_and_outside, ensemble=2)
+    assert inside < 0 < outside
+    with pytest.raises(InputError, match="ensemble"):
+        engine.sdf(encoding, centre_and_outside, ensemble=9)
+
+
 @pytest.mark.parametrize("ensemble", [0, 9, 2.5, True])
 def test_engine_refuses_a_bad_ensemble(engine, sphere, ensemble):
     encoding = engine.encode(sphere.points[:500])

@@ -159,11 +159,14 @@ SDF_BODY = {
              responses=error_responses(400, 401, 404, 408, 413, 415, 422, 429, 503))
 async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engine: EngineDep,
                     cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
-                    ownership: OwnershipDep, owner: OwnerDep) -> SdfResponse:
+                    ownership: OwnershipDep, owner: OwnerDep,
+                    ensemble: Ensemble = 1) -> SdfResponse:
     """Signed distances (upload units, negative inside) at the posted query points.
 
-    Inside ``distance_box`` (the model's cube around the cloud) they are the network's; outside
-    it, the distance to the cloud's bounding box: a lower bound, positive (outside).
+    Inside ``distance_box`` (the model's cube around the cloud) they are the network's (with
+    ``ensemble`` > 1 the mean of that many rotated encodings, the field such meshes are the
+    zero set of); outside it, the distance to the cloud's bounding box: a lower bound, positive
+    (outside).
     """
     queries = await read_sdf_queries(request, settings, budget)
     await check_owner(ownership, owner, cloud_id)
@@ -172,7 +175,7 @@ async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engi
     inside = in_model_cube(normalisation, queries)
     sdf = np.empty(len(queries), dtype=np.float64)
     if inside.any():
-        sdf[inside] = await jobs.run(engine.sdf, encoding, queries[inside])
+        sdf[inside] = await jobs.run(engine.sdf, encoding, queries[inside], ensemble)
     if not inside.all():
         points = encoding.points
         lo, hi = normalisation.to_input(np.stack([points.min(axis=0), points.max(axis=0)]))
