@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 from conftest import REPO, chamfer_distance, largest_component
 
 from service import engine as engine_module
@@ -69,6 +70,18 @@ def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
     shape = request.getfixturevalue(shape_name)
     mesh = fp32_engine.mesh(fp32_engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives
+
+
+@pytest.mark.xfail(strict=True, reason="the model webs a through hole that is oblique to its "
+                   "cell grids (bench/NOTES.md, session 10): Euler -34 ... -74 in five poses")
+def test_turned_holed_box_keeps_its_hole(fp32_engine, holed_box):
+    """The holed box of the test above, turned off the grid axes: a CAD part as scanned in an
+    arbitrary pose. The hole fills with webs (all the area off the truth lies in it), which
+    the lines of sight do not clear: none of their 26 grid directions runs along the hole."""
+    turn = Rotation.from_euler("xyz", [30, 40, 20], degrees=True).as_matrix()
+    points = (holed_box.points - holed_box.points.mean(axis=0)) @ turn.T
+    mesh = fp32_engine.mesh(fp32_engine.encode(points), QUALITY_RESOLUTION).to_trimesh()
+    assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
 
 
 def test_scaled_and_shifted_cloud_gives_the_scaled_and_shifted_mesh(engine, sphere,
