@@ -393,10 +393,7 @@ class Engine:
         ``lattice`` encodes nothing."""
         cloud = encoding.normalisation.to_input(encoding.points)
         centre = cloud.mean(axis=0)
-        knn = _LazyKNN(self, encoding, timer)
-        evaluators = [CachedEvaluator(lattice, self.values_id,
-                                      lambda queries: self._model_sdf(encoding, queries, timer,
-                                                                      knn))]
+        evaluators = [self._evaluator(encoding, 1, lattice, timer)]  # member 0: the cloud itself
         factors = [1.0]
         for member, rotation in enumerate(ENSEMBLE_ROTATIONS[:members - 1], start=1):
             rotated = (cloud - centre) @ rotation.T
