@@ -8,6 +8,7 @@ from training import parallel
 
 
 def _step_in_two(rank: int, rendezvous: Path, out: Path) -> None:
+    torch.set_num_threads(1)                     # as training runs them: one thread each
     parallel.start(rank, 2, rendezvous)
     torch.manual_seed(rank)                      # each process starts from other weights …
     model = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.BatchNorm1d(3))

@@ -28,7 +28,12 @@ def start(rank: int, processes: int, rendezvous: Path) -> None:
 
 
 def stop() -> None:
+    """Leave the group together: the barrier lets every rank finish its last collective before
+    any rank tears its connections down (a rank destroying the group while a peer is still
+    receiving its final broadcast can abort that process: "terminate called without an active
+    exception", seen once in CI)."""
     if dist.is_initialized():
+        dist.barrier()
         dist.destroy_process_group()
 
 
