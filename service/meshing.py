@@ -89,6 +89,19 @@ coarsest level of every resolution ≥ 64, whose band (voxels of 1/32 of the clo
 dilated by one) is closed enough that gaps between the points of a sparse scan let no line
 through."""
 
+INTERPOLATED_FROM = 64
+"""The finest level of a grid is interpolated (``interpolate_from_coarse``), not decoded, when
+the next coarser level's lattice resolution (``lattice_resolution``) is at least this: a mesh at
+128 is decoded at 64 and below, one at 256 at 128 and below. The decoder's own error is many
+voxels of those grids (famous no-noise CD×100 1.568 / 1.556 / 1.561 decoded at 64 / 128 / 256),
+so decoding at the finest level buys little but half to two thirds of a mesh's queries;
+measured in bench/NOTES.md, session 11 (a source of 32, for a mesh at 64, loses 0.04)."""
+
+CUBIC_MIDPOINT = np.array([-1.0, 9.0, 9.0, -1.0], dtype=np.float32) / 16
+"""Weights of the four coarse samples around a midpoint in cubic (Catmull-Rom) interpolation
+along one axis: exact for cubic polynomials, local (no prefilter over the grid) and through
+the samples."""
+
 FINE_REACH = 1
 """The finer levels evaluate voxels up to this many voxels from a point's voxel: 1, the band of
 ``near_voxels``, as DESIGN §5 asks (beyond it the decoder has no data). Where the band has a gap
@@ -205,7 +218,8 @@ def rules_id() -> str:
     return (f"base {BASE_SAMPLES}, reach {FINE_REACH}, "
             f"sight {MIN_OPEN_DIRECTIONS}/{len(DIRECTIONS)} cut {MAX_FAR_CUT} "
             f"cavities {FILL_HIDDEN_CAVITIES} at {VISIBILITY_RESOLUTION}, "
-            f"surface level {MESH_SURFACE_LEVEL} of {SURFACE_LEVEL_POINTS} points")
+            f"surface level {MESH_SURFACE_LEVEL} of {SURFACE_LEVEL_POINTS} points, "
+            f"finest level cubic from {INTERPOLATED_FROM}")
 
 
 @dataclass(frozen=True)
@@ -701,9 +715,42 @@ def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) 
     return wanted
 
 
+def interpolate_from_coarse(coarse_values: np.ndarray, coarse_voxel: np.float32,
+                            offset: np.ndarray, shape: tuple[int, int, int],
+                            flat_index: np.ndarray) -> np.ndarray:
+    """float32 SDF (model units) at fine voxels (flat indices into ``shape``), interpolated
+    from the coarse level's values (``as_model_units`` of either kind) as ``upsample`` places
+    them (fine voxel f is coarse coordinate (f + offset) / 2): cubic along every axis on which
+    the fine voxel lies between two coarse samples (``CUBIC_MIDPOINT``), the coarse sample
+    itself along the others. Taps beyond the coarse grid take its edge sample."""
+    fine = np.stack(np.unravel_index(flat_index, shape), axis=1) + offset
+    base, odd = fine // 2, (fine % 2).astype(bool)
+    last = np.array(coarse_values.shape) - 1
+    pattern = odd @ np.array([4, 2, 1])
+    sdf = np.empty(len(flat_index), dtype=np.float32)
+    for code in np.unique(pattern):
+        rows = np.flatnonzero(pattern == code)
+        taps, weights = [], []
+        for axis in range(3):
+            if odd[rows[0], axis]:
+                taps.append(np.clip(base[rows, axis, None] + np.arange(-1, 3), 0, last[axis]))
+                weights.append(CUBIC_MIDPOINT)
+            else:
+                taps.append(base[rows, axis, None])
+                weights.append(np.ones(1, dtype=np.float32))
+        total = np.zeros(len(rows), dtype=np.float32)
+        for a, wa in enumerate(weights[0]):
+            for b, wb in enumerate(weights[1]):
+                for c, wc in enumerate(weights[2]):
+                    gathered = coarse_values[taps[0][:, a], taps[1][:, b], taps[2][:, c]]
+                    total += (wa * wb * wc) * as_model_units(gathered, coarse_voxel)
+        sdf[rows] = total
+    return sdf
+
+
 def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
-                        border_outside: bool,
-                        timer: StageTimer) -> tuple[np.ndarray, VoxelSet]:
+                        border_outside: bool, timer: StageTimer,
+                        interpolate_finest: bool = False) -> tuple[np.ndarray, VoxelSet]:
     """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels, here as a
     ``VoxelSet``), asking the
     decoder only about the fine voxels next to the surface a coarser grid predicts. Values of a
@@ -722,6 +769,9 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     level). As in ``sign_grid``, only voxels in the band near the points are evaluated (beyond
     it the decoder has no data), and the border of the whole cloud's grid stays outside.
 
+    With ``interpolate_finest`` the finest level's values at those ends come from the coarser
+    level (``interpolate_from_coarse``) instead of ``evaluate`` (``INTERPOLATED_FROM``).
+
     Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
     201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
     """
@@ -732,11 +782,19 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     coarse_values, coarse_evaluated = coarse_to_fine_grid(levels[1:], points, evaluate,
                                                           border_outside, timer)
     start = time.perf_counter()
-    voxel = np.float32(grid.voxel)
-    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated,
-                                            coarse_offset(grid, levels[1]), grid.shape, voxel,
-                                            np.float32(levels[1].voxel))
-    del coarse_values, coarse_evaluated
+    voxel, coarse_voxel = np.float32(grid.voxel), np.float32(levels[1].voxel)
+    offset = coarse_offset(grid, levels[1])
+    values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated, offset, grid.shape,
+                                            voxel, coarse_voxel)
+    del coarse_evaluated
+    if interpolate_finest:
+        def fine_sdf(fine: Grid, flat_index: np.ndarray) -> np.ndarray:
+            with timer.stage("interpolation"):
+                return interpolate_from_coarse(coarse_values, coarse_voxel, offset, fine.shape,
+                                               flat_index)
+    else:
+        del coarse_values
+        fine_sdf = evaluate
     allowed = near_voxel_index(grid, points, reach=FINE_REACH, skip_border=border_outside)
     if border_outside:
         for face in border_faces(grid.shape):
@@ -749,7 +807,7 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
         timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
             break
-        values.flat[wanted_index] = quantise(evaluate(grid, wanted_index), voxel)
+        values.flat[wanted_index] = quantise(fine_sdf(grid, wanted_index), voxel)
         evaluated.add(wanted_index)
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
@@ -1031,7 +1089,8 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         return values - level if level else values
 
     grid = levels[0]
-    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
+    interpolate = len(levels) > 1 and lattice_resolution(levels[1]) >= INTERPOLATED_FROM
+    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer, interpolate)[0]
     with timer.stage("marching_cubes"):
         coverage_level = covering_level(grid, values, points)
         vertices, faces = marching_cubes(grid, values, level=coverage_level * grid.voxel)

@@ -325,8 +325,10 @@ def test_a_region_snaps_to_the_clouds_lattice():
 
 @pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
 def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_sdf, genus):
-    """The value lattice: the same resolution again decodes nothing, 128 after 64 decodes only
-    voxels 64 never evaluated, and each mesh equals the one made without a cache."""
+    """The value lattice: the same resolution again decodes nothing, 128 after 64 nothing
+    either (its finest level is interpolated from 64's values, ``INTERPOLATED_FROM``), 256
+    after 128 only the voxels of 128's grid that 64's never evaluated, and each mesh equals the
+    one made without a cache."""
     points = sample_cloud(make_mesh(), 6000, seed=9)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
     values = ValueLattice()
@@ -346,10 +348,40 @@ def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_s
     np.testing.assert_array_equal(f64b, f64)
     (v128, f128, _), finer = mesh(128)
     (v128_cold, f128_cold, _), cold = mesh(128, cached=False)
-    assert finer.voxels == cold.voxels
-    assert finer.decoded == cold.decoded - first.voxels  # every value of 64 reused
+    assert finer.voxels == cold.voxels == first.voxels and finer.decoded == 0
+    assert len(f128) > 3 * len(f64)                      # a finer mesh all the same
     np.testing.assert_array_equal(v128, v128_cold)
     np.testing.assert_array_equal(f128, f128_cold)
+    (v256, f256, _), finest = mesh(256)
+    (v256_cold, f256_cold, _), cold = mesh(256, cached=False)
+    assert finest.voxels == cold.voxels > first.voxels
+    assert finest.decoded == cold.decoded - first.voxels > 0  # every value of 64 reused
+    np.testing.assert_array_equal(v256, v256_cold)
+    np.testing.assert_array_equal(f256, f256_cold)
+
+
+@pytest.mark.parametrize("offset", [(0, 0, 0), (1, 0, 1), (1, 1, 1)])
+def test_finest_level_interpolation_is_exact_for_cubic_fields(offset):
+    """Catmull-Rom along each axis through the coarse samples: exact for a field cubic in
+    each coordinate wherever the four taps lie inside the coarse grid, and the coarse sample
+    itself at fine voxels on one."""
+    coarse_shape, fine_shape = (9, 8, 10), (13, 11, 15)
+    offset = np.array(offset)
+
+    def field(c):  # c: coarse coordinates [..., 3]
+        x, y, z = c[..., 0], c[..., 1], c[..., 2]
+        return 0.01 * x ** 3 - 0.02 * x * y * y + 0.003 * z ** 3 * y - 0.1 * z + 0.5
+
+    coarse = field(np.stack(np.indices(coarse_shape), axis=-1).astype(np.float64))
+    flat = np.arange(int(np.prod(fine_shape)))
+    fine = np.stack(np.unravel_index(flat, fine_shape), axis=1) + offset
+    inner = np.all((fine >= 2) & (fine <= 2 * (np.array(coarse_shape) - 1) - 3), axis=1)
+    sdf = meshing.interpolate_from_coarse(coarse.astype(np.float32), np.float32(0.1), offset,
+                                          fine_shape, flat[inner])
+    np.testing.assert_allclose(sdf, field(fine[inner] / 2.0), rtol=1e-4, atol=1e-4)
+    on_samples = inner & np.all(fine % 2 == 0, axis=1)
+    np.testing.assert_array_equal(sdf[on_samples[inner]],
+                                  coarse.astype(np.float32)[tuple((fine[on_samples] // 2).T)])
 
 
 def test_voxel_set_holds_what_a_boolean_grid_does():
