@@ -89,13 +89,14 @@ coarsest level of every resolution ≥ 64, whose band (voxels of 1/32 of the clo
 dilated by one) is closed enough that gaps between the points of a sparse scan let no line
 through."""
 
-INTERPOLATED_FROM = 64
+INTERPOLATED_FROM = 128
 """The finest level of a grid is interpolated (``interpolate_from_coarse``), not decoded, when
 the next coarser level's lattice resolution (``lattice_resolution``) is at least this: a mesh at
-128 is decoded at 64 and below, one at 256 at 128 and below. The decoder's own error is many
-voxels of those grids (famous no-noise CD×100 1.568 / 1.556 / 1.561 decoded at 64 / 128 / 256),
-so decoding at the finest level buys little but half to two thirds of a mesh's queries;
-measured in bench/NOTES.md, session 11 (a source of 32, for a mesh at 64, loses 0.04)."""
+256 is decoded at 128 and below, one at 512 at 256 and below. The decoder's own error is several
+128-voxels (famous no-noise CD×100 1.568 / 1.556 / 1.561 decoded at 64 / 128 / 256), so decoding
+at 256 buys nothing but 60 % of the mesh's queries. From 64 (a mesh at 128) the loss is small on
+famous (+0.016) but larger on CAD scans (abc sparse +0.08), so 128 and below are decoded in full
+(bench/NOTES.md, session 11)."""
 
 CUBIC_MIDPOINT = np.array([-1.0, 9.0, 9.0, -1.0], dtype=np.float32) / 16
 """Weights of the four coarse samples around a midpoint in cubic (Catmull-Rom) interpolation

@@ -325,10 +325,9 @@ def test_a_region_snaps_to_the_clouds_lattice():
 
 @pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
 def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_sdf, genus):
-    """The value lattice: the same resolution again decodes nothing, 128 after 64 nothing
-    either (its finest level is interpolated from 64's values, ``INTERPOLATED_FROM``), 256
-    after 128 only the voxels of 128's grid that 64's never evaluated, and each mesh equals the
-    one made without a cache."""
+    """The value lattice: the same resolution again decodes nothing, 128 after 64 decodes only
+    voxels 64 never evaluated, 256 after 128 nothing (its finest level is interpolated from
+    128's values, ``INTERPOLATED_FROM``), and each mesh equals the one made without a cache."""
     points = sample_cloud(make_mesh(), 6000, seed=9)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
     values = ValueLattice()
@@ -348,14 +347,14 @@ def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_s
     np.testing.assert_array_equal(f64b, f64)
     (v128, f128, _), finer = mesh(128)
     (v128_cold, f128_cold, _), cold = mesh(128, cached=False)
-    assert finer.voxels == cold.voxels == first.voxels and finer.decoded == 0
-    assert len(f128) > 3 * len(f64)                      # a finer mesh all the same
+    assert finer.voxels == cold.voxels
+    assert finer.decoded == cold.decoded - first.voxels  # every value of 64 reused
     np.testing.assert_array_equal(v128, v128_cold)
     np.testing.assert_array_equal(f128, f128_cold)
     (v256, f256, _), finest = mesh(256)
     (v256_cold, f256_cold, _), cold = mesh(256, cached=False)
-    assert finest.voxels == cold.voxels > first.voxels
-    assert finest.decoded == cold.decoded - first.voxels > 0  # every value of 64 reused
+    assert finest.voxels == cold.voxels == finer.voxels and finest.decoded == 0
+    assert len(f256) > 3 * len(f128)                     # a finer mesh all the same
     np.testing.assert_array_equal(v256, v256_cold)
     np.testing.assert_array_equal(f256, f256_cold)
 
