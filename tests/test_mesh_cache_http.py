@@ -58,6 +58,17 @@ def test_finer_mesh_runs_only_the_new_queries(client, cloud_id):
     assert fine.content == cold.content
 
 
+def test_a_mesh_at_256_after_one_at_128_runs_no_decoder_query(client, cloud_id):
+    """Above 128 the finest level is interpolated from the decoded level below
+    (``meshing.INTERPOLATED_FROM``): 256 needs only 128's values, all cached by then."""
+    at_128 = mesh(client, cloud_id, resolution=128)
+    at_256 = mesh(client, cloud_id, resolution=256)
+    assert at_128.status_code == at_256.status_code == 200
+    assert int(at_128.headers["x-decoder-queries"]) > 0
+    assert at_256.headers["x-decoder-queries"] == "0"
+    assert int(at_256.headers["x-mesh-faces"]) > 3 * int(at_128.headers["x-mesh-faces"])
+
+
 def test_etag_answers_if_none_match_with_304(client, cloud_id):
     first = mesh(client, cloud_id, format="glb")
     etag = first.headers["etag"]
