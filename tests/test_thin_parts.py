@@ -18,11 +18,12 @@ def rod() -> trimesh.Trimesh:
 @pytest.mark.parametrize("make,num_points", [
     (blade, 800), (blade, 2500), (rod, 800), (rod, 2500)],
     ids=["blade-800", "blade-2500", "rod-800", "rod-2500"])
-def test_thin_part_meshes_near_the_truth(engine, make, num_points):
+@pytest.mark.parametrize("resolution", [64, 256])  # 256: its finest level interpolated
+def test_thin_part_meshes_near_the_truth(engine, make, num_points, resolution):
     truth = make()
     points, _ = trimesh.sample.sample_surface(truth, num_points, seed=np.random.default_rng(0))
-    mesh = engine.mesh(engine.encode(points), 64).to_trimesh()
+    mesh = engine.mesh(engine.encode(points), resolution).to_trimesh()
     assert len(mesh.faces) > 50
-    # spans the part's length and stays within a few voxels (1/64) of its surface
+    # spans the part's length and stays within a few 64-voxels of its surface
     assert mesh.extents.max() > 0.9 * truth.extents.max()
     assert chamfer_distance(mesh, truth) < 0.05
