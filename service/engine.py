@@ -85,8 +85,9 @@ class MeshResult:
     faces: np.ndarray
     timings: dict[str, float]
     num_queries: int = 0
-    """Voxels (and points, for the surface level) whose SDF meshing used (decoded now or found
-    in the value cache)."""
+    """Voxels (and points, for the surface level) whose decoded SDF meshing used (decoded now
+    or found in the value cache; not the finest level's interpolated voxels above 128,
+    ``meshing.INTERPOLATED_FROM``)."""
     decoder_queries: int = 0
     """Of those, the ones the decoder ran on (the rest came from the value cache)."""
     surface_level: float = 0.0
