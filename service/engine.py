@@ -363,7 +363,8 @@ class Engine:
                 "surface (not a plane, a line or a few scattered points); for a region, choose a "
                 "box that the cloud's surface crosses")
         with timer.stage("postprocess"):
-            model_vertices, faces = postprocess.apply(model_vertices, faces)
+            model_vertices, faces = postprocess.apply(model_vertices, faces,
+                                                      meshing.lattice_resolution(levels[0]))
         with timer.stage("marching_cubes"):
             vertices = encoding.normalisation.to_input(model_vertices)
         timings = timer.as_dict()

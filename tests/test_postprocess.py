@@ -51,6 +51,20 @@ def test_taubin_smoothing_removes_noise_without_shrinking():
     assert trimesh.Trimesh(smoothed, kept).is_watertight and len(kept) == big_faces
 
 
+def test_finer_grids_are_smoothed_over_the_same_distance_up_to_a_cap():
+    """Iterations grow with the square of the resolution above 128 (the smoothed distance with
+    their square root), at most 4×; coarser grids keep the configured count."""
+    post = PostProcess()
+    assert [post.taubin_steps(r) for r in (32, 64, 128, 256, 512)] == [10, 10, 10, 40, 40]
+    assert PostProcess.none().taubin_steps(512) == 0
+    vertices, faces, _ = noisy_sphere_with_bubble()
+    at_128, _ = post.apply(vertices, faces, 128)
+    at_256, _ = post.apply(vertices, faces, 256)
+    np.testing.assert_array_equal(at_128, post.apply(vertices, faces)[0])
+    spread = [np.linalg.norm(v, axis=1).std() for v in (at_128, at_256)]
+    assert spread[1] < 0.8 * spread[0]                 # the same noise, smoothed further
+
+
 def test_no_postprocess_keeps_the_raw_mesh():
     vertices, faces, _ = noisy_sphere_with_bubble()
     raw_vertices, raw_faces = PostProcess.none().apply(vertices, faces)
