@@ -14,9 +14,10 @@ from service.errors import InputError
 from service.features import Normalisation, cell_index, flat_cell_id
 from service.lattice import ValueLattice
 
-ENCODING_FORMAT = 3
+ENCODING_FORMAT = 4
 """Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other (format 3:
-compact cell rows and the cell projections of the exact decoder algebra)."""
+compact cell rows and the cell projections of the exact decoder algebra; 4: the count of
+outliers left out)."""
 
 
 def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
@@ -86,6 +87,8 @@ class Encoding:
     ``point_features[i]`` [P, 64]; ``cell_rows[i]`` [s³] int64, each cell's row in the compact
     per-cell arrays (0: an empty cell, whose row is zeros); ``cell_features[i]`` [1 + C, 128] and
     ``cell_projections[i]`` [1 + C, 594] (the cell share of the decoder's token projections).
+    ``outliers`` counts the uploaded points left out as strays (``service.outliers``): the
+    cloud as uploaded had ``len(points) + outliers`` points.
     ``values`` are the SDF values decoded so far on the meshing lattice (``service.lattice``),
     stored beside the encoding by the caches. ``timings`` is informative, not serialised.
     """
@@ -97,6 +100,7 @@ class Encoding:
     cell_features: list[np.ndarray]
     cell_projections: list[np.ndarray]
     model_version: str
+    outliers: int = 0
     values: ValueLattice = field(default_factory=ValueLattice, compare=False)
     timings: dict[str, float] = field(default_factory=dict, compare=False)
 
@@ -118,6 +122,7 @@ class Encoding:
         lattice is stored on its own (``ValueLattice.to_bytes``): it grows with every mesh.
         """
         header = {"format": ENCODING_FORMAT, "model_version": self.model_version,
+                  "outliers": int(self.outliers),
                   "scale": self.normalisation.scale, "scales": len(self.point_features)}
         arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
                   "centre": np.asarray(self.normalisation.centre, dtype=np.float64),
@@ -149,7 +154,8 @@ class Encoding:
                     cell_rows=[archive[f"cell_rows_{i}"] for i in scales],
                     cell_features=[archive[f"cell_features_{i}"] for i in scales],
                     cell_projections=[archive[f"cell_projections_{i}"] for i in scales],
-                    model_version=str(header["model_version"]))
+                    model_version=str(header["model_version"]),
+                    outliers=int(header["outliers"]))
         except InputError:
             raise
         except Exception as error:  # zip, npy, JSON and key errors all mean the same to a caller

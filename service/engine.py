@@ -21,7 +21,7 @@ import onnxruntime as ort
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from service import contract, denoise, meshing
+from service import contract, denoise, meshing, outliers
 from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
@@ -146,9 +146,9 @@ def check_ensemble(ensemble: object) -> None:
 
 
 def graphs_id(model_version: str, precision: str) -> str:
-    """Names the graphs and the input rule (``service.denoise``) in the caches (encodings,
-    decoded values, ETags): another model's, precision's or rule's differ."""
-    return f"{model_version}/{precision}/{denoise.rule_id()}"
+    """Names the graphs and the input rules (``service.outliers``, ``service.denoise``) in the
+    caches (encodings, decoded values, ETags): another model's, precision's or rule's differ."""
+    return f"{model_version}/{precision}/{outliers.rule_id()}/{denoise.rule_id()}"
 
 
 class Engine:
@@ -201,8 +201,10 @@ class Engine:
     def encode(self, points: np.ndarray) -> Encoding:
         """Validate an input-frame cloud [P, 3] and encode it (InputError if bad).
 
-        A dense, noisy cloud's points are first moved onto their local planes
-        (``service.denoise``); the encoding keeps the moved points. The encoder graph runs on
+        Stray points far from the cloud's main body are left out first (``service.outliers``;
+        the model frame is fitted to the rest, and ``Encoding.outliers`` counts them). A dense,
+        noisy cloud's points are then moved onto their local planes (``service.denoise``); the
+        encoding keeps the moved points. The encoder graph runs on
         ``ENCODE_CHUNK`` points at a time; each chunk's per-point cell features are folded into
         the per-cell maxima (``CellMaxima``), and the cells graph then projects the occupied
         cells once. The encoding keeps the points in the order of
@@ -212,6 +214,16 @@ class Engine:
         timer = StageTimer()
         with timer.stage("encode"):
             points = check_points(points)
+            stray = outliers.find_outliers(points, self.workers)
+            if stray.any():
+                points = points[~stray]
+                log.info("left out %d of %d points as outliers (farther than %g spacings from "
+                         "the cloud's main body)", int(stray.sum()), len(stray),
+                         outliers.KEEP_SPACINGS)
+                if len(points) < MIN_POINTS:
+                    raise InputError(f"only {len(points)} of {len(stray)} points lie together "
+                                     f"(the rest are scattered far apart); at least "
+                                     f"{MIN_POINTS} are needed")
             normalisation = Normalisation.fit(points)
             model_points = denoise.project_dense_cloud(normalisation.to_model(points),
                                                        self.workers)
@@ -254,7 +266,7 @@ class Engine:
                 cell_features=[cells for _, cells in compact],
                 cell_projections=[np.concatenate([np.zeros((1, p.shape[1]), np.float32), p])
                                   for p in projections],
-                model_version=self.model_version)
+                model_version=self.model_version, outliers=int(stray.sum()))
         encoding.timings.update(timer.as_dict())
         log.debug("encoded %d points in %.3f s", len(points), encoding.timings["encode"])
         return encoding

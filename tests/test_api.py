@@ -80,7 +80,7 @@ def load_mesh(data: bytes, fmt: str) -> trimesh.Trimesh:
 def test_upload_returns_id_points_bounds_and_encode_time(client, cloud_id):
     info = client.get(f"/v1/clouds/{cloud_id}").json()
     assert len(cloud_id) == 64 and int(cloud_id, 16) >= 0
-    assert info["points"] == len(CLOUD)
+    assert info["points"] == len(CLOUD) and info["outliers"] == 0
     np.testing.assert_allclose(info["bounds"]["min"], CLOUD.min(axis=0), atol=1e-5)
     np.testing.assert_allclose(info["bounds"]["max"], CLOUD.max(axis=0), atol=1e-5)
     assert info["model_version"] == client.app.state.engine.model_version
@@ -106,6 +106,22 @@ def test_new_cloud_is_encoded_once(client, encode_calls):
     assert first.json()["cached"] is False and first.json()["encode_ms"] > 0
     assert len(encode_calls) == calls_before + 1
     assert first.json()["points"] == 400
+
+
+def test_an_upload_with_stray_points_says_how_many_were_left_out(client):
+    """Five points far off the sphere (a scanner's glitches) are left out of the encoding: the
+    answer counts them, and the bounds are the sphere's, as the mesh will be."""
+    body = sphere_cloud(600, seed=21)
+    direction = np.random.default_rng(22).normal(size=(5, 3))
+    far = 10.0 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    response = upload(client, npy_bytes(np.vstack([body, far])), "npy")
+    assert response.status_code == 201, response.text
+    created = response.json()
+    assert created["points"] == 605 and created["outliers"] == 5
+    np.testing.assert_allclose(created["bounds"]["min"], body.min(axis=0), atol=1e-5)
+    np.testing.assert_allclose(created["bounds"]["max"], body.max(axis=0), atol=1e-5)
+    info = client.get(f"/v1/clouds/{created['id']}").json()
+    assert (info["points"], info["outliers"], info["bounds"]) == (605, 5, created["bounds"])
 
 
 # ------------------------------------------------------------------------------------ meshes

@@ -37,8 +37,10 @@ class CloudInfo(BaseModel):
     """A cached cloud: what GET /v1/clouds/{id} returns."""
 
     id: str = Field(description="Content hash of the parsed points (sha256, hex).")
-    points: int = Field(description="Number of points.")
-    bounds: Bounds
+    points: int = Field(description="Number of points uploaded.")
+    outliers: int = Field(description="Points left out of the encoding as strays: farther than a "
+                                      "few point spacings from the cloud's main body.")
+    bounds: Bounds = Field(description="Of the points encoded (outliers left out).")
     model_version: str
     precision: str = Field(description="The graphs that encode and decode it: int8 or fp32.")
 

@@ -15,7 +15,7 @@ from service.api.encodings import encoding_for
 from service.api.errors import UnknownCloud
 from service.api.jobs import RequestJobs
 from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
-                                        Region, Resolution, bounds_of, cached_encoding,
+                                        Region, Resolution, cached_encoding,
                                         encoding_bounds, mesh_etag, mesh_format,
                                         mesh_response, not_modified, parse_region)
 from service.api.metrics import Metrics
@@ -79,11 +79,13 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
     arrive while it is being encoded, here or on another replica sharing Redis.
     """
     points, cloud_id = await read_cloud_upload(request, settings, budget, format)
-    _, encode_s, cached = await encoding_for(cloud_id, points, cache, flights, jobs, engine,
-                                             metrics, settings.encode_lock_s, "upload")
+    encoding, encode_s, cached = await encoding_for(cloud_id, points, cache, flights, jobs,
+                                                    engine, metrics, settings.encode_lock_s,
+                                                    "upload")
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
-    return CloudCreated(id=cloud_id, points=len(points), bounds=bounds_of(points),
+    return CloudCreated(id=cloud_id, points=len(points), outliers=encoding.outliers,
+                        bounds=encoding_bounds(encoding),
                         model_version=engine.model_version, precision=engine.precision,
                         encode_ms=encode_s * 1000,
                         cached=cached)
@@ -95,7 +97,8 @@ async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep, metrics:
     """What is cached under this id: point count, bounds (upload units), model version."""
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "info")
-    return CloudInfo(id=cloud_id, points=len(encoding.points), bounds=encoding_bounds(encoding),
+    return CloudInfo(id=cloud_id, points=len(encoding.points) + encoding.outliers,
+                     outliers=encoding.outliers, bounds=encoding_bounds(encoding),
                      model_version=encoding.model_version, precision=engine.precision)
 
 

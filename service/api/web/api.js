@@ -84,7 +84,7 @@ function uploadOnce(file, onProgress) {
   });
 }
 
-/** POST /v1/clouds with upload progress (0..1); resolves to {id, points, bounds, encode_ms, cached, …}. */
+/** POST /v1/clouds with upload progress (0..1); resolves to {id, points, outliers, bounds, encode_ms, cached, …}. */
 export async function uploadCloud(file, onProgress) {
   for (;;) {
     const request = await uploadOnce(file, onProgress);

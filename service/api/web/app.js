@@ -87,7 +87,8 @@ function showCloud(info, encodingText) {
   state.bounds = info.bounds;
   $("#cloud-id").textContent = info.id.slice(0, 16);
   $("#cloud-id").title = info.id;
-  $("#cloud-points").textContent = info.points.toLocaleString("en");
+  const strays = info.outliers ? ` (${info.outliers.toLocaleString("en")} left out as strays)` : "";
+  $("#cloud-points").textContent = info.points.toLocaleString("en") + strays;
   $("#cloud-cache").textContent = encodingText;
   $("#cloud-info").hidden = false;
   fillRegion(info.bounds);
