@@ -215,11 +215,11 @@ class Engine:
         with timer.stage("encode"):
             points = check_points(points)
             stray = outliers.find_outliers(points, self.workers)
-            if stray.any():
+            left_out = int(stray.sum())
+            if left_out:
                 points = points[~stray]
                 log.info("left out %d of %d points as outliers (farther than %g spacings from "
-                         "the cloud's main body)", int(stray.sum()), len(stray),
-                         outliers.KEEP_SPACINGS)
+                         "the cloud's main body)", left_out, len(stray), outliers.KEEP_SPACINGS)
                 if len(points) < MIN_POINTS:
                     raise InputError(f"only {len(points)} of {len(stray)} points lie together "
                                      f"(the rest are scattered far apart); at least "
@@ -266,7 +266,7 @@ class Engine:
                 cell_features=[cells for _, cells in compact],
                 cell_projections=[np.concatenate([np.zeros((1, p.shape[1]), np.float32), p])
                                   for p in projections],
-                model_version=self.model_version, outliers=int(stray.sum()))
+                model_version=self.model_version, outliers=left_out)
         encoding.timings.update(timer.as_dict())
         log.debug("encoded %d points in %.3f s", len(points), encoding.timings["encode"])
         return encoding
