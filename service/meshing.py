@@ -95,8 +95,22 @@ the next coarser level's lattice resolution (``lattice_resolution``) is at least
 256 is decoded at 128 and below, one at 512 at 256 and below. The decoder's own error is several
 128-voxels (famous no-noise CD×100 1.568 / 1.556 / 1.561 decoded at 64 / 128 / 256), so decoding
 at 256 buys nothing but 60 % of the mesh's queries. From 64 (a mesh at 128) the loss is small on
-famous (+0.016) but larger on CAD scans (abc sparse +0.08), so 128 and below are decoded in full
-(bench/NOTES.md, session 11)."""
+famous (+0.016) but larger on CAD scans (abc sparse +0.08), so from 64 the finest level is
+interpolated only in part (``PARTLY_INTERPOLATED_FROM``) and below it decoded in full
+(bench/NOTES.md, sessions 11 and 13)."""
+
+PARTLY_INTERPOLATED_FROM = 64
+"""From this coarser lattice resolution up to ``INTERPOLATED_FROM`` (a mesh at 128), the finest
+level's first closure pass is interpolated except within ``DECODED_NEAR_SURFACE`` of the
+surface, and its later passes are decoded (``FinestValues``)."""
+
+DECODED_NEAR_SURFACE = 0.15
+"""Fine voxels: the first pass's ends whose interpolated value lies closer to the surface than
+this are decoded, since there the decoder's noise (a median 0.1 voxel from the cubic value) may
+change their sign, and so where the surface runs; farther ones keep their sign and only place
+a vertex a fraction of a voxel differently. Validation shapes: 0.57 of the decoder queries, CD
+within ±0.013 of the decoded level; 0.1 gave 0.53 and +0.02 on dense scans (bench/NOTES.md,
+session 13)."""
 
 CUBIC_MIDPOINT = np.array([-1.0, 9.0, 9.0, -1.0], dtype=np.float32) / 16
 """Weights of the four coarse samples around a midpoint in cubic (Catmull-Rom) interpolation
@@ -220,7 +234,8 @@ def rules_id() -> str:
             f"sight {MIN_OPEN_DIRECTIONS}/{len(DIRECTIONS)} cut {MAX_FAR_CUT} "
             f"cavities {FILL_HIDDEN_CAVITIES} at {VISIBILITY_RESOLUTION}, "
             f"surface level {MESH_SURFACE_LEVEL} of {SURFACE_LEVEL_POINTS} points, "
-            f"finest level cubic from {INTERPOLATED_FROM}")
+            f"finest level cubic from {INTERPOLATED_FROM}, "
+            f"in part from {PARTLY_INTERPOLATED_FROM} decoded within {DECODED_NEAR_SURFACE}")
 
 
 @dataclass(frozen=True)
@@ -749,9 +764,52 @@ def interpolate_from_coarse(coarse_values: np.ndarray, coarse_voxel: np.float32,
     return sdf
 
 
+class FinestValues:
+    """How a level of ``coarse_to_fine_grid`` finer than the last gets its values at the ends of sign
+    changes, pass by pass: ``"decoded"`` (``evaluate``), ``"interpolated"`` (cubic from the
+    coarser level, ``interpolate_from_coarse``; ``INTERPOLATED_FROM``), or ``"partly"``
+    (``PARTLY_INTERPOLATED_FROM``): the first pass's ends lie where the coarser level puts the
+    surface, and are interpolated but for those within ``DECODED_NEAR_SURFACE`` of it; a later
+    pass's voxels lie where decoded values moved the surface off the coarser level's (thin parts,
+    sparse scans, which a cubic cannot resolve), and are decoded."""
+
+    KINDS = ("decoded", "interpolated", "partly")
+
+    def __init__(self, kind: str, grid: Grid, evaluate: Evaluate, coarse_values: np.ndarray,
+                 coarse_voxel: np.float32, offset: np.ndarray, timer: StageTimer):
+        if kind not in self.KINDS:
+            raise ValueError(f"finest level values are one of {self.KINDS}, got {kind!r}")
+        self.kind, self.grid, self.evaluate, self.timer = kind, grid, evaluate, timer
+        # a decoded level holds no coarse values: at 512 they are a 256 level's
+        self.coarse_values = None if kind == "decoded" else coarse_values
+        self.coarse_voxel, self.offset = coarse_voxel, offset
+
+    def __call__(self, flat_index: np.ndarray, closure_pass: int) -> np.ndarray:
+        """float32 SDF (model units) at the finest grid's voxels ``flat_index`` asked in pass
+        ``closure_pass`` (0: the ends of the sign changes the coarser level predicts)."""
+        if self.kind == "decoded" or (self.kind == "partly" and closure_pass > 0):
+            return self.evaluate(self.grid, flat_index)
+        with self.timer.stage("interpolation"):
+            sdf = interpolate_from_coarse(self.coarse_values, self.coarse_voxel, self.offset,
+                                          self.grid.shape, flat_index)
+        if self.kind == "partly":
+            near = np.abs(sdf) < np.float32(DECODED_NEAR_SURFACE * self.grid.voxel)
+            if near.any():
+                sdf[near] = self.evaluate(self.grid, flat_index[near])
+        return sdf
+
+
+def finest_values_kind(levels: list[Grid]) -> str:
+    """``FinestValues``' kind for ``levels`` (finest first): by the lattice resolution of the
+    level below the finest (``INTERPOLATED_FROM``, ``PARTLY_INTERPOLATED_FROM``)."""
+    coarse = lattice_resolution(levels[1]) if len(levels) > 1 else 0
+    if coarse >= INTERPOLATED_FROM:
+        return "interpolated"
+    return "partly" if coarse >= PARTLY_INTERPOLATED_FROM else "decoded"
+
+
 def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
-                        border_outside: bool, timer: StageTimer,
-                        interpolate_finest: bool = False) -> tuple[np.ndarray, VoxelSet]:
+                        border_outside: bool, timer: StageTimer) -> tuple[np.ndarray, VoxelSet]:
     """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels, here as a
     ``VoxelSet``), asking the
     decoder only about the fine voxels next to the surface a coarser grid predicts. Values of a
@@ -770,8 +828,10 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     level). As in ``sign_grid``, only voxels in the band near the points are evaluated (beyond
     it the decoder has no data), and the border of the whole cloud's grid stays outside.
 
-    With ``interpolate_finest`` the finest level's values at those ends come from the coarser
-    level (``interpolate_from_coarse``) instead of ``evaluate`` (``INTERPOLATED_FROM``).
+    How each level's values at those ends are found (decoded, interpolated from the coarser
+    level, or partly) depends on the coarser level's lattice resolution (``finest_values_kind``,
+    ``FinestValues``), so a level has the same values in a mesh of its own resolution and as a
+    coarser level of a finer mesh.
 
     Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
     201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
@@ -788,14 +848,9 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     values, evaluated = predict_from_coarse(coarse_values, coarse_evaluated, offset, grid.shape,
                                             voxel, coarse_voxel)
     del coarse_evaluated
-    if interpolate_finest:
-        def fine_sdf(fine: Grid, flat_index: np.ndarray) -> np.ndarray:
-            with timer.stage("interpolation"):
-                return interpolate_from_coarse(coarse_values, coarse_voxel, offset, fine.shape,
-                                               flat_index)
-    else:
-        del coarse_values
-        fine_sdf = evaluate
+    fine_values = FinestValues(finest_values_kind(levels), grid, evaluate, coarse_values,
+                               coarse_voxel, offset, timer)
+    del coarse_values
     allowed = near_voxel_index(grid, points, reach=FINE_REACH, skip_border=border_outside)
     if border_outside:
         for face in border_faces(grid.shape):
@@ -804,11 +859,11 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
             values.flat[face_index] = ONE_VOXEL
     candidates = allowed[~evaluated.contains(allowed)]
     wanted_index = candidates[has_neighbour_of_other_sign(values, candidates)]
-    for _ in range(MAX_CLOSURE_PASSES + 1):
+    for closure_pass in range(MAX_CLOSURE_PASSES + 1):
         timer.add("sign_propagation", time.perf_counter() - start)
         if not len(wanted_index):
             break
-        values.flat[wanted_index] = quantise(fine_sdf(grid, wanted_index), voxel)
+        values.flat[wanted_index] = quantise(fine_values(wanted_index, closure_pass), voxel)
         evaluated.add(wanted_index)
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
@@ -1090,8 +1145,7 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         return values - level if level else values
 
     grid = levels[0]
-    interpolate = len(levels) > 1 and lattice_resolution(levels[1]) >= INTERPOLATED_FROM
-    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer, interpolate)[0]
+    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
     with timer.stage("marching_cubes"):
         coverage_level = covering_level(grid, values, points)
         vertices, faces = marching_cubes(grid, values, level=coverage_level * grid.voxel)

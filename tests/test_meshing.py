@@ -383,6 +383,85 @@ def test_finest_level_interpolation_is_exact_for_cubic_fields(offset):
                                   coarse.astype(np.float32)[tuple((fine[on_samples] // 2).T)])
 
 
+def test_each_level_finds_its_values_by_the_resolution_below_it():
+    """Decoded up to 64, partly interpolated at 128 (from 64), interpolated above: decided per
+    level, so a level is the same alone and inside a finer mesh."""
+    raw = sample_cloud(sphere_mesh(), 2000, seed=2)
+    points = Normalisation.fit(raw).to_model(raw)
+    kinds = {resolution: meshing.finest_values_kind(meshing.cloud_levels(points, resolution))
+             for resolution in (32, 64, 128, 256, 512)}
+    assert kinds == {32: "decoded", 64: "decoded", 128: "partly", 256: "interpolated",
+                     512: "interpolated"}
+    levels_512 = meshing.cloud_levels(points, 512)
+    assert [meshing.finest_values_kind(levels_512[i:]) for i in range(len(levels_512))] == [
+        "interpolated", "interpolated", "partly", "decoded", "decoded"]
+
+
+def test_a_partly_interpolated_level_decodes_near_the_surface_and_after_the_first_pass():
+    """First pass: the cubic value, but the decoder's where the cubic lies within
+    DECODED_NEAR_SURFACE of the surface; later passes: the decoder's everywhere."""
+    coarse_shape, fine_shape, voxel = (9, 9, 9), (15, 15, 15), np.float32(0.1)
+    offset = np.zeros(3, dtype=np.int64)
+    # a plane through the grid in coarse units, in model units of a coarse voxel 2 * voxel
+    coarse = ((np.indices(coarse_shape)[0] - 3.04) * 2 * voxel).astype(np.float32)
+    grid = meshing.Grid(origin=np.zeros(3), voxel=float(voxel), shape=fine_shape)
+    fine_x = np.indices(fine_shape)[0].reshape(-1)
+    flat = np.flatnonzero((fine_x >= 2) & (fine_x <= 13))  # the cubic's taps inside the grid
+
+    asked = []
+
+    def decoder(_grid, index):  # the plane moved by 0.05 voxel, so its answers stand out
+        asked.append(len(index))
+        return ((fine_x[index] / 2.0 - 3.04) * 2 * voxel + 0.05 * voxel).astype(np.float32)
+
+    cubic = (fine_x[flat] / 2.0 - 3.04) * 2 * voxel
+    near = np.abs(cubic) < meshing.DECODED_NEAR_SURFACE * voxel
+    assert 0 < near.sum() < len(flat)
+    for kind, first, later in (("partly", np.where(near, cubic + 0.05 * voxel, cubic),
+                                cubic + 0.05 * voxel),
+                               ("interpolated", cubic, cubic),
+                               ("decoded", cubic + 0.05 * voxel, cubic + 0.05 * voxel)):
+        asked.clear()
+        values = meshing.FinestValues(kind, grid, decoder, coarse, 2 * voxel, offset,
+                                      StageTimer())
+        np.testing.assert_allclose(values(flat, 0), first, atol=1e-5)
+        np.testing.assert_allclose(values(flat, 1), later, atol=1e-5)
+        assert sum(asked) == {"partly": near.sum() + len(flat), "interpolated": 0,
+                              "decoded": 2 * len(flat)}[kind]
+    with pytest.raises(ValueError, match="one of"):
+        meshing.FinestValues("guessed", grid, decoder, coarse, 2 * voxel, offset, StageTimer())
+
+
+@pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
+def test_a_partly_interpolated_128_is_the_decoded_mesh_with_fewer_queries(
+        monkeypatch, make_mesh, unit_sdf, genus):
+    """With exact distances, 128 partly interpolated from 64 asks the decoder at most 70 % of
+    what decoding the whole level asks, and gives a mesh of the same topology whose vertices lie
+    as near the true surface."""
+    points = sample_cloud(make_mesh(), 8000, seed=5)
+    partly, grid, norm = analytic_mesh(unit_sdf, points, 128)
+    _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
+
+    def queries():
+        evaluator = CachedEvaluator(None, "exact", evaluate)
+        meshing.mesh_near_points(meshing.cloud_levels(model_points, 128), model_points,
+                                 evaluator, True, StageTimer())
+        return evaluator.decoded
+
+    asked_partly = queries()
+    monkeypatch.setattr(meshing, "PARTLY_INTERPOLATED_FROM", 128)  # 128 decoded in full
+    decoded, _, _ = analytic_mesh(unit_sdf, points, 128)
+    asked_decoded = queries()
+    assert asked_partly < 0.7 * asked_decoded
+    assert partly.is_watertight and decoded.is_watertight
+    assert partly.euler_number == decoded.euler_number == 2 - 2 * genus
+    voxel = grid.voxel / norm.scale
+    error_partly = np.abs(unit_sdf(partly.vertices))
+    error_decoded = np.abs(unit_sdf(decoded.vertices))
+    assert error_partly.mean() < error_decoded.mean() + 0.02 * voxel
+    assert np.percentile(error_partly, 99.9) < np.percentile(error_decoded, 99.9) + 0.1 * voxel
+
+
 def test_voxel_set_holds_what_a_boolean_grid_does():
     mask = np.random.default_rng(3).random((7, 5, 9)) < 0.3
     voxels = meshing.VoxelSet.from_dense(mask)
