@@ -164,6 +164,10 @@ failures 0.09 and 0.45, gaining 0.9 and 0.38 (CD×100 39 → 1.4 and 9.7 → 2.2
 ONE_VOXEL = int(np.rint(127 * np.sqrt(1 / QUANTISED_RANGE)))
 """The int8 value of +1 voxel: what a voxel with a propagated sign, outside, holds."""
 
+DENSE_INDEX_VOXELS = 2 ** 25
+"""Largest grid (voxels, so bytes of a boolean grid: 32 MiB; every grid up to 256)
+``near_voxel_index`` builds as a boolean grid rather than packed bits."""
+
 MARCHING_BLOCK = 64
 """Marching cubes runs on blocks of this many cubes per side (``marching_cubes``): each block is
 made float32 on its own, and only blocks with a sign change are meshed at all."""
@@ -739,29 +743,43 @@ def interpolate_from_coarse(coarse_values: np.ndarray, coarse_voxel: np.float32,
     them (fine voxel f is coarse coordinate (f + offset) / 2): cubic along every axis on which
     the fine voxel lies between two coarse samples (``CUBIC_MIDPOINT``), the coarse sample
     itself along the others. Taps beyond the coarse grid take its edge sample."""
-    fine = np.stack(np.unravel_index(flat_index, shape), axis=1) + offset
-    base, odd = fine // 2, (fine % 2).astype(bool)
-    last = np.array(coarse_values.shape) - 1
-    pattern = odd @ np.array([4, 2, 1])
-    sdf = np.empty(len(flat_index), dtype=np.float32)
-    for code in np.unique(pattern):
-        rows = np.flatnonzero(pattern == code)
-        taps, weights = [], []
-        for axis in range(3):
-            if odd[rows[0], axis]:
-                taps.append(np.clip(base[rows, axis, None] + np.arange(-1, 3), 0, last[axis]))
-                weights.append(CUBIC_MIDPOINT)
-            else:
-                taps.append(base[rows, axis, None])
-                weights.append(np.ones(1, dtype=np.float32))
-        total = np.zeros(len(rows), dtype=np.float32)
-        for a, wa in enumerate(weights[0]):
-            for b, wb in enumerate(weights[1]):
-                for c, wc in enumerate(weights[2]):
-                    gathered = coarse_values[taps[0][:, a], taps[1][:, b], taps[2][:, c]]
-                    total += (wa * wb * wc) * as_model_units(gathered, coarse_voxel)
-        sdf[rows] = total
-    return sdf
+    return CubicFromCoarse(coarse_values, coarse_voxel, offset)(shape, flat_index)
+
+
+class CubicFromCoarse:
+    """``interpolate_from_coarse`` for many calls on one coarse level: the coarse values are
+    made float32 once, padded by one edge sample per side (what a tap beyond the grid reads:
+    a fine voxel between two samples has both inside, so its outer taps are at most one
+    sample out), and every tap is then one flat ``take``."""
+
+    def __init__(self, coarse_values: np.ndarray, coarse_voxel: np.float32, offset: np.ndarray):
+        self.padded = np.pad(as_model_units(coarse_values, coarse_voxel).astype(np.float32,
+                                                                                copy=False),
+                             1, mode="edge")
+        self.strides = np.array([self.padded.shape[1] * self.padded.shape[2],
+                                 self.padded.shape[2], 1])
+        self.offset = np.asarray(offset)
+
+    def __call__(self, shape: tuple[int, int, int], flat_index: np.ndarray) -> np.ndarray:
+        fine = np.stack(np.unravel_index(flat_index, shape), axis=1) + self.offset
+        odd = (fine % 2).astype(bool)
+        base = (fine // 2 + 1) @ self.strides  # flat index of the sample, in the padded grid
+        pattern = odd @ np.array([4, 2, 1])
+        padded = self.padded.reshape(-1)
+        sdf = np.empty(len(flat_index), dtype=np.float32)
+        for code in np.unique(pattern):
+            rows = np.flatnonzero(pattern == code)
+            taps, weights = np.zeros(1, dtype=np.int64), np.ones(1, dtype=np.float32)
+            for axis in range(3):
+                if odd[rows[0], axis]:
+                    taps = (taps[:, None] + np.arange(-1, 3) * self.strides[axis]).reshape(-1)
+                    weights = (weights[:, None] * CUBIC_MIDPOINT).reshape(-1)
+            total = np.zeros(len(rows), dtype=np.float32)
+            row_base = base[rows]
+            for tap, weight in zip(taps, weights):
+                total += weight * padded.take(row_base + tap)
+            sdf[rows] = total
+        return sdf
 
 
 class FinestValues:
@@ -783,6 +801,7 @@ class FinestValues:
         # a decoded level holds no coarse values: at 512 they are a 256 level's
         self.coarse_values = None if kind == "decoded" else coarse_values
         self.coarse_voxel, self.offset = coarse_voxel, offset
+        self.cubic: CubicFromCoarse | None = None
 
     def __call__(self, flat_index: np.ndarray, closure_pass: int) -> np.ndarray:
         """float32 SDF (model units) at the finest grid's voxels ``flat_index`` asked in pass
@@ -790,8 +809,9 @@ class FinestValues:
         if self.kind == "decoded" or (self.kind == "partly" and closure_pass > 0):
             return self.evaluate(self.grid, flat_index)
         with self.timer.stage("interpolation"):
-            sdf = interpolate_from_coarse(self.coarse_values, self.coarse_voxel, self.offset,
-                                          self.grid.shape, flat_index)
+            if self.cubic is None:
+                self.cubic = CubicFromCoarse(self.coarse_values, self.coarse_voxel, self.offset)
+            sdf = self.cubic(self.grid.shape, flat_index)
         if self.kind == "partly":
             near = np.abs(sdf) < np.float32(DECODED_NEAR_SURFACE * self.grid.voxel)
             if near.any():
@@ -1017,9 +1037,18 @@ def near_voxel_index(grid: Grid, points: np.ndarray, reach: int = 1,
                      skip_border: bool = False) -> np.ndarray:
     """Sorted flat indices of ``near_voxels`` (each point's nearest voxel dilated by a
     (2·reach + 1)³ box), without the grid's outermost layer when ``skip_border``: the same set
-    as the boolean grid, at the cost of the points instead of the grid."""
-    near = VoxelSet(grid.shape)  # a set of packed bits: 5x faster than np.unique at 128 and 512
-    for flat in box_flat_indices(grid, points, reach, skip_border):
+    as the boolean grid, at the cost of the points instead of the grid. Up to
+    ``DENSE_INDEX_VOXELS`` a boolean grid is the fastest way there (4–5× the packed bits' speed at
+    64 and 128, 2× at 256); above it, packed bits (``VoxelSet``; 5× faster than ``np.unique`` at
+    512) keep the memory an eighth."""
+    parts = box_flat_indices(grid, points, reach, skip_border)
+    if grid.size <= DENSE_INDEX_VOXELS:
+        near_mask = np.zeros(grid.size, dtype=bool)
+        for flat in parts:
+            near_mask[flat] = True
+        return np.flatnonzero(near_mask)
+    near = VoxelSet(grid.shape)
+    for flat in parts:
         near.add(flat)
     return near.indices()
 
