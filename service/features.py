@@ -96,7 +96,16 @@ class NeighbourWeights:
 
 
 class InCellKNN:
-    """One kd-tree per scale over the cloud's offset cell-local coordinates (model frame)."""
+    """One kd-tree per scale over the cloud's offset cell-local coordinates (model frame).
+
+    The scales' cells nest (each cell of a scale that is a multiple of the one before lies in
+    one cell of that one), so a query whose K neighbours at a scale all lie in its cell of the
+    next scale has those very neighbours there: the next cell's points are among the previous
+    cell's, and no nearer one can be missing. Its weights are the same too (1/d² normalised does
+    not change when every distance is scaled by the same s). Only the other queries search the
+    next tree: at 128 about 75 % of a mesh's queries skip the second tree and 37 % the third
+    (bench/NOTES.md, session 13).
+    """
 
     def __init__(self, points: np.ndarray, k: int = DEFAULT_K, scales: tuple[int, ...] = SCALES):
         points = np.asarray(points, dtype=np.float32)
@@ -104,25 +113,44 @@ class InCellKNN:
         self.scales = scales
         self.num_points = len(points)
         self._trees = [cKDTree(self._offset_coords(points, s)) for s in scales]
+        self._point_cells = [flat_cell_id(cell_index(points, s), s).astype(np.int64)
+                             for s in scales]
 
     @staticmethod
     def _offset_coords(x: np.ndarray, s: int) -> np.ndarray:
         cell = cell_index(x, s)
         return (cell_local(x, s, cell) + CELL_OFFSET * cell).astype(np.float64)
 
+    def _search(self, scale_index: int, queries: np.ndarray, workers: int) -> NeighbourWeights:
+        s, tree = self.scales[scale_index], self._trees[scale_index]
+        dist, index = tree.query(self._offset_coords(queries, s), k=self.k,
+                                 distance_upper_bound=IN_CELL_RADIUS, workers=workers)
+        dist = dist.reshape(len(queries), self.k)
+        index = index.reshape(len(queries), self.k)
+        found = index < self.num_points
+        inverse_sq = np.where(found, 1.0 / np.maximum(dist, 1e-6) ** 2, 0.0)
+        total = inverse_sq.sum(axis=1, keepdims=True)
+        weight = np.divide(inverse_sq, total, out=np.zeros_like(inverse_sq), where=total > 0)
+        return NeighbourWeights(index=np.where(found, index, 0).astype(np.int64),
+                                weight=weight.astype(np.float32))
+
     def query(self, queries: np.ndarray, workers: int = 1) -> list[NeighbourWeights]:
         """Neighbours and weights of model-frame ``queries`` [Q, 3], one entry per scale."""
         queries = np.asarray(queries, dtype=np.float32)
-        result = []
-        for s, tree in zip(self.scales, self._trees):
-            dist, index = tree.query(self._offset_coords(queries, s), k=self.k,
-                                     distance_upper_bound=IN_CELL_RADIUS, workers=workers)
-            dist = dist.reshape(len(queries), self.k)
-            index = index.reshape(len(queries), self.k)
-            found = index < self.num_points
-            inverse_sq = np.where(found, 1.0 / np.maximum(dist, 1e-6) ** 2, 0.0)
-            total = inverse_sq.sum(axis=1, keepdims=True)
-            weight = np.divide(inverse_sq, total, out=np.zeros_like(inverse_sq), where=total > 0)
-            result.append(NeighbourWeights(index=np.where(found, index, 0).astype(np.int64),
-                                           weight=weight.astype(np.float32)))
+        result: list[NeighbourWeights] = []
+        for i, s in enumerate(self.scales):
+            previous = result[-1] if result else None
+            if previous is None or s % self.scales[i - 1]:
+                result.append(self._search(i, queries, workers))
+                continue
+            cell = flat_cell_id(cell_index(queries, s), s).astype(np.int64)
+            kept = (np.all(self._point_cells[i][previous.index] == cell[:, None], axis=1)
+                    & np.all(previous.weight > 0, axis=1))
+            if kept.all():
+                result.append(previous)
+                continue
+            index, weight = previous.index.copy(), previous.weight.copy()
+            searched = self._search(i, queries[~kept], workers)
+            index[~kept], weight[~kept] = searched.index, searched.weight
+            result.append(NeighbourWeights(index=index, weight=weight))
         return result

@@ -95,3 +95,38 @@ def test_query_on_a_point_gets_finite_weights():
     for n in neighbours:
         assert np.all(np.isfinite(n.weight))
         np.testing.assert_allclose(n.weight.sum(1), 1.0, atol=1e-5)
+
+
+def test_a_finer_scale_reuses_the_neighbours_that_lie_in_its_cell(monkeypatch):
+    """Queries whose K neighbours at one scale all lie in their cell of the next keep them
+    there (the same points and weights a search of the next tree finds); only the others
+    search it."""
+    rng = np.random.default_rng(11)
+    direction = rng.normal(size=(8000, 3))
+    points = (0.8 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+              ).astype(np.float32)                       # a sphere's surface, densely sampled
+    queries = (points[:2000] * rng.uniform(0.97, 1.03, (2000, 1))).astype(np.float32)
+    knn = InCellKNN(points)
+    searched = []
+    search = knn._search
+
+    def counted(scale_index, batch, workers):
+        searched.append(len(batch))
+        return search(scale_index, batch, workers)
+
+    monkeypatch.setattr(knn, "_search", counted)
+    reused = knn.query(queries)
+    assert searched[0] == len(queries) and 0 < searched[1] < 0.5 * len(queries)
+    assert 0 < searched[2] < len(queries)
+    for i, neighbours in enumerate(reused):
+        direct = search(i, queries, 1)
+        order, direct_order = np.argsort(neighbours.index, 1), np.argsort(direct.index, 1)
+        index = np.take_along_axis(neighbours.index, order, 1)
+        direct_index = np.take_along_axis(direct.index, direct_order, 1)
+        # the same K points, but where the K-th and the next are equally far within float32
+        # rounding of the two scales' coordinates (a handful in a thousand at most)
+        same = np.all(index == direct_index, axis=1)
+        assert same.mean() > 0.998
+        np.testing.assert_allclose(np.take_along_axis(neighbours.weight, order, 1)[same],
+                                   np.take_along_axis(direct.weight, direct_order, 1)[same],
+                                   atol=1e-4)
