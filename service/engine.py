@@ -26,7 +26,7 @@ from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegri
                                check_graph_interface, load_artifacts, model_contract)
 from service.encoding import CellMaxima, Encoding, cell_ids
 from service.errors import InputError, NoSurfaceError
-from service.features import InCellKNN, Normalisation
+from service.features import InCellKNN, Normalisation, bounds
 from service.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
 from service.postprocess import PostProcess
 from service.region import Region
@@ -112,7 +112,9 @@ def principal_spread(points: np.ndarray) -> np.ndarray:
     """Standard deviations of the cloud along its principal axes, smallest first, in units of
     its largest bounding-box side."""
     points = np.asarray(points, dtype=np.float64)
-    unit = (points - points.mean(axis=0)) / float(np.ptp(points, axis=0).max())
+    lo, hi = bounds(points)
+    centre = np.array([points[:, axis].mean() for axis in range(3)])  # as ``bounds``: by column
+    unit = (points - centre) / float((hi - lo).max())
     return np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(unit, rowvar=False)), 0.0))
 
 
@@ -121,12 +123,13 @@ def check_points(points: object) -> np.ndarray:
     points = as_xyz(points, "points")
     if len(points) < MIN_POINTS:
         raise InputError(f"the cloud has {len(points)} points; at least {MIN_POINTS} are needed")
-    bad = ~np.isfinite(points).all(axis=1)
-    if bad.any():
+    if not np.isfinite(points).all():
+        bad = ~np.isfinite(points).all(axis=1)
         raise InputError(f"{int(bad.sum())} of {len(points)} points have NaN or infinite "
                          "coordinates: remove them")
     with np.errstate(over="ignore"):
-        largest = float(np.ptp(points, axis=0).max())
+        lo, hi = bounds(points)
+        largest = float((hi - lo).max())
     if not largest > 0.0:
         raise InputError("the cloud has zero extent: all points are equal")
     if not np.isfinite(largest):

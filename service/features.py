@@ -32,6 +32,14 @@ IN_CELL_RADIUS: float = 3.5
 """kd-tree distance bound (cell-local units): admits every in-cell pair and no cross-cell pair."""
 
 
+def bounds(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis minimum and maximum [3] of points [N, 3] (in their own frame and dtype), taken
+    column by column: numpy's axis-0 reduction of an [N, 3] array runs its inner loop over the
+    3 columns and is ~18× slower (16 ms against 0.9 ms at 200k points)."""
+    columns = [points[:, axis] for axis in range(points.shape[1])]
+    return (np.array([c.min() for c in columns]), np.array([c.max() for c in columns]))
+
+
 @dataclass(frozen=True)
 class Normalisation:
     """Maps the input frame to the model frame: ``model = (input - centre) * scale``."""
@@ -54,7 +62,7 @@ class Normalisation:
         Raises ``ValueError`` on a cloud with zero extent (all points equal).
         """
         points = np.asarray(points, dtype=np.float64)
-        lo, hi = points.min(axis=0), points.max(axis=0)
+        lo, hi = bounds(points)
         largest = float((hi - lo).max())
         if not largest > 0.0:
             raise ValueError("the cloud has zero extent: all points are equal")

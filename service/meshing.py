@@ -29,7 +29,7 @@ from scipy import ndimage
 from skimage import measure
 
 from service.errors import InputError
-from service.features import MODEL_EXTENT
+from service.features import MODEL_EXTENT, bounds
 from service.lattice import KEY_RESOLUTION, key_resolution, pack_keys
 from service.timing import StageTimer
 from service.visibility import DIRECTIONS, open_directions
@@ -353,8 +353,7 @@ def cloud_levels(points: np.ndarray, resolution: int) -> list[Grid]:
     same rule (it covers the finer one), so a level depends on its resolution alone: meshing at
     2N evaluates N's levels exactly as meshing at N does, and reuses their cached values.
     """
-    points = np.asarray(points, dtype=np.float64)
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = bounds(np.asarray(points, dtype=np.float64))
     family = key_resolution(resolution)
 
     def level(step: int) -> Grid:
@@ -392,7 +391,7 @@ def region_levels(points: np.ndarray, region_lo: np.ndarray, region_hi: np.ndarr
     Raises InputError when the region does not overlap the cloud or contains none of its points.
     """
     points = np.asarray(points, dtype=np.float64)
-    lo_cloud, hi_cloud = points.min(axis=0), points.max(axis=0)
+    lo_cloud, hi_cloud = bounds(points)
     margin = REGION_MARGIN * float((hi_cloud - lo_cloud).max())
     lo = np.maximum(region_lo, lo_cloud - margin)
     hi = np.minimum(region_hi, hi_cloud + margin)

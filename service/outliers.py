@@ -24,6 +24,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from service.features import bounds
 from service.meshing import hashed_sample
 
 REMOVE_OUTLIERS = True
@@ -66,7 +67,7 @@ def within(points: np.ndarray, near: np.ndarray, reach: float, workers: int = 1)
     A point sharing a cube of side reach/√3 with a ``near`` point is within reach of it: that
     settles ~90 % of a big cloud's points without a neighbour search; the rest are searched."""
     side = reach / np.sqrt(3.0)
-    origin = near.min(axis=0)
+    origin = bounds(near)[0]
 
     def cube_keys(x: np.ndarray) -> np.ndarray:
         # far points clip to the edge of a range no real cloud's body spans, so never collide

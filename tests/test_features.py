@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from service.features import (DEFAULT_K, MODEL_EXTENT, SCALES, InCellKNN, Normalisation,
+from service.features import (DEFAULT_K, MODEL_EXTENT, SCALES, InCellKNN, Normalisation, bounds,
                               cell_index, cell_local, flat_cell_id)
 
 
@@ -130,3 +130,11 @@ def test_a_finer_scale_reuses_the_neighbours_that_lie_in_its_cell(monkeypatch):
         np.testing.assert_allclose(np.take_along_axis(neighbours.weight, order, 1)[same],
                                    np.take_along_axis(direct.weight, direct_order, 1)[same],
                                    atol=1e-4)
+
+
+def test_bounds_are_the_per_axis_minimum_and_maximum():
+    points = (np.random.default_rng(4).normal(size=(1000, 3)) * [1, 5, 0.1]).astype(np.float32)
+    lo, hi = bounds(points)
+    np.testing.assert_array_equal(lo, points.min(axis=0))
+    np.testing.assert_array_equal(hi, points.max(axis=0))
+    assert lo.dtype == hi.dtype == np.float32

@@ -17,6 +17,7 @@ from service.api.jobs import JobRunner
 from service.api.metrics import Metrics
 from service.cache import EncodingCache
 from service.encoding import Encoding
+from service.features import bounds
 from service.engine import DEFAULT_POSTPROCESS, MAX_ENSEMBLE, Engine
 from service.postprocess import PostProcess
 from service.formats import MESH_MEDIA_TYPES, write_mesh
@@ -113,8 +114,8 @@ async def cached_encoding(cache: EncodingCache, metrics: Metrics, cloud_id: str,
 
 
 def bounds_of(points: np.ndarray) -> dict[str, list[float]]:
-    points = np.asarray(points, dtype=np.float64)
-    return {"min": points.min(axis=0).tolist(), "max": points.max(axis=0).tolist()}
+    lo, hi = bounds(np.asarray(points, dtype=np.float64))
+    return {"min": lo.tolist(), "max": hi.tolist()}
 
 
 def encoding_bounds(encoding: Encoding) -> dict[str, list[float]]:
