@@ -90,9 +90,10 @@ dilated by one) is closed enough that gaps between the points of a sparse scan l
 through."""
 
 INTERPOLATED_FROM = 128
-"""The finest level of a grid is interpolated (``interpolate_from_coarse``), not decoded, when
-the next coarser level's lattice resolution (``lattice_resolution``) is at least this: a mesh at
-256 is decoded at 128 and below, one at 512 at 256 and below. The decoder's own error is several
+"""A level is interpolated (``interpolate_from_coarse``), not decoded, when the next coarser
+level's lattice resolution (``lattice_resolution``) is at least this (``finest_values_kind``): a
+mesh at 256 or 512 is decoded at 128 and below, each finer level interpolated from the one below
+it. The decoder's own error is several
 128-voxels (famous no-noise CD×100 1.568 / 1.556 / 1.561 decoded at 64 / 128 / 256), so decoding
 at 256 buys nothing but 60 % of the mesh's queries. From 64 (a mesh at 128) the loss is small on
 famous (+0.016) but larger on CAD scans (abc sparse +0.08), so from 64 the finest level is
@@ -782,8 +783,8 @@ class CubicFromCoarse:
 
 
 class FinestValues:
-    """How a level of ``coarse_to_fine_grid`` finer than the last gets its values at the ends of sign
-    changes, pass by pass: ``"decoded"`` (``evaluate``), ``"interpolated"`` (cubic from the
+    """How a level of ``coarse_to_fine_grid`` finer than its last gets its values at the ends of
+    sign changes, pass by pass: ``"decoded"`` (``evaluate``), ``"interpolated"`` (cubic from the
     coarser level, ``interpolate_from_coarse``; ``INTERPOLATED_FROM``), or ``"partly"``
     (``PARTLY_INTERPOLATED_FROM``): the first pass's ends lie where the coarser level puts the
     surface, and are interpolated but for those within ``DECODED_NEAR_SURFACE`` of it; a later
