@@ -121,8 +121,10 @@ class InCellKNN:
         self.scales = scales
         self.num_points = len(points)
         self._trees = [cKDTree(self._offset_coords(points, s)) for s in scales]
+        # each point's cell at the scales that can keep the scale before's neighbours
         self._point_cells = [flat_cell_id(cell_index(points, s), s).astype(np.int64)
-                             for s in scales]
+                             if i and s % scales[i - 1] == 0 else None
+                             for i, s in enumerate(scales)]
 
     @staticmethod
     def _offset_coords(x: np.ndarray, s: int) -> np.ndarray:
@@ -147,10 +149,10 @@ class InCellKNN:
         queries = np.asarray(queries, dtype=np.float32)
         result: list[NeighbourWeights] = []
         for i, s in enumerate(self.scales):
-            previous = result[-1] if result else None
-            if previous is None or s % self.scales[i - 1]:
+            if self._point_cells[i] is None:
                 result.append(self._search(i, queries, workers))
                 continue
+            previous = result[-1]
             cell = flat_cell_id(cell_index(queries, s), s).astype(np.int64)
             kept = (np.all(self._point_cells[i][previous.index] == cell[:, None], axis=1)
                     & np.all(previous.weight > 0, axis=1))

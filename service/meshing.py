@@ -90,7 +90,7 @@ dilated by one) is closed enough that gaps between the points of a sparse scan l
 through."""
 
 INTERPOLATED_FROM = 128
-"""A level is interpolated (``interpolate_from_coarse``), not decoded, when the next coarser
+"""A level is interpolated (``CubicFromCoarse``), not decoded, when the next coarser
 level's lattice resolution (``lattice_resolution``) is at least this (``finest_values_kind``): a
 mesh at 256 or 512 is decoded at 128 and below, each finer level interpolated from the one below
 it. The decoder's own error is several
@@ -735,22 +735,16 @@ def unevaluated_ends_of_sign_changes(values: np.ndarray, evaluated: np.ndarray) 
     return wanted
 
 
-def interpolate_from_coarse(coarse_values: np.ndarray, coarse_voxel: np.float32,
-                            offset: np.ndarray, shape: tuple[int, int, int],
-                            flat_index: np.ndarray) -> np.ndarray:
-    """float32 SDF (model units) at fine voxels (flat indices into ``shape``), interpolated
-    from the coarse level's values (``as_model_units`` of either kind) as ``upsample`` places
-    them (fine voxel f is coarse coordinate (f + offset) / 2): cubic along every axis on which
-    the fine voxel lies between two coarse samples (``CUBIC_MIDPOINT``), the coarse sample
-    itself along the others. Taps beyond the coarse grid take its edge sample."""
-    return CubicFromCoarse(coarse_values, coarse_voxel, offset)(shape, flat_index)
-
-
 class CubicFromCoarse:
-    """``interpolate_from_coarse`` for many calls on one coarse level: the coarse values are
-    made float32 once, padded by one edge sample per side (what a tap beyond the grid reads:
-    a fine voxel between two samples has both inside, so its outer taps are at most one
-    sample out), and every tap is then one flat ``take``."""
+    """float32 SDF (model units) at fine voxels, interpolated from a coarse level's values
+    (``as_model_units`` of either kind) as ``upsample`` places them (fine voxel f is coarse
+    coordinate (f + offset) / 2): cubic along every axis on which the fine voxel lies between
+    two coarse samples (``CUBIC_MIDPOINT``), the coarse sample itself along the others; taps
+    beyond the coarse grid take its edge sample.
+
+    Made once per coarse level and called pass by pass: the coarse values are made float32
+    once, padded by one edge sample per side (a fine voxel between two samples has both inside,
+    so its outer taps are at most one sample out), and every tap is then one flat ``take``."""
 
     def __init__(self, coarse_values: np.ndarray, coarse_voxel: np.float32, offset: np.ndarray):
         self.padded = np.pad(as_model_units(coarse_values, coarse_voxel).astype(np.float32,
@@ -761,6 +755,7 @@ class CubicFromCoarse:
         self.offset = np.asarray(offset)
 
     def __call__(self, shape: tuple[int, int, int], flat_index: np.ndarray) -> np.ndarray:
+        """The SDF at the fine grid's (of ``shape``) voxels ``flat_index``."""
         fine = np.stack(np.unravel_index(flat_index, shape), axis=1) + self.offset
         odd = (fine % 2).astype(bool)
         base = (fine // 2 + 1) @ self.strides  # flat index of the sample, in the padded grid
@@ -785,7 +780,7 @@ class CubicFromCoarse:
 class FinestValues:
     """How a level of ``coarse_to_fine_grid`` finer than its last gets its values at the ends of
     sign changes, pass by pass: ``"decoded"`` (``evaluate``), ``"interpolated"`` (cubic from the
-    coarser level, ``interpolate_from_coarse``; ``INTERPOLATED_FROM``), or ``"partly"``
+    coarser level, ``CubicFromCoarse``; ``INTERPOLATED_FROM``), or ``"partly"``
     (``PARTLY_INTERPOLATED_FROM``): the first pass's ends lie where the coarser level puts the
     surface, and are interpolated but for those within ``DECODED_NEAR_SURFACE`` of it; a later
     pass's voxels lie where decoded values moved the surface off the coarser level's (thin parts,

@@ -375,8 +375,8 @@ def test_finest_level_interpolation_is_exact_for_cubic_fields(offset):
     flat = np.arange(int(np.prod(fine_shape)))
     fine = np.stack(np.unravel_index(flat, fine_shape), axis=1) + offset
     inner = np.all((fine >= 2) & (fine <= 2 * (np.array(coarse_shape) - 1) - 3), axis=1)
-    sdf = meshing.interpolate_from_coarse(coarse.astype(np.float32), np.float32(0.1), offset,
-                                          fine_shape, flat[inner])
+    sdf = meshing.CubicFromCoarse(coarse.astype(np.float32), np.float32(0.1), offset)(
+        fine_shape, flat[inner])
     np.testing.assert_allclose(sdf, field(fine[inner] / 2.0), rtol=1e-4, atol=1e-4)
     on_samples = inner & np.all(fine % 2 == 0, axis=1)
     np.testing.assert_array_equal(sdf[on_samples[inner]],
