@@ -368,9 +368,13 @@ class Engine:
         evaluator = self._evaluator(encoding, ensemble, encoding.values if use_cache else None,
                                     timer)
         level = self._surface_level(encoding, evaluator)
+        # a whole cloud's levels are few (one per resolution family and level); a region's would
+        # pile up one set per box asked
+        built = (meshing.BuiltLevels(encoding.values, (evaluator.field_id, level))
+                 if use_cache and region is None else None)
         model_vertices, faces, _ = meshing.mesh_near_points(
             levels, encoding.points, evaluator, border_outside=region is None, timer=timer,
-            level=level)
+            level=level, built=built)
         evaluator.commit()
         if len(faces) == 0:
             raise NoSurfaceError(

@@ -78,6 +78,7 @@ class ValueLattice:
 
     def __init__(self) -> None:
         self._tables: dict[tuple[str, int], _Values] = {}
+        self._levels: dict[tuple, tuple[object, int]] = {}
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -87,7 +88,22 @@ class ValueLattice:
     @property
     def nbytes(self) -> int:
         with self._lock:
-            return sum(t.keys.nbytes + t.values.nbytes for t in self._tables.values())
+            return (sum(t.keys.nbytes + t.values.nbytes for t in self._tables.values())
+                    + sum(size for _, size in self._levels.values()))
+
+    def recall_level(self, key: tuple) -> object | None:
+        """A level ``remember_level`` kept under ``key``, or None."""
+        with self._lock:
+            held = self._levels.get(key)
+        return None if held is None else held[0]
+
+    def remember_level(self, key: tuple, level: object, nbytes: int) -> None:
+        """Keep a level built from this lattice's values (``service.meshing.BuiltLevels``: a
+        pure function of them and of ``key``) for the next mesh of the cloud; ``nbytes`` counts
+        in ``nbytes``. Kept in memory only: ``to_bytes`` leaves levels out, since any replica
+        rebuilds one from the values without a decoder query."""
+        with self._lock:
+            self._levels[key] = (level, int(nbytes))
 
     def lookup(self, decoder: str, family: int, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(found [M] bool, values [M] float32, meaningful where found) for int64 ``keys``."""
@@ -181,6 +197,11 @@ class CachedEvaluator:
         self.decoded = 0
         self._new: list[tuple[int, np.ndarray, np.ndarray]] = []
 
+    @property
+    def field_id(self) -> str:
+        """Names the field this evaluator answers (what levels built on it are kept under)."""
+        return self.decoder
+
     def __call__(self, grid, flat_index: np.ndarray) -> np.ndarray:
         flat_index = np.asarray(flat_index)
         if grid.family is None:
@@ -239,6 +260,10 @@ class MeanEvaluator:
     def __init__(self, members: list[CachedEvaluator], factors: list[float]):
         self.members = members
         self.factors = factors
+
+    @property
+    def field_id(self) -> str:
+        return "mean(" + ", ".join(member.field_id for member in self.members) + ")"
 
     @property
     def voxels(self) -> int:

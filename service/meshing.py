@@ -30,7 +30,7 @@ from skimage import measure
 
 from service.errors import InputError
 from service.features import MODEL_EXTENT, bounds
-from service.lattice import KEY_RESOLUTION, key_resolution, pack_keys
+from service.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
 from service.timing import StageTimer
 from service.visibility import DIRECTIONS, open_directions
 
@@ -168,6 +168,11 @@ ONE_VOXEL = int(np.rint(127 * np.sqrt(1 / QUANTISED_RANGE)))
 DENSE_INDEX_VOXELS = 2 ** 25
 """Largest grid (voxels, so bytes of a boolean grid: 32 MiB; every grid up to 256)
 ``near_voxel_index`` builds as a boolean grid rather than packed bits."""
+
+LEVEL_STORE_VOXELS = 2 ** 22
+"""A coarser level of a mesh is kept for the cloud's next mesh (``BuiltLevels``) up to this
+many voxels: the 32, 64 and 128 levels (a whole cloud's 128 level has ~2.4M) that every finer
+mesh builds first, not a 256 level's ~20 MB."""
 
 MARCHING_BLOCK = 64
 """Marching cubes runs on blocks of this many cubes per side (``marching_cubes``): each block is
@@ -823,8 +828,39 @@ def finest_values_kind(levels: list[Grid]) -> str:
     return "partly" if coarse >= PARTLY_INTERPOLATED_FROM else "decoded"
 
 
+@dataclass(frozen=True)
+class BuiltLevels:
+    """Where ``coarse_to_fine_grid`` keeps the coarser levels it builds for one cloud's next
+    mesh, in that cloud's value lattice. A level of the whole cloud (its values and evaluated
+    voxels) is a pure function of the decoded values, its grid and the surface level
+    (``field``: the evaluator's ``field_id`` and the level), so a re-mesh, or a finer mesh,
+    starts from the levels below the one requested instead of repeating their sign
+    propagation, lines of sight and closure passes. The requested level itself is always
+    built from the values."""
+
+    store: ValueLattice
+    field: tuple[str, float]
+
+    def _key(self, grid: Grid) -> tuple:
+        return (*self.field, grid.family, grid.step, tuple(int(i) for i in grid.start),
+                tuple(grid.shape))
+
+    def recall(self, grid: Grid) -> tuple[np.ndarray, VoxelSet] | None:
+        if grid.family is None:
+            return None
+        return self.store.recall_level(self._key(grid))
+
+    def remember(self, grid: Grid, values: np.ndarray, evaluated: VoxelSet) -> None:
+        if grid.family is None or grid.size > LEVEL_STORE_VOXELS:
+            return
+        values.flags.writeable = False  # shared by every later mesh of the cloud
+        self.store.remember_level(self._key(grid), (values, evaluated),
+                                  values.nbytes + evaluated.bits.nbytes)
+
+
 def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
-                        border_outside: bool, timer: StageTimer) -> tuple[np.ndarray, VoxelSet]:
+                        border_outside: bool, timer: StageTimer,
+                        built: BuiltLevels | None = None) -> tuple[np.ndarray, VoxelSet]:
     """What ``sign_grid`` gives (values for marching cubes, the evaluated voxels, here as a
     ``VoxelSet``), asking the
     decoder only about the fine voxels next to the surface a coarser grid predicts. Values of a
@@ -848,6 +884,8 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     ``FinestValues``), so a level has the same values in a mesh of its own resolution and as a
     coarser level of a finer mesh.
 
+    With ``built``, the coarser levels are taken from it where held and kept there when built.
+
     Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
     201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
     """
@@ -855,8 +893,13 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     if len(levels) == 1:
         values, evaluated = sign_grid(grid, points, evaluate, border_outside, timer)
         return values, VoxelSet.from_dense(evaluated)
-    coarse_values, coarse_evaluated = coarse_to_fine_grid(levels[1:], points, evaluate,
-                                                          border_outside, timer)
+    coarse = built.recall(levels[1]) if built is not None else None
+    if coarse is None:
+        coarse = coarse_to_fine_grid(levels[1:], points, evaluate, border_outside, timer, built)
+        if built is not None:
+            built.remember(levels[1], *coarse)
+    coarse_values, coarse_evaluated = coarse
+    del coarse
     start = time.perf_counter()
     voxel, coarse_voxel = np.float32(grid.voxel), np.float32(levels[1].voxel)
     offset = coarse_offset(grid, levels[1])
@@ -1073,7 +1116,8 @@ def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
         # a value exactly at the level would put a vertex on a voxel, shared by several edges
         block[block == 0.0] = np.float32(1e-3 * grid.voxel)
         local, faces, _, _ = measure.marching_cubes(np.ascontiguousarray(block, np.float32),
-                                                    level=0.0, allow_degenerate=False)
+                                                    level=0.0, allow_degenerate=False,
+                                                    mask=crossed_cubes(block))
         position = local.astype(np.float64) + lo
         vertex_parts.append(position)
         face_parts.append(faces.astype(np.int64) + count)
@@ -1093,6 +1137,22 @@ def marching_cubes(grid: Grid, values: np.ndarray, level: float = 0.0
     new_index = np.cumsum(kept) - 1
     faces = new_index[canonical][np.concatenate(face_parts)]
     return positions[kept] * grid.voxel + grid.origin, faces
+
+
+def crossed_cubes(block: np.ndarray) -> np.ndarray:
+    """Boolean of ``block``'s shape: the cubes whose corners are not all on one side of 0, each
+    marked at its upper corner (voxel ``ijk + 1``), as scikit-image's marching cubes reads its
+    ``mask``. The other cubes hold no triangle; skipping them saves ~15 % of a block's time."""
+    below = block < 0
+    lower = below[:-1, :-1, :-1]
+    crossed = np.zeros(lower.shape, dtype=bool)
+    n0, n1, n2 = lower.shape
+    for d0, d1, d2 in np.ndindex(2, 2, 2):
+        if d0 or d1 or d2:
+            crossed |= lower != below[d0:d0 + n0, d1:d1 + n1, d2:d2 + n2]
+    mask = np.zeros(block.shape, dtype=bool)
+    mask[1:, 1:, 1:] = crossed
+    return mask
 
 
 def edge_keys(position: np.ndarray, shape: tuple[int, ...], first_vertex: int) -> np.ndarray:
@@ -1152,13 +1212,14 @@ def is_below(values: np.ndarray, level: float, voxel: float) -> np.ndarray:
 
 
 def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
-                     border_outside: bool, timer: StageTimer,
-                     level: float = 0.0) -> tuple[np.ndarray, np.ndarray, int]:
+                     border_outside: bool, timer: StageTimer, level: float = 0.0,
+                     built: BuiltLevels | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """The whole meshing of DESIGN §5 on ``levels`` (the grid and its coarse-to-fine levels,
     finest first; see ``coarse_to_fine_grid``) of the ``level`` set (model units; the cloud's
     ``surface_level``) of ``evaluate``: model-frame vertices, faces, and the number of voxels
     evaluated; adds "marching_cubes" to ``timer``. Everything (which voxels are evaluated, sign
-    propagation, lines of sight, the thin-part levels) runs on ``evaluate`` minus ``level``."""
+    propagation, lines of sight, the thin-part levels) runs on ``evaluate`` minus ``level``;
+    ``built`` keeps and gives the coarser levels (``BuiltLevels``)."""
     num_queries = 0
     level = np.float32(level)
 
@@ -1169,7 +1230,7 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
         return values - level if level else values
 
     grid = levels[0]
-    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer)[0]
+    values = coarse_to_fine_grid(levels, points, counted, border_outside, timer, built)[0]
     with timer.stage("marching_cubes"):
         coverage_level = covering_level(grid, values, points)
         vertices, faces = marching_cubes(grid, values, level=coverage_level * grid.voxel)

@@ -17,6 +17,7 @@ from service.artifacts import DEFAULT_PRECISION, ModelIntegrityError
 from service.encoding import Encoding
 from service.engine import Engine
 from service.errors import InputError
+from service.lattice import ValueLattice
 from service.region import Region
 
 GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "encoder.int8.onnx",
@@ -385,14 +386,44 @@ def fresh_encoding(engine, sphere) -> Encoding:
 
 
 def test_same_mesh_again_runs_no_decoder_query(engine, fresh_encoding):
+    """Again at 64: no decoder query, and the 32 level is not even read from the values (the
+    lattice kept it built, ``meshing.BuiltLevels``): the same bytes. A lattice that went through
+    bytes (Redis) holds the values but no built level: it reads them all, the same mesh again."""
     first = engine.mesh(fresh_encoding, 64)
     again = engine.mesh(fresh_encoding, 64)
     assert first.decoder_queries == first.num_queries > 0
-    assert again.decoder_queries == 0 and again.num_queries == first.num_queries
+    assert again.decoder_queries == 0 and 0 < again.num_queries < first.num_queries
     np.testing.assert_array_equal(again.vertices, first.vertices)
     np.testing.assert_array_equal(again.faces, first.faces)
     assert len(fresh_encoding.values) == first.num_queries
     assert fresh_encoding.nbytes > sum(a.nbytes for a in fresh_encoding.arrays())
+
+    values_alone = ValueLattice.from_bytes(fresh_encoding.values.to_bytes())
+    assert values_alone.nbytes < fresh_encoding.values.nbytes  # the built 32 level counted
+    fresh_encoding.values = values_alone
+    rebuilt = engine.mesh(fresh_encoding, 64)
+    assert rebuilt.decoder_queries == 0 and rebuilt.num_queries == first.num_queries
+    np.testing.assert_array_equal(rebuilt.vertices, first.vertices)
+    np.testing.assert_array_equal(rebuilt.faces, first.faces)
+
+
+def test_built_levels_are_kept_per_field_and_for_whole_clouds_only(engine, fresh_encoding):
+    """An ensemble's mean is another field: it builds its own levels, so its mesh after the
+    single model's is the one from the same values without the single model's built levels;
+    and a region keeps none (one set per box would pile up)."""
+    engine.mesh(fresh_encoding, 64)
+    values_after_single = fresh_encoding.values.to_bytes()
+    ensemble = engine.mesh(fresh_encoding, 64, ensemble=2)
+    fresh_encoding.values = ValueLattice.from_bytes(values_after_single)
+    without_levels = engine.mesh(fresh_encoding, 64, ensemble=2)
+    np.testing.assert_array_equal(ensemble.vertices, without_levels.vertices)
+    np.testing.assert_array_equal(ensemble.faces, without_levels.faces)
+    assert ensemble.num_queries == without_levels.num_queries    # its 32 level built too
+    assert engine.mesh(fresh_encoding, 64, ensemble=2).num_queries < ensemble.num_queries
+    region = Region.parse((-0.5, -0.5, -0.5, 0.0, 0.0, 0.0))
+    first = engine.mesh(fresh_encoding, 64, region=region)
+    again = engine.mesh(fresh_encoding, 64, region=region)
+    assert again.decoder_queries == 0 and again.num_queries == first.num_queries
 
 
 def test_finer_mesh_decodes_only_new_voxels_and_equals_a_cold_one(engine, fresh_encoding):

@@ -635,3 +635,22 @@ def test_points_values_are_cached_per_cloud():
         again = CachedEvaluator(lattice, "exact", evaluate)
         np.testing.assert_array_equal(again.at_points(sample, model_points[sample]), read)
         assert again.decoded == 0
+
+
+def test_marching_cubes_skips_only_cubes_without_a_sign_change():
+    """``crossed_cubes`` marks a cube (at its upper corner, as scikit-image reads the mask)
+    exactly when its eight corners are not all on one side, so the masked marching cubes gives
+    the unmasked triangles."""
+    rng = np.random.default_rng(4)
+    field = ndimage.gaussian_filter(rng.normal(size=(23, 19, 17)).astype(np.float32), 2.0)
+    mask = meshing.crossed_cubes(field)
+    below = field < 0
+    corners = np.stack([below[a:a + 22, b:b + 18, c:c + 16]
+                        for a in (0, 1) for b in (0, 1) for c in (0, 1)])
+    np.testing.assert_array_equal(mask[1:, 1:, 1:], corners.any(0) & ~corners.all(0))
+    assert not mask[0].any() and not mask[:, 0].any() and not mask[:, :, 0].any()
+    assert 0 < mask.mean() < 0.5
+    plain = measure.marching_cubes(field, 0.0, allow_degenerate=False)
+    masked = measure.marching_cubes(field, 0.0, allow_degenerate=False, mask=mask)
+    np.testing.assert_array_equal(plain[0], masked[0])
+    np.testing.assert_array_equal(plain[1], masked[1])
