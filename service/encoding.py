@@ -26,6 +26,14 @@ def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
     return flat_cell_id(cell_index(np.asarray(points, dtype=np.float32), s), s).astype(np.int64)
 
 
+def cell_order(ids: np.ndarray, s: int) -> np.ndarray:
+    """The stable sort order of cell ids ``ids`` [M] at scale ``s``, sorted as uint16 when the
+    s³ cells fit (numpy sorts integers of ≤ 16 bits by radix: ~9× faster than int64 at 200k)."""
+    if s ** 3 <= np.iinfo(np.uint16).max + 1:
+        ids = ids.astype(np.uint16)
+    return np.argsort(ids, kind="stable")
+
+
 class CellMaxima:
     """The channel-wise max of per-point features over each cell of one scale, accumulated
     chunk by chunk: a sort and one max per cell's run of sorted rows, so the cost is the sort
@@ -42,13 +50,15 @@ class CellMaxima:
 
     def add(self, ids: np.ndarray, features: np.ndarray) -> None:
         """Fold ``features`` [M, C] of points in cells ``ids`` [M] into the maxima."""
-        self.fold(*self.chunk_maxima(ids, features))
+        self.fold(*self.chunk_maxima(ids, features, self.s))
 
     @staticmethod
-    def chunk_maxima(ids: np.ndarray, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The cells ``ids`` [M] holds (sorted) and the max of ``features`` [M, C] over each,
-        as int32 bit patterns: the part of ``add`` that chunks can run side by side."""
-        order = np.argsort(ids, kind="stable")
+    def chunk_maxima(ids: np.ndarray, features: np.ndarray,
+                     s: int) -> tuple[np.ndarray, np.ndarray]:
+        """The cells ``ids`` [M] (at scale ``s``) holds, sorted, and the max of ``features``
+        [M, C] over each, as int32 bit patterns: the part of ``add`` that chunks can run side by
+        side."""
+        order = cell_order(ids, s)
         sorted_ids = ids[order]
         starts = np.flatnonzero(np.r_[True, sorted_ids[1:] != sorted_ids[:-1]])
         # Non-negative float32 values order as their int32 bit patterns, and numpy's integer

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from service import contract, denoise, meshing, outliers
 from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
-from service.encoding import CellMaxima, Encoding, cell_ids
+from service.encoding import CellMaxima, Encoding, cell_ids, cell_order
 from service.errors import InputError, NoSurfaceError
 from service.features import InCellKNN, Normalisation, bounds
 from service.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
@@ -230,8 +230,8 @@ class Engine:
             normalisation = Normalisation.fit(points)
             model_points = denoise.project_dense_cloud(normalisation.to_model(points),
                                                        self.workers)
-            model_points = model_points[np.argsort(cell_ids(model_points, max(self.scales)),
-                                                   kind="stable")]
+            finest = max(self.scales)
+            model_points = model_points[cell_order(cell_ids(model_points, finest), finest)]
             widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}
             point_features = [np.empty((len(model_points), widths[contract.point_features(s)]),
                                        dtype=np.float32) for s in self.scales]
@@ -251,7 +251,7 @@ class Engine:
                 self._encoder.run_with_iobinding(binding)
                 outputs = dict(zip(self._encoder_outputs, binding.get_outputs()))
                 return [CellMaxima.chunk_maxima(
-                    cell_ids(chunk, s), outputs[contract.cell_point_features(s)].numpy())
+                    cell_ids(chunk, s), outputs[contract.cell_point_features(s)].numpy(), s)
                     for s in self.scales]
 
             for chunk_maxima in self._map(encode_chunk,

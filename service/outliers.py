@@ -36,6 +36,9 @@ ISOLATION_SPACINGS = 10.0
 LINK_SPACINGS = 10.0
 MIN_BODY_SHARE = 0.01
 KEEP_SPACINGS = 2.0
+MAX_CUBE_TABLE = 2 ** 24
+"""Cubes in ``within``'s table (16 MB): a body spread over more of them (no real scan's: ~10⁵ at
+20k samples) has every point searched instead."""
 
 
 def rule_id() -> str:
@@ -64,26 +67,39 @@ def find_outliers(points: np.ndarray, workers: int = 1) -> np.ndarray:
 def within(points: np.ndarray, near: np.ndarray, reach: float, workers: int = 1) -> np.ndarray:
     """Boolean [P]: whether each of ``points`` lies within ``reach`` of some point of ``near``.
 
-    A point sharing a cube of side reach/√3 with a ``near`` point is within reach of it: that
+    A point sharing a cube of side reach/√3 with a ``near`` point is within reach of it: a
+    boolean table of the cubes over ``near``'s bounding box (up to ``MAX_CUBE_TABLE`` cubes)
     settles ~90 % of a big cloud's points without a neighbour search; the rest are searched."""
+    inside = np.zeros(len(points), dtype=bool)
     side = reach / np.sqrt(3.0)
-    origin = bounds(near)[0]
-
-    def cube_keys(x: np.ndarray) -> np.ndarray:
-        # far points clip to the edge of a range no real cloud's body spans, so never collide
-        ijk = np.clip(np.floor((x - origin) / side), -2 ** 20, 2 ** 20 - 1).astype(np.int64)
-        ijk += 2 ** 20
-        return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-
-    cubes = np.unique(cube_keys(near))
-    keys = cube_keys(points)
-    inside = cubes[np.minimum(np.searchsorted(cubes, keys), len(cubes) - 1)] == keys
+    lo, hi = bounds(near)
+    shape = np.floor((hi - lo) / side).astype(np.int64) + 1
+    if int(np.prod(shape)) <= MAX_CUBE_TABLE:
+        table = np.zeros(int(np.prod(shape)), dtype=bool)
+        table[cube_of(near, lo, side, shape)[0]] = True
+        cube, in_box = cube_of(points, lo, side, shape)
+        inside = in_box & table[cube]
     rest = np.flatnonzero(~inside)
     if len(rest):
         distance, _ = cKDTree(near).query(points[rest], 1, distance_upper_bound=reach,
                                           workers=workers)
         inside[rest] = distance <= reach
     return inside
+
+
+def cube_of(points: np.ndarray, lo: np.ndarray, side: float,
+            shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The flat index [P] of each point's cube of ``side`` in the table of ``shape`` cubes from
+    ``lo`` (clipped into the table), and whether the point lies in the table's box at all;
+    computed column by column (no [P, 3] temporaries)."""
+    flat = np.zeros(len(points), dtype=np.int64)
+    in_box = np.ones(len(points), dtype=bool)
+    for axis in range(3):
+        index = np.floor((points[:, axis] - lo[axis]) / side)
+        in_box &= (index >= 0) & (index < shape[axis])
+        flat *= int(shape[axis])
+        flat += np.clip(index, 0, shape[axis] - 1).astype(np.int64)
+    return flat, in_box
 
 
 def body_of_sample(sample: np.ndarray, workers: int = 1) -> tuple[np.ndarray, float]:

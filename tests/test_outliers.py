@@ -68,7 +68,10 @@ def test_repeated_points_keep_their_spacing():
     assert not outliers.find_outliers(np.repeat(cloud[:5], 10, axis=0)).any()
 
 
-def test_within_agrees_with_a_plain_distance_check():
+@pytest.mark.parametrize("cube_table", [outliers.MAX_CUBE_TABLE, 0])
+def test_within_agrees_with_a_plain_distance_check(monkeypatch, cube_table):
+    """With the cube table and without it (a body spread over too many cubes)."""
+    monkeypatch.setattr(outliers, "MAX_CUBE_TABLE", cube_table)
     rng = np.random.default_rng(13)
     near = rng.uniform(-1, 1, (500, 3))
     points = np.vstack([rng.uniform(-1.5, 1.5, (3000, 3)), [[1e9, 0, 0], [-1e12, 5, 5]]])
