@@ -45,9 +45,11 @@ class EncodingCache(Protocol):
     def put(self, cloud_id: str, encoding: Encoding) -> None:
         """Store an encoding; never raises for a backend failure (it logs and keeps serving)."""
 
-    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
+    def put_values(self, cloud_id: str, encoding: Encoding, decoded: bool = True) -> None:
         """Store the decoded values that meshing added to ``encoding.values`` (counted in the
-        byte budget, kept under the graphs id); never raises for a backend failure."""
+        byte budget, kept under the graphs id); ``decoded`` False: only levels built from
+        values held already were added (``meshing.BuiltLevels``, in memory alone): count them.
+        Never raises for a backend failure."""
 
     def contains(self, cloud_id: str) -> bool:
         """Whether ``get`` would find the id now, without transferring the encoding."""
@@ -136,7 +138,7 @@ class MemoryCache:
             self._sizes[cloud_id] = size
             self._bytes += size
 
-    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
+    def put_values(self, cloud_id: str, encoding: Encoding, decoded: bool = True) -> None:
         """Count the grown value lattice of a held encoding (evicting others if it no longer
         fits); an encoding no longer held is not stored again."""
         if self.contains(cloud_id):
@@ -299,15 +301,16 @@ class RedisCache:
         self.fallback.put(cloud_id, encoding)
         self._pend(cloud_id, "put")
 
-    def put_values(self, cloud_id: str, encoding: Encoding) -> None:
-        if self._available():
+    def put_values(self, cloud_id: str, encoding: Encoding, decoded: bool = True) -> None:
+        # Built levels are not sent: each request reads the encoding afresh from Redis
+        if decoded and self._available():
             try:
                 self._client.set(self.values_key(cloud_id), encoding.values.to_bytes(),
                                  ex=self.ttl_s)
                 return
             except redis.RedisError as error:
                 self._failed("set values", error)
-        self.fallback.put_values(cloud_id, encoding)
+        self.fallback.put_values(cloud_id, encoding, decoded)
 
     def contains(self, cloud_id: str) -> bool:
         if self._available():

@@ -170,8 +170,8 @@ DENSE_INDEX_VOXELS = 2 ** 25
 ``near_voxel_index`` builds as a boolean grid rather than packed bits."""
 
 LEVEL_STORE_VOXELS = 2 ** 22
-"""A coarser level of a mesh is kept for the cloud's next mesh (``BuiltLevels``) up to this
-many voxels: the 32, 64 and 128 levels (a whole cloud's 128 level has ~2.4M) that every finer
+"""A level of a mesh is kept for the cloud's next mesh (``BuiltLevels``) up to this many voxels:
+the 32, 64 and 128 levels (a whole cloud's 128 level has ~2.4M, ~2.7 MB kept) that every finer
 mesh builds first, not a 256 level's ~20 MB."""
 
 MARCHING_BLOCK = 64
@@ -830,13 +830,14 @@ def finest_values_kind(levels: list[Grid]) -> str:
 
 @dataclass(frozen=True)
 class BuiltLevels:
-    """Where ``coarse_to_fine_grid`` keeps the coarser levels it builds for one cloud's next
-    mesh, in that cloud's value lattice. A level of the whole cloud (its values and evaluated
-    voxels) is a pure function of the decoded values, its grid and the surface level
-    (``field``: the evaluator's ``field_id`` and the level), so a re-mesh, or a finer mesh,
-    starts from the levels below the one requested instead of repeating their sign
-    propagation, lines of sight and closure passes. The requested level itself is always
-    built from the values."""
+    """Where ``coarse_to_fine_grid`` keeps the levels it builds for one cloud's next mesh, in
+    that cloud's value lattice. A level of the whole cloud (its values and evaluated voxels) is
+    a pure function of the decoded values, its grid and the surface level (``field``: the
+    evaluator's ``field_id`` and the level), and the levels of resolutions N and 2N nest (the
+    N mesh's grid is the 2N mesh's coarser level), so a re-mesh (another format, other
+    post-processing) or a finer mesh starts from the levels held instead of repeating their
+    sign propagation, lines of sight and closure passes; marching cubes always runs. Levels
+    above ``LEVEL_STORE_VOXELS`` are rebuilt from the values each time."""
 
     store: ValueLattice
     field: tuple[str, float]
@@ -884,22 +885,20 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
     ``FinestValues``), so a level has the same values in a mesh of its own resolution and as a
     coarser level of a finer mesh.
 
-    With ``built``, the coarser levels are taken from it where held and kept there when built.
+    With ``built``, every level is taken from it where held and kept there when built.
 
     Measured on examples/example.ply at 128 (bench/NOTES.md): 68k decoder queries instead of
     201k, and with exact distances in place of the decoder CD 0.0122 against 0.0123.
     """
     grid = levels[0]
+    held = built.recall(grid) if built is not None else None
+    if held is not None:
+        return held
     if len(levels) == 1:
         values, evaluated = sign_grid(grid, points, evaluate, border_outside, timer)
-        return values, VoxelSet.from_dense(evaluated)
-    coarse = built.recall(levels[1]) if built is not None else None
-    if coarse is None:
-        coarse = coarse_to_fine_grid(levels[1:], points, evaluate, border_outside, timer, built)
-        if built is not None:
-            built.remember(levels[1], *coarse)
-    coarse_values, coarse_evaluated = coarse
-    del coarse
+        return built_level(built, grid, values, VoxelSet.from_dense(evaluated))
+    coarse_values, coarse_evaluated = coarse_to_fine_grid(levels[1:], points, evaluate,
+                                                          border_outside, timer, built)
     start = time.perf_counter()
     voxel, coarse_voxel = np.float32(grid.voxel), np.float32(levels[1].voxel)
     offset = coarse_offset(grid, levels[1])
@@ -926,6 +925,14 @@ def coarse_to_fine_grid(levels: list[Grid], points: np.ndarray, evaluate: Evalua
         start = time.perf_counter()
         wanted_index = unevaluated_neighbours_across_sign_changes(values, evaluated, allowed,
                                                                   wanted_index)
+    return built_level(built, grid, values, evaluated)
+
+
+def built_level(built: BuiltLevels | None, grid: Grid, values: np.ndarray,
+                evaluated: VoxelSet) -> tuple[np.ndarray, VoxelSet]:
+    """``(values, evaluated)``, kept in ``built`` first when there is one."""
+    if built is not None:
+        built.remember(grid, values, evaluated)
     return values, evaluated
 
 

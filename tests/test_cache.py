@@ -131,6 +131,16 @@ def test_lru_counts_decoded_values_in_its_budget():
     assert cache.nbytes == 0 and not cache.contains("a")
 
 
+def test_lru_counts_levels_built_without_decoding():
+    encoding = make_encoding(50)
+    cache = MemoryCache(max_bytes=10 * encoding.nbytes)
+    cache.put("a", encoding)
+    before = cache.nbytes
+    encoding.values.remember_level(("a level",), object(), 1000)
+    cache.put_values("a", encoding, decoded=False)
+    assert cache.nbytes == before + 1000 == encoding.nbytes
+
+
 @pytest.mark.skipif(RedisServer.binary is None, reason="redis-server is not installed")
 def test_redis_keeps_decoded_values_beside_the_encoding_under_the_graphs_id():
     server = RedisServer().start()
@@ -144,6 +154,10 @@ def test_redis_keeps_decoded_values_beside_the_encoding_under_the_graphs_id():
         found, values = cache.get("a").values.lookup("test/fp32", 4096,
                                                      np.array([1, 9, 7], np.int64))
         assert found.tolist() == [True, True, False] and values[:2].tolist() == [-0.25, 0.125]
+        stored = server.client().get(cache.values_key("a"))
+        encoding.values.add("test/fp32", 4096, np.array([3], np.int64), np.array([1.0], np.float32))
+        cache.put_values("a", encoding, decoded=False)  # levels alone: nothing sent
+        assert server.client().get(cache.values_key("a")) == stored
         assert server.client().ttl(cache.values_key("a")) > 0
         other_model = RedisCache(url, graphs_id="v2/int8", ttl_s=60, fallback=MemoryCache(2**30))
         other_precision = RedisCache(url, graphs_id="v1/fp32", ttl_s=60,

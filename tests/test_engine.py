@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from conftest import REPO, chamfer_distance, largest_component
 
 from service import engine as engine_module
+from service import meshing
 from service.artifacts import DEFAULT_PRECISION, ModelIntegrityError
 from service.encoding import Encoding
 from service.engine import Engine
@@ -386,13 +387,15 @@ def fresh_encoding(engine, sphere) -> Encoding:
 
 
 def test_same_mesh_again_runs_no_decoder_query(engine, fresh_encoding):
-    """Again at 64: no decoder query, and the 32 level is not even read from the values (the
-    lattice kept it built, ``meshing.BuiltLevels``): the same bytes. A lattice that went through
-    bytes (Redis) holds the values but no built level: it reads them all, the same mesh again."""
+    """Again at 64: no decoder query, and no voxel even read from the values but the cloud's
+    surface-level points (the lattice kept the 32 and 64 levels built, ``meshing.BuiltLevels``):
+    the same bytes. A lattice that went through bytes (Redis) holds the values but no built
+    level: it reads them all, the same mesh again."""
     first = engine.mesh(fresh_encoding, 64)
     again = engine.mesh(fresh_encoding, 64)
     assert first.decoder_queries == first.num_queries > 0
-    assert again.decoder_queries == 0 and 0 < again.num_queries < first.num_queries
+    assert again.decoder_queries == 0
+    assert again.num_queries == len(meshing.surface_level_sample(fresh_encoding.points))
     np.testing.assert_array_equal(again.vertices, first.vertices)
     np.testing.assert_array_equal(again.faces, first.faces)
     assert len(fresh_encoding.values) == first.num_queries
@@ -427,11 +430,16 @@ def test_built_levels_are_kept_per_field_and_for_whole_clouds_only(engine, fresh
 
 
 def test_finer_mesh_decodes_only_new_voxels_and_equals_a_cold_one(engine, fresh_encoding):
+    """64 after 32 starts from the 32 mesh's level, held built: it decodes, and asks, only the
+    64 level's voxels (every voxel a cold 64 mesh asks but the 32 mesh's)."""
     coarse = engine.mesh(fresh_encoding, 32)
     fine = engine.mesh(fresh_encoding, 64)
     cold = engine.mesh(fresh_encoding, 64, use_cache=False)
-    assert cold.decoder_queries == cold.num_queries == fine.num_queries
-    assert fine.decoder_queries == cold.num_queries - coarse.num_queries
+    assert cold.decoder_queries == cold.num_queries
+    assert fine.decoder_queries == cold.num_queries - coarse.num_queries > 0
+    # and the cloud's surface-level points, whose values the 32 mesh decoded
+    points_asked = len(meshing.surface_level_sample(fresh_encoding.points))
+    assert fine.num_queries == fine.decoder_queries + points_asked
     np.testing.assert_array_equal(fine.vertices, cold.vertices)
     np.testing.assert_array_equal(fine.faces, cold.faces)
 

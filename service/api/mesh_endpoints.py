@@ -143,7 +143,7 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
     ``Server-Timing`` header (milliseconds), the decoder queries that ran to
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
-    values are stored in ``cache`` beside the encoding."""
+    values (and levels built) are stored in ``cache`` beside the encoding."""
 
     def job():
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
@@ -152,9 +152,11 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start
 
+    held_bytes = encoding.values.nbytes
     result, data, write_s = await jobs.run(job)
-    if cache is not None and result.decoder_queries:
-        await run_in_threadpool(cache.put_values, cloud_id, encoding)
+    if cache is not None and (result.decoder_queries or encoding.values.nbytes != held_bytes):
+        await run_in_threadpool(cache.put_values, cloud_id, encoding,
+                                bool(result.decoder_queries))
     timings = {**result.timings, "write": write_s}
     metrics.stages(timings)
     headers = {
