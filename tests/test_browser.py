@@ -218,6 +218,9 @@ def test_download_buttons_save_the_mesh_shown(service, browser, tmp_path):
     browser.get(f"{service.url}/?resolution=40")
     browser.find_element(By.ID, "file-input").send_keys(str(EXAMPLE))
     faces = int(wait_for_mesh(browser, 40)["faces"])
+    # nothing in the panel is wider than it (a horizontal scrollbar covered its last row)
+    assert browser.execute_script(
+        "const p = document.getElementById('panel'); return p.scrollWidth <= p.clientWidth")
     for fmt in ("stl", "ply"):
         browser.find_element(By.CSS_SELECTOR, f"#downloads button[data-format={fmt}]").click()
         wait_until(lambda: any(p.suffix == f".{fmt}" for p in tmp_path.iterdir()), WAIT_S,
