@@ -1226,7 +1226,7 @@ def mesh_near_points(levels: list[Grid], points: np.ndarray, evaluate: Evaluate,
     ``surface_level``) of ``evaluate``: model-frame vertices, faces, and the number of voxels
     evaluated; adds "marching_cubes" to ``timer``. Everything (which voxels are evaluated, sign
     propagation, lines of sight, the thin-part levels) runs on ``evaluate`` minus ``level``;
-    ``built`` keeps and gives the coarser levels (``BuiltLevels``)."""
+    ``built`` keeps and gives the levels built (``BuiltLevels``)."""
     num_queries = 0
     level = np.float32(level)
 
