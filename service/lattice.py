@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import json
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -40,6 +41,11 @@ points rather than lattice coordinates."""
 
 LATTICE_FORMAT = 1
 """Version of ``ValueLattice.to_bytes``; ``from_bytes`` refuses any other."""
+
+MAX_LEVEL_BYTES = 16 * 2 ** 20
+"""Bytes of built levels one cloud keeps (``ValueLattice.remember_level``), least recently used
+first out: every resolution family has levels of its own, and a client sliding through the
+resolutions would otherwise keep ~1–3 MB for each."""
 
 
 def key_resolution(resolution: int) -> int:
@@ -78,7 +84,7 @@ class ValueLattice:
 
     def __init__(self) -> None:
         self._tables: dict[tuple[str, int], _Values] = {}
-        self._levels: dict[tuple, tuple[object, int]] = {}
+        self._levels: OrderedDict[tuple, tuple[object, int]] = OrderedDict()
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -95,15 +101,23 @@ class ValueLattice:
         """A level ``remember_level`` kept under ``key``, or None."""
         with self._lock:
             held = self._levels.get(key)
+            if held is not None:
+                self._levels.move_to_end(key)
         return None if held is None else held[0]
 
     def remember_level(self, key: tuple, level: object, nbytes: int) -> None:
         """Keep a level built from this lattice's values (``service.meshing.BuiltLevels``: a
         pure function of them and of ``key``) for the next mesh of the cloud; ``nbytes`` counts
-        in ``nbytes``. Kept in memory only: ``to_bytes`` leaves levels out, since any replica
-        rebuilds one from the values without a decoder query."""
+        in ``nbytes``, and the least recently used levels go beyond ``MAX_LEVEL_BYTES``. Kept in
+        memory only: ``to_bytes`` leaves levels out, since any replica rebuilds one from the
+        values without a decoder query."""
         with self._lock:
             self._levels[key] = (level, int(nbytes))
+            self._levels.move_to_end(key)
+            held = sum(size for _, size in self._levels.values())
+            while held > MAX_LEVEL_BYTES and len(self._levels) > 1:
+                _, (_, size) = self._levels.popitem(last=False)
+                held -= size
 
     def lookup(self, decoder: str, family: int, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(found [M] bool, values [M] float32, meaningful where found) for int64 ``keys``."""

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from service.errors import InputError
+from service import lattice as lattice_module
 from service.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
 
 
@@ -44,3 +45,20 @@ def test_bytes_round_trip_and_corrupt_bytes_are_refused():
     for corrupt in (b"", b"not a lattice", lattice.to_bytes()[:-20]):
         with pytest.raises(InputError):
             ValueLattice.from_bytes(corrupt)
+
+
+def test_built_levels_are_kept_up_to_a_byte_budget_least_recently_used_first_out(monkeypatch):
+    """A client sliding through resolutions builds levels for each family; the lattice keeps
+    ``MAX_LEVEL_BYTES`` of them, dropping the level used least recently."""
+    monkeypatch.setattr(lattice_module, "MAX_LEVEL_BYTES", 3000)
+    values = ValueLattice()
+    for name in ("a", "b", "c"):
+        values.remember_level((name,), name.upper(), 1000)
+    assert values.nbytes == 3000
+    assert values.recall_level(("a",)) == "A"          # now the most recent
+    values.remember_level(("d",), "D", 1000)            # over budget: b goes
+    assert values.recall_level(("b",)) is None
+    assert [values.recall_level((n,)) for n in "acd"] == ["A", "C", "D"]
+    assert values.nbytes == 3000
+    values.remember_level(("huge",), "H", 5000)         # one level alone is still kept
+    assert values.recall_level(("huge",)) == "H" and values.nbytes == 5000
