@@ -28,13 +28,14 @@ from bench.testsets import (DEFAULT_DATA, RESULTS, cloud_path, load_cloud, load_
 from service import outliers
 from service.engine import Engine
 from service.errors import InputError, NoSurfaceError
+from service.features import bounds
 
 CASES = ("none", "far", "clump", "uniform1", "uniform5")
 
 
 def add_strays(points: np.ndarray, case: str, rng: np.random.Generator) -> np.ndarray:
     """The strays of ``case`` (module docstring) for a cloud [P, 3], in its frame."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
+    lo, hi = bounds(points)
     centre, extent = (lo + hi) / 2, float((hi - lo).max())
     if case == "none":
         return np.empty((0, 3))

@@ -20,7 +20,7 @@ from export.card import write_model_card
 from export.quantize import quantize_graphs
 from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
 from service import contract
-from service.encoding import cell_ids
+from service.features import cell_ids
 from service.features import InCellKNN
 from training.model import SurfR, load_checkpoint
 

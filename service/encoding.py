@@ -11,19 +11,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from service.errors import InputError
-from service.features import Normalisation, cell_index, flat_cell_id
+from service.features import Normalisation
 from service.lattice import ValueLattice
 
 ENCODING_FORMAT = 4
 """Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other (format 3:
 compact cell rows and the cell projections of the exact decoder algebra; 4: the count of
 outliers left out)."""
-
-
-def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
-    """int64 row-major cell id [P] of model-frame float32 ``points`` at scale ``s``: the same
-    float32 arithmetic the graphs run (``service.features.cell_index``)."""
-    return flat_cell_id(cell_index(np.asarray(points, dtype=np.float32), s), s).astype(np.int64)
 
 
 def cell_order(ids: np.ndarray, s: int) -> np.ndarray:

@@ -24,9 +24,9 @@ from scipy.spatial.transform import Rotation
 from service import contract, denoise, meshing, outliers
 from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
-from service.encoding import CellMaxima, Encoding, cell_ids, cell_order
+from service.encoding import CellMaxima, Encoding, cell_order
 from service.errors import InputError, NoSurfaceError
-from service.features import InCellKNN, Normalisation, bounds
+from service.features import InCellKNN, Normalisation, bounds, cell_ids
 from service.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
 from service.postprocess import PostProcess
 from service.region import Region

@@ -90,6 +90,12 @@ def flat_cell_id(cell: Any, s: int) -> Any:
     return (cell[..., 0] * s + cell[..., 1]) * s + cell[..., 2]
 
 
+def cell_ids(points: np.ndarray, s: int) -> np.ndarray:
+    """int64 row-major cell id [P] of model-frame float32 ``points`` at scale ``s``: the same
+    float32 arithmetic the graphs run (``cell_index``)."""
+    return flat_cell_id(cell_index(np.asarray(points, dtype=np.float32), s), s).astype(np.int64)
+
+
 @dataclass(frozen=True)
 class NeighbourWeights:
     """In-cell K nearest input points of each query at one scale.
@@ -122,8 +128,7 @@ class InCellKNN:
         self.num_points = len(points)
         self._trees = [cKDTree(self._offset_coords(points, s)) for s in scales]
         # each point's cell at the scales that can keep the scale before's neighbours
-        self._point_cells = [flat_cell_id(cell_index(points, s), s).astype(np.int64)
-                             if i and s % scales[i - 1] == 0 else None
+        self._point_cells = [cell_ids(points, s) if i and s % scales[i - 1] == 0 else None
                              for i, s in enumerate(scales)]
 
     @staticmethod
@@ -153,7 +158,7 @@ class InCellKNN:
                 result.append(self._search(i, queries, workers))
                 continue
             previous = result[-1]
-            cell = flat_cell_id(cell_index(queries, s), s).astype(np.int64)
+            cell = cell_ids(queries, s)
             kept = (np.all(self._point_cells[i][previous.index] == cell[:, None], axis=1)
                     & np.all(previous.weight > 0, axis=1))
             if kept.all():

@@ -843,8 +843,7 @@ class BuiltLevels:
     field: tuple[str, float]
 
     def _key(self, grid: Grid) -> tuple:
-        return (*self.field, grid.family, grid.step, tuple(int(i) for i in grid.start),
-                tuple(grid.shape))
+        return (*self.field, grid.family, grid.step, grid.start, grid.shape)
 
     def recall(self, grid: Grid) -> tuple[np.ndarray, VoxelSet] | None:
         if grid.family is None:
