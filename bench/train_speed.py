@@ -10,7 +10,10 @@ with. *current*: today's ``training.model``, eager, fused Adam: ``training.train
 *compiled* (``--compile``): the current step under ``torch.compile``. *current ×N processes*
 (``--processes N``): the current step data-parallel as ``training.train --processes N`` runs
 it (``training.parallel``: N single-threaded processes on B/N clouds each, gradients averaged),
-timed after the others in the same run; with ``--compile`` also compiled in each process.
+timed after the others in the same run; with ``--compile`` also compiled in each process;
+where the machine has jemalloc, once more with it preloaded (``training.allocator``: what
+``training.train`` runs). Every other variant uses glibc's malloc with DESIGN §3's settings, as
+the first model trained (without them the reference step ran 1.6–1.8× slower here: session 15).
 All in bf16 autocast, or all in float32 with ``--no-bf16`` (what ``training.train --no-bf16``
 trains in on CPUs without native bf16).
 Warm-up steps (and compilation) are not timed. Prints a table, writes
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -33,7 +37,7 @@ import torch
 
 from bench.testsets import RESULTS
 from service.features import InCellKNN
-from training import parallel
+from training import allocator, parallel
 from training.model import SurfR, surfr_loss
 
 
@@ -87,7 +91,7 @@ def make_step(model_class: type, fused: bool, compiled: bool, seed: int = 0,
         if data_parallel:
             parallel.average_gradients(model)
         optimizer.step()
-        return float(loss)
+        return float(loss.detach())
     return step
 
 
@@ -95,6 +99,7 @@ def _data_parallel_steps(rank: int, processes: int, args: argparse.Namespace,
                          rendezvous: Path, out: Path, compiled: bool) -> None:
     """One process of the data-parallel timing: its share of the batch, one thread; rank 0
     writes the step times."""
+    allocator.tune_glibc_malloc()
     parallel.start(rank, processes, rendezvous)
     torch.set_num_threads(1)
     batch = synthetic_batch(args.batch // processes, args.points, args.queries, seed=rank)
@@ -111,15 +116,23 @@ def _data_parallel_steps(rank: int, processes: int, args: argparse.Namespace,
     parallel.stop()
 
 
-def time_data_parallel(args: argparse.Namespace, compiled: bool = False) -> list[float]:
+def time_data_parallel(args: argparse.Namespace, compiled: bool = False,
+                       jemalloc: bool = False) -> list[float]:
     """Step times of the current step (compiled or eager) in ``args.processes`` data-parallel
-    processes."""
-    with tempfile.TemporaryDirectory() as folder:
-        out = Path(folder) / "times.json"
-        torch.multiprocessing.spawn(_data_parallel_steps, nprocs=args.processes,
-                                    args=(args.processes, args, Path(folder) / "rendezvous",
-                                          out, compiled))
-        return json.loads(out.read_text())
+    processes, with glibc's malloc or (``jemalloc``) as ``training.train`` starts them."""
+    saved = dict(os.environ)
+    if jemalloc:
+        os.environ.update(allocator.child_environment())
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            out = Path(folder) / "times.json"
+            torch.multiprocessing.spawn(_data_parallel_steps, nprocs=args.processes,
+                                        args=(args.processes, args, Path(folder) / "rendezvous",
+                                              out, compiled))
+            return json.loads(out.read_text())
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -136,6 +149,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="every variant in float32 instead of bf16 autocast")
     parser.add_argument("--out", type=Path, default=RESULTS / "train_speed.json")
     args = parser.parse_args(argv)
+    allocator.tune_glibc_malloc()
     torch.set_num_threads(args.threads)
     batch = synthetic_batch(args.batch, args.points, args.queries)
     steps = {"reference": make_step(reference_model_class(), fused=False, compiled=False,
@@ -159,6 +173,10 @@ def main(argv: list[str] | None = None) -> None:
         name = f"current x{args.processes} processes"
         times[name] = time_data_parallel(args)
         compile_s[name] = None  # in the children, not timed
+        if allocator.find_jemalloc() is not None:
+            name = f"current x{args.processes} processes, jemalloc"
+            times[name] = time_data_parallel(args, jemalloc=True)
+            compile_s[name] = None
         if args.compile:
             name = f"compiled x{args.processes} processes"
             times[name] = time_data_parallel(args, compiled=True)
@@ -166,13 +184,13 @@ def main(argv: list[str] | None = None) -> None:
     result = {"batch": args.batch, "points": args.points, "queries": args.queries,
               "threads": args.threads, "precision": "bf16" if args.bf16 else "fp32",
               "cpu": torch.backends.cpu.get_cpu_capability(), "warmup_s": compile_s, "steps": {}}
-    print(f"{'step':<22} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
+    print(f"{'step':<34} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
     for name, values in times.items():
         median = statistics.median(values)
         result["steps"][name] = {"median_s": median, "samples_per_s": args.batch / median,
                                  "times_s": values}
         warmup = "-" if compile_s[name] is None else f"{compile_s[name]:.1f}"
-        print(f"{name:<22} {median:9.3f} {args.batch / median:10.1f} {warmup:>10}")
+        print(f"{name:<34} {median:9.3f} {args.batch / median:10.1f} {warmup:>10}")
     reference = statistics.median(times["reference"])
     result["speedup"] = {name: reference / statistics.median(values)
                          for name, values in times.items() if name != "reference"}

@@ -156,3 +156,49 @@ def test_expected_sdf_loss_asks_for_a_field_that_crosses_zero():
     off, parts = surfr_loss(model, logit, magnitude, sdf)
     on, _ = surfr_loss(model, logit, magnitude, sdf, weights=LossWeights(expected=2.0))
     assert abs((on - off).item() - 2.0 * parts["expected"]) < 1e-5 and parts["expected"] > 0.01
+
+
+@pytest.mark.parametrize("leading, features", [((37,), (198, 594)), ((5, 3), (198, 198)),
+                                               ((50,), (512, 198)), ((40,), (3, 64)),
+                                               ((30,), (64, 2)), ((20,), (128, 128))])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_aligned_linear_gives_nn_linear_values_and_gradients(leading, features, bf16):
+    """The padded GEMMs (zero rows/columns sliced off) are the same sums as nn.Linear's."""
+    from training.model import AlignedLinear
+    torch.manual_seed(0)
+    aligned = AlignedLinear(*features)
+    plain = torch.nn.Linear(*features)
+    plain.load_state_dict(aligned.state_dict())
+    x = torch.randn(*leading, features[0], requires_grad=True)
+    x_plain = x.detach().clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out, out_plain = aligned(x), plain(x_plain)
+    assert out.shape == out_plain.shape == (*leading, features[1])
+    assert out.dtype == out_plain.dtype
+    torch.testing.assert_close(out, out_plain, rtol=0, atol=1e-6)
+    grad = torch.randn(out.shape)
+    (out.float() * grad).sum().backward()
+    (out_plain.float() * grad).sum().backward()
+    tolerance = {"rtol": 1e-2, "atol": 1e-2} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
+    torch.testing.assert_close(x.grad, x_plain.grad, **tolerance)
+    torch.testing.assert_close(aligned.weight.grad, plain.weight.grad, **tolerance)
+    torch.testing.assert_close(aligned.bias.grad, plain.bias.grad, **tolerance)
+    assert aligned.weight.grad.dtype == torch.float32
+
+
+def test_mlp_relus_work_in_place_and_train():
+    """BatchNorm keeps its input for backward, so the ReLU after it may overwrite its output;
+    an MLP's 2-D output is no view, so autograd allows it and gives nn.Linear's gradients."""
+    from training.model import mlp
+    torch.manual_seed(0)
+    network = mlp([3, 64, 198])
+    reference = torch.nn.Sequential(*(torch.nn.Linear(m.in_features, m.out_features)
+                                      if isinstance(m, torch.nn.Linear) else
+                                      torch.nn.ReLU() if isinstance(m, torch.nn.ReLU) else
+                                      torch.nn.BatchNorm1d(m.num_features) for m in network))
+    reference.load_state_dict(network.state_dict())
+    x = torch.randn(300, 3)
+    network(x).square().sum().backward()
+    reference(x).square().sum().backward()
+    for mine, theirs in zip(network.parameters(), reference.parameters()):
+        torch.testing.assert_close(mine.grad, theirs.grad, rtol=1e-4, atol=1e-3)

@@ -46,13 +46,77 @@ class SurfRConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
 
 
+GEMM_ALIGN = 8
+"""MKL's float32 GEMM on AVX2 runs at ~55 GFLOP/s a core when the output's row length is not a
+multiple of 8 floats, ~85 when it is (the 198-wide tokens, ``bench/NOTES.md``, session 15)."""
+
+
+def _aligned(n: int) -> int:
+    return -(-n // GEMM_ALIGN) * GEMM_ALIGN
+
+
+class _AlignedLinearFunction(torch.autograd.Function):
+    """x [M, I] @ W[O, I]ᵀ + b with every GEMM's output rows padded to a multiple of
+    ``GEMM_ALIGN`` (zero rows or columns of W, sliced off after): the same sums, faster."""
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cpu")
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        out_features, in_features = weight.shape
+        ctx.leading_shape = x.shape[:-1]
+        x = x.reshape(-1, in_features)
+        ctx.save_for_backward(x, weight)
+        padded = _aligned(out_features) - out_features
+        if padded == 0:
+            out = F.linear(x, weight, bias)
+        else:
+            out = F.linear(x, F.pad(weight, (0, 0, 0, padded)), F.pad(bias, (0, padded)))[
+                :, :out_features]
+        if len(ctx.leading_shape) == 1:
+            return out  # not a view: the ReLU after it may work in place
+        return out.view(*ctx.leading_shape, out_features)
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cpu")
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        out_features, in_features = weight.shape
+        grad = grad.reshape(-1, out_features)
+        grad_x = grad_weight = grad_bias = None
+        if ctx.needs_input_grad[0]:
+            padded = _aligned(in_features) - in_features
+            grad_x = torch.mm(grad, F.pad(weight, (0, padded)).to(grad.dtype))[
+                :, :in_features].view(*ctx.leading_shape, in_features)
+        if ctx.needs_input_grad[1]:
+            x = x.to(grad.dtype)
+            if out_features % GEMM_ALIGN == 0 or in_features % GEMM_ALIGN != 0 and \
+                    out_features > in_features:
+                grad_weight = torch.mm(x.t(), grad).t()  # output rows of length O
+            else:
+                grad_weight = torch.mm(grad.t(), x)      # output rows of length I
+            grad_weight = grad_weight.to(weight.dtype)
+        if ctx.needs_input_grad[2]:
+            grad_bias = grad.sum(0).to(weight.dtype)
+        return grad_x, grad_weight, grad_bias
+
+
+class AlignedLinear(nn.Linear):
+    """``nn.Linear`` (same parameters, same checkpoints) whose GEMMs run on aligned rows;
+    exported and traced graphs get ``nn.Linear``'s own (the engine has its own kernels)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.bias is None or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+            return super().forward(x)
+        return _AlignedLinearFunction.apply(x, self.weight, self.bias)
+
+
 def mlp(dims: list[int], final_activation: bool = True) -> nn.Sequential:
     """Linear layers with BatchNorm+ReLU after each hidden layer (and the last, if asked)."""
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
-        layers.append(nn.Linear(a, b))
+        layers.append(AlignedLinear(a, b))
         if i < len(dims) - 2 or final_activation:
-            layers += [nn.BatchNorm1d(b), nn.ReLU()]
+            layers += [nn.BatchNorm1d(b), nn.ReLU(inplace=True)]  # BN's backward keeps its input
     return nn.Sequential(*layers)
 
 
@@ -73,7 +137,7 @@ class _CellMax(torch.autograd.Function):
     def backward(ctx, grad_out: torch.Tensor):
         features, cell, out = ctx.saved_tensors
         is_max = features == out.index_select(0, cell)
-        return grad_out.index_select(0, cell) * is_max, None, None
+        return torch.where(is_max, grad_out.index_select(0, cell), 0.0), None, None
 
 
 def cell_max(features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torch.Tensor:
@@ -132,10 +196,11 @@ class CrossScaleAttention(nn.Module):
 
     def __init__(self, dim: int, ffn_dim: int):
         super().__init__()
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.proj = nn.Linear(dim, dim)
+        self.qkv = AlignedLinear(dim, 3 * dim)
+        self.proj = AlignedLinear(dim, dim)
         self.norm1 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, dim))
+        self.ffn = nn.Sequential(AlignedLinear(dim, ffn_dim), nn.ReLU(),
+                                 AlignedLinear(ffn_dim, dim))
         self.norm2 = nn.LayerNorm(dim)
         self.scale = 1.0 / math.sqrt(dim)
 

@@ -34,7 +34,7 @@ import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
-from training import parallel
+from training import allocator, parallel
 from training.dataset import Batch, ShardSet
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss
 from training.samples import DEFAULT_VAL_MESHES
@@ -227,6 +227,7 @@ def train(cfg: TrainConfig) -> None:
     rendezvous = Path(cfg.out) / ".rendezvous"
     rendezvous.parent.mkdir(parents=True, exist_ok=True)
     rendezvous.unlink(missing_ok=True)
+    allocator.use_jemalloc_in_children()
     torch.multiprocessing.spawn(train_process, args=(cfg,), nprocs=cfg.processes, join=True)
 
 
@@ -234,6 +235,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     """One training process: the whole run when ``cfg.processes`` is 1, else rank ``rank``."""
     parallel_run = cfg.processes > 1
     lead = rank == 0
+    allocator.tune_glibc_malloc()  # under jemalloc (spawned ranks) this tunes an unused heap
     if parallel_run:
         logging.basicConfig(level=logging.INFO if lead else logging.WARNING,
                             format="%(asctime)s %(name)s %(message)s")
