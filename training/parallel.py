@@ -1,9 +1,9 @@
 """Data-parallel training on the CPU: N processes of one thread each, gradients averaged.
 
-A training step on 2 cores spends half its time in memory-bound elementwise work (BatchNorm,
-ReLU, dtype copies) that torch spreads poorly over threads; two single-threaded processes on half
-the batch each do more samples per second than one process on both cores (bench/NOTES.md,
-session 4). Every process holds the same weights: they start from rank 0's, and each step
+Two single-threaded processes on half the batch each, started with jemalloc
+(``training.allocator``), are the fastest way found to run a step on 2 cores: 5–7 % ahead of
+one process on both (whose allocator is chosen before it starts), which they match on glibc
+(bench/NOTES.md, sessions 4 and 15). Every process holds the same weights: they start from rank 0's, and each step
 averages the gradients (one all-reduce of one flat buffer, gloo), so the identical optimizer
 steps keep them identical.
 """
