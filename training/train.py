@@ -227,7 +227,8 @@ def train(cfg: TrainConfig) -> None:
     rendezvous = Path(cfg.out) / ".rendezvous"
     rendezvous.parent.mkdir(parents=True, exist_ok=True)
     rendezvous.unlink(missing_ok=True)
-    allocator.use_jemalloc_in_children()
+    if allocator.use_jemalloc_in_children():
+        log.info("data-parallel ranks start with %s preloaded", os.environ["LD_PRELOAD"])
     torch.multiprocessing.spawn(train_process, args=(cfg,), nprocs=cfg.processes, join=True)
 
 
