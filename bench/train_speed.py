@@ -183,7 +183,12 @@ def main(argv: list[str] | None = None) -> None:
             compile_s[name] = None
     result = {"batch": args.batch, "points": args.points, "queries": args.queries,
               "threads": args.threads, "precision": "bf16" if args.bf16 else "fp32",
-              "cpu": torch.backends.cpu.get_cpu_capability(), "warmup_s": compile_s, "steps": {}}
+              "cpu": torch.backends.cpu.get_cpu_capability(),
+              "allocator": {"glibc_mallopt": {str(k): v for k, v in
+                                              allocator.GLIBC_MALLOC_SETTINGS.items()},
+                            "jemalloc": allocator.find_jemalloc(),
+                            "jemalloc_conf": allocator.JEMALLOC_CONF},
+              "warmup_s": compile_s, "steps": {}}
     print(f"{'step':<34} {'median s':>9} {'samples/s':>10} {'warm-up s':>10}")
     for name, values in times.items():
         median = statistics.median(values)
