@@ -13,7 +13,7 @@ it (``training.parallel``: N single-threaded processes on B/N clouds each, gradi
 timed after the others in the same run; with ``--compile`` also compiled in each process;
 where the machine has jemalloc, once more with it preloaded (``training.allocator``: what
 ``training.train`` runs). Every other variant uses glibc's malloc with DESIGN §3's settings, as
-the first model trained (without them the reference step ran 1.6–1.8× slower here: session 15).
+the first model trained (without them the reference step ran 1.5–1.7× slower here: session 15).
 All in bf16 autocast, or all in float32 with ``--no-bf16`` (what ``training.train --no-bf16``
 trains in on CPUs without native bf16).
 Warm-up steps (and compilation) are not timed. Prints a table, writes

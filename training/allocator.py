@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import logging
 import os
-from pathlib import Path
 
 log = logging.getLogger("surfr.train")
 
@@ -36,22 +36,18 @@ def tune_glibc_malloc() -> bool:
     return all(mallopt(parameter, value) == 1 for parameter, value in
                GLIBC_MALLOC_SETTINGS.items())
 
+
 JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
 """Freed pages are never handed back: each step reuses the last one's (a process holds its
 peak). jemalloc's default purges them gradually, and with a 30 s decay a step still faulted
 650k pages and took 1.9× as long (``bench/NOTES.md``, session 15)."""
 
-_SEARCH = ("/usr/lib/x86_64-linux-gnu/libjemalloc.so.2", "/usr/lib/aarch64-linux-gnu/libjemalloc.so.2",
-           "/usr/lib64/libjemalloc.so.2", "/usr/local/lib/libjemalloc.so.2")
 
-
+@functools.cache
 def find_jemalloc() -> str | None:
-    """The path of the jemalloc shared library, or None."""
-    for path in _SEARCH:
-        if Path(path).exists():
-            return path
-    name = ctypes.util.find_library("jemalloc")
-    return name if name and Path(name).is_absolute() else None
+    """The jemalloc library's name as the dynamic linker finds it (``LD_PRELOAD`` takes it),
+    or None."""
+    return ctypes.util.find_library("jemalloc")
 
 
 def child_environment(env: dict[str, str] | None = None) -> dict[str, str]:
@@ -63,7 +59,7 @@ def child_environment(env: dict[str, str] | None = None) -> dict[str, str]:
     library = find_jemalloc()
     if library is None:
         log.info("jemalloc not found (apt-get install libjemalloc2): training processes use "
-                 "glibc's malloc, ~7%% slower a step")
+                 "glibc's malloc, 5-7 percent slower a step")
         return env
     env["LD_PRELOAD"] = library
     env.setdefault("MALLOC_CONF", JEMALLOC_CONF)

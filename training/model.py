@@ -89,11 +89,13 @@ class _AlignedLinearFunction(torch.autograd.Function):
                 :, :in_features].view(*ctx.leading_shape, in_features)
         if ctx.needs_input_grad[1]:
             x = x.to(grad.dtype)
-            if out_features % GEMM_ALIGN == 0 or in_features % GEMM_ALIGN != 0 and \
-                    out_features > in_features:
-                grad_weight = torch.mm(x.t(), grad).t()  # output rows of length O
+            # the orientation whose output rows are aligned; neither: the longer rows
+            rows_of_o = out_features % GEMM_ALIGN == 0 or (
+                in_features % GEMM_ALIGN != 0 and out_features > in_features)
+            if rows_of_o:
+                grad_weight = torch.mm(x.t(), grad).t()  # [I, O], rows of length O
             else:
-                grad_weight = torch.mm(grad.t(), x)      # output rows of length I
+                grad_weight = torch.mm(grad.t(), x)      # [O, I], rows of length I
             grad_weight = grad_weight.to(weight.dtype)
         if ctx.needs_input_grad[2]:
             grad_bias = grad.sum(0).to(weight.dtype)
