@@ -7,7 +7,8 @@ pytest.importorskip("torch")
 pytest.importorskip("open3d")
 
 from service.features import Normalisation  # noqa: E402
-from training.fit_gap import unambiguous  # noqa: E402
+from training.fit_gap import (COVERAGE_OFFSET, coverage_figures, over_scanned_surface,  # noqa: E402
+                              unambiguous)
 from training.validation import ValCloud  # noqa: E402
 
 
@@ -38,3 +39,30 @@ def test_inward_offsets_through_a_thin_plate_are_ambiguous():
     inward, outward = (cloud.offset < 0) & broad, (cloud.offset > 0) & broad
     assert not clear[inward].any()
     assert clear[outward].mean() > 0.99
+
+
+def test_queries_over_the_unscanned_half_of_a_sphere_are_unscanned():
+    """A scan of the top half only: offsets from the top lie over scanned surface, offsets from
+    the bottom (more than SCANNED_RADIUS below the equator) do not."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    cloud = offset_cloud(sphere, COVERAGE_OFFSET, samples=600)
+    top = trimesh.sample.sample_surface(sphere, 100000, seed=np.random.default_rng(1))[0]
+    top = top[top[:, 2] > 0]
+    cloud.points = cloud.normalisation.to_model(top)
+    scanned = over_scanned_surface(cloud)
+    height = cloud.normalisation.to_input(cloud.queries)[:, 2]
+    assert scanned[height > 0.05].all()
+    assert not scanned[height < -0.05].any()
+
+
+def test_coverage_figures_split_errors_by_coverage_and_shape():
+    """Two shapes: the first wrong on all 4 of its unscanned queries, the second on 1 of its 10
+    scanned ones."""
+    wrong = [np.array([True] * 4 + [False] * 6), np.array([True] + [False] * 9)]
+    scanned = [np.array([False] * 4 + [True] * 6), np.ones(10, bool)]
+    figures = coverage_figures("abc", wrong, scanned)
+    assert figures["scanned_abc"] == pytest.approx(1 - 1 / 16)
+    assert figures["unscanned_abc"] == 0.0
+    assert figures["unscanned_queries_abc"] == pytest.approx(4 / 20)
+    assert figures["unscanned_errors_abc"] == pytest.approx(4 / 5)
+    assert figures["worst_quarter_errors_abc"] == pytest.approx(4 / 5)

@@ -14,6 +14,12 @@ part thinner than 2d, or near an edge, s − d·n may lie nearer another face or
 between seen and unseen CAD parts that grows while the unseen figure stays flat says the network
 is learning the training shapes rather than CAD parts in general: more distinct shapes, not more
 steps, is what it needs.
+
+At ±0.02 the unambiguous queries are split by scan coverage (``over_scanned_surface``): those
+with a scan point within ``SCANNED_RADIUS``, over surface the scanner saw, and the rest, over
+surface no view reached (a bore, a cavity, the far side of a fold), where the sign must come from
+the shape's context alone; and each group's errors are traced to its shapes (the share held by
+the worst quarter of them).
 """
 from __future__ import annotations
 
@@ -39,6 +45,10 @@ GROUPS: dict[str, str] = {"train_cad": "train-cad meshes (trained on)",
 FIT_OFFSETS: tuple[float, ...] = (0.005, 0.02)
 CLEAR_TOLERANCE = 0.1
 """A query is unambiguous when its distance to the mesh is within this share of its offset."""
+COVERAGE_OFFSET = 0.02
+SCANNED_RADIUS = 0.025
+"""Unit frame: a query at ±``COVERAGE_OFFSET`` is over scanned surface when a scan point lies
+within this of it (the validation scans space their points 0.01–0.02 apart)."""
 
 
 def unambiguous(cloud: ValCloud) -> np.ndarray:
@@ -53,20 +63,53 @@ def unambiguous(cloud: ValCloud) -> np.ndarray:
     return np.abs(distance - np.abs(cloud.offset)) < CLEAR_TOLERANCE * np.abs(cloud.offset)
 
 
+def over_scanned_surface(cloud: ValCloud) -> np.ndarray:
+    """Boolean [Q]: the queries with a point of the cloud's scan within ``SCANNED_RADIUS``."""
+    from scipy.spatial import cKDTree
+    scan = cloud.normalisation.to_input(cloud.points)
+    distance = cKDTree(scan).query(cloud.normalisation.to_input(cloud.queries))[0]
+    return distance <= SCANNED_RADIUS
+
+
+def coverage_figures(group: str, wrong: list[np.ndarray], scanned: list[np.ndarray]
+                     ) -> dict[str, float]:
+    """At ``COVERAGE_OFFSET``, over one group's clouds (per cloud: the unambiguous queries'
+    errors and scan coverage): accuracy over scanned and unscanned surface, the unscanned
+    share of the queries and of the errors, and the share of the errors in the worst quarter
+    of the shapes."""
+    errors, covered = np.concatenate(wrong), np.concatenate(scanned)
+    per_shape = sorted((w.mean() if len(w) else 0.0, w.sum()) for w in wrong)[::-1]
+    worst = per_shape[:max(1, len(per_shape) // 4)]
+    total = max(int(errors.sum()), 1)
+    return {f"scanned_{group}": float(1 - errors[covered].mean()),
+            f"unscanned_{group}": float(1 - errors[~covered].mean()) if (~covered).any()
+            else float("nan"),
+            f"unscanned_queries_{group}": float((~covered).mean()),
+            f"unscanned_errors_{group}": float(errors[~covered].sum() / total),
+            f"worst_quarter_errors_{group}": float(sum(n for _, n in worst) / total)}
+
+
 def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> list[dict]:
     """One row per checkpoint (sorted by samples seen): samples_seen, sign_<group>_<d> (all
-    queries) and clear_<group>_<d> (the unambiguous ones), means over the group's clouds."""
+    queries) and clear_<group>_<d> (the unambiguous ones), means over the group's clouds, and
+    ``coverage_figures`` per group."""
     clouds = (build_validation(train_meshes, 0, mesh_group="train_cad", procedural=False,
                                noise_levels=(0.0,))
               + build_validation(val_meshes, 0, noise_levels=(0.0,)))
     clear = [unambiguous(cloud) for cloud in clouds]
+    scanned = [over_scanned_surface(cloud) for cloud in clouds]
     rows = []
     for path in tqdm(checkpoints, desc="checkpoints"):
         model, ckpt = load_checkpoint(path)
         seen = int(ckpt["state"]["samples_seen"])
         hits: dict[str, list[float]] = {}
-        for cloud, is_clear in zip(clouds, clear):
+        wrong: dict[str, list[np.ndarray]] = {}
+        covered: dict[str, list[np.ndarray]] = {}
+        for cloud, is_clear, is_scanned in zip(clouds, clear, scanned):
             correct = (TorchSDF(model, cloud.points)(cloud.queries) > 0) == (cloud.offset > 0)
+            at_coverage = np.isclose(np.abs(cloud.offset), COVERAGE_OFFSET) & is_clear
+            wrong.setdefault(cloud.group, []).append(~correct[at_coverage])
+            covered.setdefault(cloud.group, []).append(is_scanned[at_coverage])
             for d in FIT_OFFSETS:
                 at_d = np.isclose(np.abs(cloud.offset), d)
                 hits.setdefault(f"sign_{cloud.group}_{d:g}", []).append(correct[at_d].mean())
@@ -75,6 +118,8 @@ def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> li
                         correct[at_d & is_clear].mean())
         rows.append({"checkpoint": str(path), "samples_seen": seen,
                      **{key: float(np.mean(v)) for key, v in sorted(hits.items())}})
+        for group in wrong:
+            rows[-1].update(coverage_figures(group, wrong[group], covered[group]))
     return sorted(rows, key=lambda row: row["samples_seen"])
 
 
@@ -82,7 +127,9 @@ def plot(rows: list[dict], png: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(FIT_OFFSETS), figsize=(11, 4), sharey=True)
+    fig, axes = plt.subplots(1, len(FIT_OFFSETS) + 1, figsize=(16, 4))
+    for ax in axes[1:len(FIT_OFFSETS)]:
+        ax.sharey(axes[0])
     seen = [row["samples_seen"] for row in rows]
     for ax, d in zip(axes, FIT_OFFSETS):
         for i, (group, label) in enumerate(GROUPS.items()):
@@ -92,6 +139,14 @@ def plot(rows: list[dict], png: Path) -> None:
                     color=f"C{i}", alpha=0.6, label=f"{label}, all")
         ax.set(xlabel="samples seen", title=f"sign accuracy at ±{d:g}, clean scans")
         ax.xaxis.set_major_formatter(thousands)
+    for i, group in enumerate(GROUPS):
+        for kind, style in (("scanned", "o-"), ("unscanned", "s--")):
+            axes[-1].plot(seen, [row[f"{kind}_{group}"] for row in rows], style, ms=4,
+                          color=f"C{i}", label=f"{group}, {kind} surface")
+    axes[-1].set(xlabel="samples seen", title=f"unambiguous ±{COVERAGE_OFFSET:g}: a scan point "
+                 f"within {SCANNED_RADIUS:g} or not")
+    axes[-1].xaxis.set_major_formatter(thousands)
+    axes[-1].legend(fontsize=7, loc="center right")
     axes[0].set(ylabel="sign accuracy")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
@@ -102,6 +157,9 @@ def plot(rows: list[dict], png: Path) -> None:
 def format_table(rows: list[dict]) -> str:
     keys = [f"{kind}_{group}_{d:g}" for d in FIT_OFFSETS for kind in ("clear", "sign")
             for group in GROUPS]
+    keys += [f"{kind}_{group}" for kind in ("scanned", "unscanned", "unscanned_queries",
+                                            "unscanned_errors", "worst_quarter_errors")
+             for group in GROUPS]
     lines = ["samples  " + " ".join(f"{k:>20}" for k in keys)]
     lines += [f"{row['samples_seen']:>7}  " + " ".join(f"{row[k]:20.3f}" for k in keys)
               for row in rows]
