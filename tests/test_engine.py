@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from conftest import REPO, chamfer_distance, largest_component
+from conftest import REPO, chamfer_distance, largest_component, sample_cloud
 
 from service import engine as engine_module
 from service import meshing
@@ -72,6 +72,18 @@ def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
     shape = request.getfixturevalue(shape_name)
     mesh = fp32_engine.mesh(fp32_engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives
+
+
+@pytest.mark.xfail(strict=True, reason="small extra handles by the hole's wall and under the flat "
+                   "faces on other clouds of the same box (bench/NOTES.md, session 16: Euler "
+                   "0, -6, -6, -2, 0, -2, -2, 0 for cloud seeds 3..10)")
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_other_clouds_of_the_holed_box_keep_their_hole(fp32_engine, holed_box, seed):
+    """The topology test above passes on its own cloud (seed 3) and on 3 of 8 clouds of the
+    same box: the model's field is not robust there, whatever one cloud says."""
+    points = sample_cloud(holed_box.mesh, seed=seed)
+    mesh = fp32_engine.mesh(fp32_engine.encode(points), QUALITY_RESOLUTION).to_trimesh()
+    assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
 
 
 @pytest.mark.xfail(strict=True, reason="the model webs a through hole that is oblique to its "
