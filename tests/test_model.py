@@ -4,8 +4,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from service.features import InCellKNN  # noqa: E402
-from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss  # noqa: E402
+from service.features import MODEL_EXTENT, InCellKNN  # noqa: E402
+from training.model import (LossWeights, SurfR, SurfRConfig, surfr_loss,  # noqa: E402
+                            unscanned_query_weight)
 
 
 def cloud_batch(b=2, p=600, q=200, seed=0):
@@ -202,3 +203,31 @@ def test_mlp_relus_work_in_place_and_train():
     reference(x).square().sum().backward()
     for mine, theirs in zip(network.parameters(), reference.parameters()):
         torch.testing.assert_close(mine.grad, theirs.grad, rtol=1e-4, atol=1e-3)
+
+
+def test_unscanned_query_weight_marks_near_surface_queries_away_from_the_scan():
+    """A cloud on the top half of a sphere (radius 0.45, unit frame): queries 0.01 off the
+    surface weigh ``weight`` on the bottom half (no point within 0.025) and 1 on the top;
+    queries far from the surface weigh 1 wherever they are."""
+    rng = np.random.default_rng(0)
+    def on_sphere(n, radius):
+        v = rng.normal(size=(n, 3))
+        return radius * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    points = on_sphere(20000, 0.45)
+    points = points[points[:, 2] > 0][:6000]
+    near = on_sphere(400, 0.46)
+    far = on_sphere(100, 0.2)
+    queries = np.concatenate([near, far])
+    sdf = np.linalg.norm(queries, axis=1) - 0.45
+    model_points, model_queries = points * MODEL_EXTENT, queries * MODEL_EXTENT
+    knn = InCellKNN(model_points.astype(np.float32), k=8, scales=(1, 4, 16))
+    nearest = knn.query(model_queries.astype(np.float32))[0].index[:, 0]
+    weight = unscanned_query_weight(
+        torch.tensor(model_points, dtype=torch.float32)[None],
+        torch.tensor(model_queries, dtype=torch.float32)[None],
+        torch.from_numpy(nearest)[None], torch.tensor(sdf * MODEL_EXTENT)[None], 3.0)[0].numpy()
+    top, bottom = near[:, 2] > 0.05, near[:, 2] < -0.05
+    assert (weight[:400][top] == 1.0).all()
+    assert (weight[:400][bottom] == 3.0).all()
+    assert (weight[400:] == 1.0).all()

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from training.model import load_checkpoint
+from training.model import SCANNED_RADIUS, load_checkpoint
 from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
 from training.train import thousands
 from training.validation import TorchSDF, ValCloud, build_validation
@@ -46,9 +46,7 @@ FIT_OFFSETS: tuple[float, ...] = (0.005, 0.02)
 CLEAR_TOLERANCE = 0.1
 """A query is unambiguous when its distance to the mesh is within this share of its offset."""
 COVERAGE_OFFSET = 0.02
-SCANNED_RADIUS = 0.025
-"""Unit frame: a query at ±``COVERAGE_OFFSET`` is over scanned surface when a scan point lies
-within this of it (the validation scans space their points 0.01–0.02 apart)."""
+"""Unit frame: the offset whose queries are split by scan coverage (``SCANNED_RADIUS``)."""
 
 
 def unambiguous(cloud: ValCloud) -> np.ndarray:

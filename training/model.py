@@ -19,7 +19,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from service.contract import K, SCALES, SIGN_TEMPERATURE
-from service.features import cell_index, cell_local, flat_cell_id
+from service.features import MODEL_EXTENT, cell_index, cell_local, flat_cell_id
 
 
 @dataclass
@@ -291,6 +291,30 @@ class LossWeights:
     sign: float = 2.0
     regulariser: float = 1e-6
     expected: float = 0.0   # L1 on the expected SDF m·tanh(l/2) (not the paper's; 0: off)
+    unscanned: float = 1.0  # per-query weight over unscanned surface (unscanned_query_weight)
+
+
+SCANNED_RADIUS = 0.025
+"""Unit frame (largest side 1): a query is over scanned surface when a point of the cloud lies
+within this of it; the validation scans space their points 0.01–0.02 apart (training.fit_gap)."""
+NEAR_SURFACE = 0.03
+"""Unit frame: the |SDF| under which a query counts as near the surface."""
+
+
+def unscanned_query_weight(points: torch.Tensor, queries: torch.Tensor,
+                           nearest_index: torch.Tensor, sdf_true: torch.Tensor,
+                           weight: float) -> torch.Tensor:
+    """Loss weights [B, Q]: ``weight`` for the queries near the true surface with no point of
+    the cloud within ``SCANNED_RADIUS`` (surface that no view reached, a bore's wall or a fold's
+    far side, where the trained network's sign errors gather: training.fit_gap), 1 elsewhere.
+
+    Model frame in: ``points`` [B, P, 3], ``queries`` [B, Q, 3], ``sdf_true`` [B, Q];
+    ``nearest_index`` [B, Q] each query's nearest point (the first neighbour at scale 1, whose
+    one cell holds the whole cloud)."""
+    nearest = torch.gather(points, 1, nearest_index.long()[..., None].expand(-1, -1, 3))
+    gap = (queries - nearest).norm(dim=-1) / MODEL_EXTENT
+    unscanned = (gap > SCANNED_RADIUS) & (sdf_true.abs() / MODEL_EXTENT < NEAR_SURFACE)
+    return torch.where(unscanned, torch.full_like(gap, weight), torch.ones_like(gap))
 
 
 def surfr_loss(model: SurfR, sign_logit: torch.Tensor, magnitude: torch.Tensor,

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from training import allocator, parallel
 from training.dataset import Batch, ShardSet
-from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss
+from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss, unscanned_query_weight
 from training.samples import DEFAULT_VAL_MESHES
 from training.validation import build_validation, validate
 
@@ -259,6 +259,10 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                  "%d process(es)", len(data), sorted(data.groups), len(val),
                  sum(p.numel() for p in model.parameters()), cfg.processes)
     forward = torch.compile(model, dynamic=True) if cfg.compile else model
+    # the scale whose one cell holds the whole cloud: its first neighbour is the nearest point
+    global_scale = list(model.cfg.scales).index(1) if 1 in model.cfg.scales else None
+    if cfg.loss.unscanned != 1.0 and global_scale is None:
+        raise ValueError("--unscanned-weight needs scale 1 among the network's scales")
     share = cfg.batch_size // cfg.processes
     batches = Prefetcher(data, np.random.default_rng([cfg.seed, state["steps"], rank]), share,
                          cfg.augment, np.random.default_rng([cfg.seed, state["steps"], 1 << 20])
@@ -277,8 +281,12 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                 group["lr"] = lr
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 _, sign_logit, magnitude = forward(b.points, b.queries, b.knn_index, b.knn_weight)
+            query_weight = (unscanned_query_weight(b.points, b.queries,
+                                                   b.knn_index[global_scale][..., 0], b.sdf,
+                                                   cfg.loss.unscanned)
+                            if cfg.loss.unscanned != 1.0 else None)
             loss, parts = surfr_loss(model, sign_logit.float(), magnitude.float(), b.sdf,
-                                     weights=cfg.loss)
+                                     query_weight=query_weight, weights=cfg.loss)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if parallel_run:
@@ -347,14 +355,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--no-augment", action="store_true", help="no cube symmetries")
     parser.add_argument("--expected-loss", type=float, default=LossWeights().expected,
                         help="weight of the L1 on the expected SDF (training.model.surfr_loss)")
+    parser.add_argument("--unscanned-weight", type=float, default=LossWeights().unscanned,
+                        help="loss weight of near-surface queries over unscanned surface "
+                             "(training.model.unscanned_query_weight)")
     parser.add_argument("--feature-transform", action="store_true",
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss")
+    flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss",
+             "unscanned_weight")
     options = {k: v for k, v in vars(args).items() if k not in flags}
+    loss = LossWeights(expected=args.expected_loss, unscanned=args.unscanned_weight)
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
-                      augment=not args.no_augment, loss=LossWeights(expected=args.expected_loss),
+                      augment=not args.no_augment, loss=loss,
                       model=SurfRConfig(feature_transform=args.feature_transform))
     if cfg.bf16 and not native_bf16():
         log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "
