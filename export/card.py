@@ -5,7 +5,9 @@ export.quantize`` records the int8 graphs on it (``record_graph``), and
 
     python -m export.card --benchmark bench/results/quality.json bench/results/quality_abc.json
 
-puts benchmark figures (the rows of every run given) on it without touching the graphs (their hashes stay valid).
+puts benchmark figures (the rows of every run given) on it without touching the graphs (their hashes stay valid);
+``--fit-gap model_artifacts/training/fit_gap.json`` puts ``training.fit_gap``'s table there too:
+where training flattens and why, checkpoint by checkpoint.
 """
 from __future__ import annotations
 
@@ -102,15 +104,38 @@ def benchmark_summary(*runs: dict) -> dict:
             "means": rows}
 
 
+FIT_GAP_GROUPS = ("train_cad", "abc", "procedural")
+
+
+def fit_gap_summary(rows: list[dict]) -> dict:
+    """The card's view of ``training.fit_gap``'s rows: per checkpoint (samples seen), sign
+    accuracy at ±0.02 on clean scans over the unambiguous queries, over scanned and unscanned
+    surface, and the unscanned share of the errors, per group."""
+    keys = [f"clear_{group}_0.02" for group in FIT_GAP_GROUPS] + [
+        f"{kind}_{group}" for kind in ("scanned", "unscanned", "unscanned_errors")
+        for group in FIT_GAP_GROUPS]
+    return {"what": "training.fit_gap: sign accuracy at ±0.02 along the true normal, clean "
+                    "scans; train_cad trained on, abc and procedural never seen; scanned: a "
+                    "scan point within 0.025 of the query",
+            "rows": [{"samples_seen": row["samples_seen"]}
+                     | {key: round(row[key], 4) for key in keys if key in row} for row in rows]}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--benchmark", type=Path, nargs="+", required=True,
+    parser.add_argument("--benchmark", type=Path, nargs="+",
                         help="bench.quality JSONs (their rows are kept side by side)")
+    parser.add_argument("--fit-gap", type=Path, help="training.fit_gap's JSON")
     parser.add_argument("--card", type=Path, default=CARD)
     args = parser.parse_args(argv)
+    if not args.benchmark and not args.fit_gap:
+        parser.error("give --benchmark, --fit-gap or both")
     card = json.loads(args.card.read_text())
-    card["benchmark"] = benchmark_summary(*(json.loads(path.read_text())
-                                            for path in args.benchmark))
+    if args.benchmark:
+        card["benchmark"] = benchmark_summary(*(json.loads(path.read_text())
+                                                for path in args.benchmark))
+    if args.fit_gap:
+        card["fit_gap"] = fit_gap_summary(json.loads(args.fit_gap.read_text()))
     args.card.write_text(json.dumps(card, indent=1))
 
 

@@ -157,3 +157,30 @@ def test_card_benchmark_keeps_the_rows_of_every_run(tmp_path):
     assert [(row["set"], row["chamfer_x100"]) for row in written["benchmark"]["means"]] == [
         ("famous", 1.5), ("abc", 2.25)]
     assert written["benchmark"]["means"][0]["seconds"] == 1.2346
+
+
+def test_card_fit_gap_keeps_each_checkpoints_figures(tmp_path):
+    """``python -m export.card --fit-gap F`` puts fit_gap's rows on the card (the ±0.02 and
+    coverage figures, rounded) and leaves the benchmark and graphs alone."""
+    from export.card import main as card_main
+
+    card = tmp_path / "model.json"
+    card.write_text(json.dumps({"version": "x", "graphs": {"decoder": {"sha256": "abc"}},
+                                "benchmark": {"means": []}}))
+    rows = [{"checkpoint": "a.pt", "samples_seen": 44208, "clear_abc_0.02": 0.890123,
+             "scanned_abc": 0.93456, "unscanned_abc": 0.68912, "sign_abc_0.005": 0.8},
+            {"checkpoint": "b.pt", "samples_seen": 421168, "clear_abc_0.02": 0.92444,
+             "scanned_abc": 0.96211, "unscanned_abc": 0.70003, "sign_abc_0.005": 0.85}]
+    fit_gap = tmp_path / "fit_gap.json"
+    fit_gap.write_text(json.dumps(rows))
+    card_main(["--fit-gap", str(fit_gap), "--card", str(card)])
+    written = json.loads(card.read_text())
+    assert written["graphs"] == {"decoder": {"sha256": "abc"}}
+    assert written["benchmark"] == {"means": []}
+    assert written["fit_gap"]["rows"] == [
+        {"samples_seen": 44208, "clear_abc_0.02": 0.8901, "scanned_abc": 0.9346,
+         "unscanned_abc": 0.6891},
+        {"samples_seen": 421168, "clear_abc_0.02": 0.9244, "scanned_abc": 0.9621,
+         "unscanned_abc": 0.7}]
+    with pytest.raises(SystemExit):
+        card_main(["--card", str(card)])
