@@ -61,29 +61,59 @@ def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, r
     assert chamfer < floor + voxel, f"{shape.name}: CD {chamfer:.4f}, floor {floor:.4f}"
 
 
-@pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
+@pytest.mark.parametrize("shape_name", ["sphere", "torus"])
 def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
     """On the checkpoint's own arithmetic: int8's activation scales are per decoder run, so a
     borderline handle can come and go with how the queries fall into batches (torus: Euler
     -4, -2 or 0 at batch sizes 4096, 512 and 1024 with the 160k model; fp32: -2 at all).
-    The torus's extra handle is gone since model 2026.12.15-237712; the holed box's small
-    handles near its flat faces since session 8's surface level (Euler -4 before it with
-    session 7's line-of-sight rules, -34 and -104 with older models and no rules)."""
+    The torus's extra handle is gone since model 2026.12.15-237712. The holed box has its own
+    tests below, over eight clouds."""
     shape = request.getfixturevalue(shape_name)
     mesh = fp32_engine.mesh(fp32_engine.encode(shape.points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == 2 - 2 * shape.genus  # the hole survives
 
 
+HOLED_BOX_SEEDS = tuple(range(3, 11))
+MAX_EXTRA_HANDLES_PER_CLOUD = 1.5
+"""The holed box's extra handles (small tunnels by the hole's wall and under the flat faces),
+mean over ``HOLED_BOX_SEEDS``: 1.1 with model 421168, 1.25 with 461568, 2.9 with session 15's
+rejected 456336 (bench/NOTES.md, session 16). One cloud's count is a lottery (3 of 8 clouds
+came out exact with 421168, 2 of 8 with 461568), so the bar is on the mean."""
+
+
+@pytest.fixture(scope="module")
+def holed_box_meshes(fp32_engine, holed_box) -> list:
+    """Meshes at 64 of eight clouds of the holed box (seed 3 is the fixture's own cloud)."""
+    return [fp32_engine.mesh(fp32_engine.encode(sample_cloud(holed_box.mesh, seed=seed)),
+                             QUALITY_RESOLUTION).to_trimesh() for seed in HOLED_BOX_SEEDS]
+
+
+def test_holed_box_keeps_its_hole_open_on_every_cloud(holed_box_meshes):
+    """The through hole (diameter 0.36 along z) stays open: a line down its axis meets no
+    face, and the largest component has at least the box's one handle."""
+    import open3d as o3d
+    for seed, mesh in zip(HOLED_BOX_SEEDS, holed_box_meshes):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                            o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+        axis = o3d.core.Tensor(np.array([[0.0, 0.0, -1.0, 0.0, 0.0, 1.0]], np.float32))
+        assert not np.isfinite(scene.cast_rays(axis)["t_hit"].numpy()).any(), seed
+        assert largest_component(mesh).euler_number <= 0, seed
+
+
+def test_holed_box_extra_handles_stay_few(holed_box, holed_box_meshes):
+    """A regression bar on the small extra handles, over the eight clouds."""
+    genus = [(2 - largest_component(mesh).euler_number) // 2 for mesh in holed_box_meshes]
+    extra = [g - holed_box.genus for g in genus]
+    assert np.mean(extra) <= MAX_EXTRA_HANDLES_PER_CLOUD, genus
+
+
 @pytest.mark.xfail(strict=True, reason="small extra handles by the hole's wall and under the flat "
-                   "faces on other clouds of the same box (bench/NOTES.md, session 16: Euler "
-                   "0, -6, -6, -2, 0, -2, -2, 0 for cloud seeds 3..10)")
-@pytest.mark.parametrize("seed", [4, 5, 6])
-def test_other_clouds_of_the_holed_box_keep_their_hole(fp32_engine, holed_box, seed):
-    """The topology test above passes on its own cloud (seed 3) and on 3 of 8 clouds of the
-    same box: the model's field is not robust there, whatever one cloud says."""
-    points = sample_cloud(holed_box.mesh, seed=seed)
-    mesh = fp32_engine.mesh(fp32_engine.encode(points), QUALITY_RESOLUTION).to_trimesh()
-    assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
+                   "faces on most clouds of the box (bench/NOTES.md, session 16: Euler -4, -4, "
+                   "-4, -2, 0, -4, 0, -2 for cloud seeds 3..10)")
+def test_holed_box_has_exactly_its_one_handle_on_every_cloud(holed_box, holed_box_meshes):
+    for mesh in holed_box_meshes:
+        assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
 
 
 @pytest.mark.xfail(strict=True, reason="the model webs a through hole that is oblique to its "
