@@ -76,10 +76,10 @@ def test_synthetic_shapes_keep_their_topology(fp32_engine, shape_name, request):
 HOLED_BOX_SEEDS = tuple(range(3, 11))
 MAX_EXTRA_HANDLES_PER_CLOUD = 1.5
 """The holed box's extra handles (small tunnels by the hole's wall and under the flat faces),
-mean over ``HOLED_BOX_SEEDS``: 1.1 with the shipped model 421168; of unshipped checkpoints,
-0.5 / 1.25 with runs/v12's 442960 / 461568 and 2.9 with session 15's 456336 (bench/NOTES.md,
-session 16). One cloud's count is a lottery (3 of 8 clouds come out exact with 421168), so the
-bar is on the mean."""
+mean over ``HOLED_BOX_SEEDS``: 0.5 with model 442960, 1.1 with 421168 before it; 1.25 and 2.9
+with the rejected 461568 and 456336 (bench/NOTES.md, session 16). One cloud's count is a
+lottery (3 of 8 clouds came out exact with 421168, 6 of 8 with 442960), so the bar is on the
+mean."""
 
 
 @pytest.fixture(scope="module")
@@ -110,8 +110,8 @@ def test_holed_box_extra_handles_stay_few(holed_box, holed_box_meshes):
 
 
 @pytest.mark.xfail(strict=True, reason="small extra handles by the hole's wall and under the flat "
-                   "faces on most clouds of the box (bench/NOTES.md, session 16: Euler 0, -6, "
-                   "-6, -2, 0, -2, -2, 0 for cloud seeds 3..10)")
+                   "faces on some clouds of the box (bench/NOTES.md, session 16: Euler 0, -6, "
+                   "-2, 0, 0, 0, 0, 0 for cloud seeds 3..10)")
 def test_holed_box_has_exactly_its_one_handle_on_every_cloud(holed_box, holed_box_meshes):
     for mesh in holed_box_meshes:
         assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
