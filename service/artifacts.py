@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import importlib.resources
 import json
+import os
 from dataclasses import dataclass
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -70,7 +71,7 @@ def check_graph_interface(role: str, inputs: list[str], outputs: list[str],
             f"match the model contract for scales {scales}: re-export the model ({EXPORT_HINT})")
 
 
-def load_artifacts(artifacts: Path | Traversable | None = None,
+def load_artifacts(artifacts: str | os.PathLike | Traversable | None = None,
                    names: tuple[str, ...] = ("encoder", "cells", "decoder")
                    ) -> tuple[dict, dict[str, bytes]]:
     """The model card and the bytes of the graphs it names ``names``, after checking each sha256
@@ -78,7 +79,12 @@ def load_artifacts(artifacts: Path | Traversable | None = None,
 
     Raises ModelIntegrityError when the card lacks a graph, a file is missing or a hash differs.
     """
-    root = default_artifacts() if artifacts is None else artifacts
+    if artifacts is None:
+        root = default_artifacts()
+    elif isinstance(artifacts, (str, os.PathLike)):
+        root = Path(artifacts)  # a folder named by the caller, e.g. a candidate export
+    else:
+        root = artifacts
     card_file = root / CARD_FILE
     if not card_file.is_file():
         raise ModelIntegrityError(f"no model card at {card_file}: export the model first "

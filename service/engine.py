@@ -165,7 +165,7 @@ class Engine:
     float32 ones; the cell graph is float32 either way.
     """
 
-    def __init__(self, artifacts: Path | None = None, threads: int | None = None,
+    def __init__(self, artifacts: str | os.PathLike | None = None, threads: int | None = None,
                  precision: str = DEFAULT_PRECISION):
         if precision not in PRECISION_GRAPHS:
             raise ValueError(f"precision must be one of {sorted(PRECISION_GRAPHS)}, "

@@ -280,6 +280,10 @@ def test_copied_artifacts_load(artifacts_copy):
     assert Engine(artifacts=artifacts_copy).model_version == Engine().model_version
 
 
+def test_artifacts_folder_may_be_named_by_a_string(artifacts_copy):
+    assert Engine(artifacts=str(artifacts_copy)).model_version == Engine().model_version
+
+
 @pytest.mark.parametrize("graph", GRAPH_FILES)
 def test_tampered_graph_is_refused(artifacts_copy, graph):
     path = artifacts_copy / graph
