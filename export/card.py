@@ -104,23 +104,6 @@ def benchmark_summary(*runs: dict) -> dict:
             "means": rows}
 
 
-FIT_GAP_GROUPS = ("train_cad", "abc", "procedural")
-
-
-def fit_gap_summary(rows: list[dict]) -> dict:
-    """The card's view of ``training.fit_gap``'s rows: per checkpoint (samples seen), sign
-    accuracy at ±0.02 on clean scans over the unambiguous queries, over scanned and unscanned
-    surface, and the unscanned share of the errors, per group."""
-    keys = [f"clear_{group}_0.02" for group in FIT_GAP_GROUPS] + [
-        f"{kind}_{group}" for kind in ("scanned", "unscanned", "unscanned_errors")
-        for group in FIT_GAP_GROUPS]
-    return {"what": "training.fit_gap: sign accuracy at ±0.02 along the true normal, clean "
-                    "scans; train_cad trained on, abc and procedural never seen; scanned: a "
-                    "scan point within 0.025 of the query",
-            "rows": [{"samples_seen": row["samples_seen"]}
-                     | {key: round(row[key], 4) for key in keys if key in row} for row in rows]}
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--benchmark", type=Path, nargs="+",
@@ -135,7 +118,8 @@ def main(argv: list[str] | None = None) -> None:
         card["benchmark"] = benchmark_summary(*(json.loads(path.read_text())
                                                 for path in args.benchmark))
     if args.fit_gap:
-        card["fit_gap"] = fit_gap_summary(json.loads(args.fit_gap.read_text()))
+        from training.fit_gap import card_summary  # torch: only where the card gets one
+        card["fit_gap"] = card_summary(json.loads(args.fit_gap.read_text()))
     args.card.write_text(json.dumps(card, indent=1))
 
 

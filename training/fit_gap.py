@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from training.model import SCANNED_RADIUS, load_checkpoint
@@ -63,7 +64,6 @@ def unambiguous(cloud: ValCloud) -> np.ndarray:
 
 def over_scanned_surface(cloud: ValCloud) -> np.ndarray:
     """Boolean [Q]: the queries with a point of the cloud's scan within ``SCANNED_RADIUS``."""
-    from scipy.spatial import cKDTree
     scan = cloud.normalisation.to_input(cloud.points)
     distance = cKDTree(scan).query(cloud.normalisation.to_input(cloud.queries))[0]
     return distance <= SCANNED_RADIUS
@@ -95,19 +95,21 @@ def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> li
                                noise_levels=(0.0,))
               + build_validation(val_meshes, 0, noise_levels=(0.0,)))
     clear = [unambiguous(cloud) for cloud in clouds]
-    scanned = [over_scanned_surface(cloud) for cloud in clouds]
+    # the unambiguous queries at COVERAGE_OFFSET, and which of them lie over scanned surface
+    at_coverage = [np.isclose(np.abs(cloud.offset), COVERAGE_OFFSET) & is_clear
+                   for cloud, is_clear in zip(clouds, clear)]
+    covered: dict[str, list[np.ndarray]] = {}
+    for cloud, at in zip(clouds, at_coverage):
+        covered.setdefault(cloud.group, []).append(over_scanned_surface(cloud)[at])
     rows = []
     for path in tqdm(checkpoints, desc="checkpoints"):
         model, ckpt = load_checkpoint(path)
         seen = int(ckpt["state"]["samples_seen"])
         hits: dict[str, list[float]] = {}
         wrong: dict[str, list[np.ndarray]] = {}
-        covered: dict[str, list[np.ndarray]] = {}
-        for cloud, is_clear, is_scanned in zip(clouds, clear, scanned):
+        for cloud, is_clear, at in zip(clouds, clear, at_coverage):
             correct = (TorchSDF(model, cloud.points)(cloud.queries) > 0) == (cloud.offset > 0)
-            at_coverage = np.isclose(np.abs(cloud.offset), COVERAGE_OFFSET) & is_clear
-            wrong.setdefault(cloud.group, []).append(~correct[at_coverage])
-            covered.setdefault(cloud.group, []).append(is_scanned[at_coverage])
+            wrong.setdefault(cloud.group, []).append(~correct[at])
             for d in FIT_OFFSETS:
                 at_d = np.isclose(np.abs(cloud.offset), d)
                 hits.setdefault(f"sign_{cloud.group}_{d:g}", []).append(correct[at_d].mean())
@@ -119,6 +121,20 @@ def fit_gap(checkpoints: list[Path], train_meshes: Path, val_meshes: Path) -> li
         for group in wrong:
             rows[-1].update(coverage_figures(group, wrong[group], covered[group]))
     return sorted(rows, key=lambda row: row["samples_seen"])
+
+
+def card_summary(rows: list[dict]) -> dict:
+    """The model card's view of the rows (``export.card --fit-gap``): per checkpoint, the
+    unambiguous sign at ``COVERAGE_OFFSET``, over scanned and unscanned surface, and the
+    unscanned share of the errors, per group, rounded."""
+    keys = [f"clear_{group}_{COVERAGE_OFFSET:g}" for group in GROUPS] + [
+        f"{kind}_{group}" for kind in ("scanned", "unscanned", "unscanned_errors")
+        for group in GROUPS]
+    return {"what": f"training.fit_gap: sign accuracy at ±{COVERAGE_OFFSET:g} along the true "
+                    "normal, clean scans; train_cad trained on, abc and procedural never seen; "
+                    f"scanned: a scan point within {SCANNED_RADIUS:g} of the query",
+            "rows": [{"samples_seen": row["samples_seen"]}
+                     | {key: round(row[key], 4) for key in keys if key in row} for row in rows]}
 
 
 def plot(rows: list[dict], png: Path) -> None:
