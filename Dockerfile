@@ -26,4 +26,4 @@ HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
 
 # One uvicorn worker per container: scale out with replicas (docker-compose.yml), and set
 # SURFR_THREADS to the cores each replica may use.
-CMD ["uvicorn", "service.api.app:app", "--host", "0.0.0.0", "--port", "8000"]
+CMD ["uvicorn", "surfr.api.app:app", "--host", "0.0.0.0", "--port", "8000"]

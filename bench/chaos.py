@@ -61,7 +61,7 @@ def wait_for(url: str, timeout_s: float = 120) -> None:
 
 def start_replica(env: dict[str, str]) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.api.app:app",
+    process = subprocess.Popen([sys.executable, "-m", "uvicorn", "surfr.api.app:app",
                                 "--host", "127.0.0.1", "--port", str(port)], cwd=REPO,
                                env={**os.environ, **env}, stdout=subprocess.DEVNULL,
                                stderr=subprocess.DEVNULL)

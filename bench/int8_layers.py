@@ -23,9 +23,9 @@ import onnxruntime as ort
 from tqdm import tqdm
 
 from export.quantize import INT8_GRAPHS, gemm_to_matmul_add, quantize_graph, small_matmuls
-from service.artifacts import load_artifacts
-from service.engine import Engine, session_options
-from service.meshing import check_resolution
+from surfr.artifacts import load_artifacts
+from surfr.engine import Engine, session_options
+from surfr.meshing import check_resolution
 from training.organic import FAMILIES
 from training.scanner import scan
 from training.shapes import list_mesh_files, load_mesh, rotate_and_normalise

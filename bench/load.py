@@ -4,7 +4,7 @@
                          [--points 3000] [--time-limit 600] [--url http://127.0.0.1:8000]
                          [--out bench/results/load.json]
 
-Without ``--url`` it starts ``uvicorn service.api.app:app`` on a free 127.0.0.1 port (in-process
+Without ``--url`` it starts ``uvicorn surfr.api.app:app`` on a free 127.0.0.1 port (in-process
 cache, ``SURFR_*`` settings from the environment, with a queue timeout long enough that waiting
 for a slot is not an error) and stops it afterwards. ``--clouds`` synthetic clouds (noisy
 samples of spheres, tori and boxes, each at its own position and scale) are shared out among
@@ -83,7 +83,7 @@ def start_service(log_path: Path) -> tuple[subprocess.Popen, str]:
     env = {"SURFR_QUEUE_TIMEOUT_S": "600", **os.environ}
     with open(log_path, "wb") as log_file:
         process = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "service.api.app:app", "--host", "127.0.0.1",
+            [sys.executable, "-m", "uvicorn", "surfr.api.app:app", "--host", "127.0.0.1",
              "--port", str(port), "--no-access-log"],
             cwd=REPO, env=env, stdout=log_file, stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"

@@ -3,7 +3,7 @@
     python -m bench.memory [--points 500000] [--format ply] [--trim both|on|off]
                            [--out bench/results/memory.json]
 
-For each malloc_trim setting (``SURFR_TRIM_MEMORY``) it starts ``uvicorn service.api.app:app``
+For each malloc_trim setting (``SURFR_TRIM_MEMORY``) it starts ``uvicorn surfr.api.app:app``
 on a free loopback port (one job slot, in-process cache), uploads ``--points`` uniform random
 points in a box (binary PLY: the cloud of the issue's repro), then DELETEs it, and reads the
 server's ``/proc/<pid>/status`` at each step: VmRSS (resident now) and VmHWM (the peak resident
@@ -61,7 +61,7 @@ def measure(data: bytes, fmt: str, trim: bool, num_points: int) -> dict:
     env = {**os.environ, "SURFR_TRIM_MEMORY": "1" if trim else "0",
            "SURFR_MAX_CONCURRENT_JOBS": "1", "SURFR_QUEUE_TIMEOUT_S": "600",
            "SURFR_MAX_POINTS": str(max(num_points, 500_000))}
-    server = subprocess.Popen([sys.executable, "-m", "uvicorn", "service.api.app:app",
+    server = subprocess.Popen([sys.executable, "-m", "uvicorn", "surfr.api.app:app",
                                "--host", "127.0.0.1", "--port", str(port)], cwd=REPO, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"

@@ -35,7 +35,7 @@ from bench import poisson
 from bench.metrics import F_SCORE_TAU, NUM_SAMPLES, Scores, SurfaceSamples, score_mesh
 from bench.testsets import (DEFAULT_DATA, RESULTS, SETS, VARIANTS, cloud_path, load_cloud,
                             load_ground_truth, parse_list, shape_names)
-from service.artifacts import DEFAULT_PRECISION
+from surfr.artifacts import DEFAULT_PRECISION
 
 log = logging.getLogger("surfr.bench.quality")
 
@@ -56,7 +56,7 @@ off), and dense clouds encoded as they came (rows ``surfr-no-projection``;
 
 def mesh_kwargs(option: str) -> dict:
     """``Engine.mesh`` keyword arguments of a ``MESH_OPTIONS`` name."""
-    from service.postprocess import PostProcess
+    from surfr.postprocess import PostProcess
     if option == "raw":
         return {"postprocess": PostProcess.none()}
     if option.startswith("ensemble"):
@@ -67,7 +67,7 @@ def mesh_kwargs(option: str) -> dict:
 @contextlib.contextmanager
 def mesh_rules(option: str):
     """Meshing's module switches as a ``MESH_OPTIONS`` name needs them, for the block's span."""
-    from service import denoise, meshing
+    from surfr import denoise, meshing
     held = meshing.MESH_SURFACE_LEVEL, denoise.PROJECT_DENSE_CLOUDS
     meshing.MESH_SURFACE_LEVEL = held[0] and option != "zero-level"
     denoise.PROJECT_DENSE_CLOUDS = held[1] and option != "no-projection"
@@ -229,7 +229,7 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
         mesh_options: tuple[str, ...] = ("default",)) -> tuple[list[dict], dict]:
     engines = {}
     if "surfr" in methods:
-        from service.engine import Engine
+        from surfr.engine import Engine
         engines = {SURFR_METHODS[p]: Engine(artifacts, precision=p) for p in precisions}
     engine = next(iter(engines.values()), None)
     jobs = [(s, shape) for s in sets for shape in shape_names(data, s, limit)]

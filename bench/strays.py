@@ -1,4 +1,4 @@
-"""Meshes of clouds with stray points added, with the outlier rule (``service.outliers``) on and off.
+"""Meshes of clouds with stray points added, with the outlier rule (``surfr.outliers``) on and off.
 
     python -m bench.strays [--data ../shared/data] [--sets famous] [--variant no-noise]
                            [--cases none,far,clump,uniform1,uniform5] [--limit N]
@@ -25,10 +25,10 @@ from tqdm import tqdm
 from bench.metrics import Scores, SurfaceSamples, score_mesh
 from bench.testsets import (DEFAULT_DATA, RESULTS, cloud_path, load_cloud, load_ground_truth,
                             shape_names)
-from service import outliers
-from service.engine import Engine
-from service.errors import InputError, NoSurfaceError
-from service.features import bounds
+from surfr import outliers
+from surfr.engine import Engine
+from surfr.errors import InputError, NoSurfaceError
+from surfr.features import bounds
 
 CASES = ("none", "far", "clump", "uniform1", "uniform5")
 

@@ -1,6 +1,6 @@
 """The rules of meshing — lines of sight (``meshing.seen_empty``, ``meshing.hidden_cavities``),
 the surface level (``meshing.surface_level``) and the dense clouds' plane projection
-(``service.denoise``) — against their settings, on held-apart validation shapes, not the test
+(``surfr.denoise``) — against their settings, on held-apart validation shapes, not the test
 sets.
 
     python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
@@ -32,9 +32,9 @@ from tqdm import tqdm
 
 from bench.metrics import Scores, SurfaceSamples, score_mesh
 from bench.testsets import RESULTS
-from service import denoise, meshing
-from service.engine import Engine
-from service.errors import NoSurfaceError
+from surfr import denoise, meshing
+from surfr.engine import Engine
+from surfr.errors import NoSurfaceError
 from training.samples import DEFAULT_VAL_MESHES
 from training.scanner import scan
 from training.validation import VALIDATION_SEED, validation_shapes

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from importlib.resources.abc import Traversable
 from pathlib import Path
 
-from service import contract
+from surfr import contract
 
 CARD_FILE = "model.json"
 EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoint.pt "
@@ -35,7 +35,7 @@ class ModelIntegrityError(RuntimeError):
 
 @dataclass(frozen=True)
 class ModelContract:
-    """What the graphs were exported for: the scales and K of ``service.contract``'s names."""
+    """What the graphs were exported for: the scales and K of ``surfr.contract``'s names."""
 
     scales: tuple[int, ...]
     k: int
@@ -43,7 +43,7 @@ class ModelContract:
 
 def default_artifacts() -> Traversable:
     """The graphs shipped as package data (``model_artifacts``)."""
-    return importlib.resources.files("model_artifacts")
+    return importlib.resources.files("surfr.model_artifacts")
 
 
 def model_contract(card: dict) -> ModelContract:
@@ -62,7 +62,7 @@ def model_contract(card: dict) -> ModelContract:
 def check_graph_interface(role: str, inputs: list[str], outputs: list[str],
                           scales: tuple[int, ...]) -> None:
     """ModelIntegrityError unless graph ``role`` ("encoder", "cells", "decoder") has the input
-    and output names ``service.contract`` gives for ``scales``."""
+    and output names ``surfr.contract`` gives for ``scales``."""
     expected_in = contract.GRAPH_INPUTS[role](scales)
     expected_out = contract.GRAPH_OUTPUTS[role](scales)
     if set(inputs) != set(expected_in) or set(outputs) != set(expected_out):

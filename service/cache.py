@@ -20,9 +20,9 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from service.encoding import Encoding
-from service.lattice import ValueLattice
-from service.errors import InputError
+from surfr.encoding import Encoding
+from surfr.lattice import ValueLattice
+from surfr.errors import InputError
 
 log = logging.getLogger("surfr.cache")
 

@@ -13,9 +13,9 @@ import sys
 import time
 from pathlib import Path
 
-from service.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
-from service.errors import InputError
-from service.region import Region
+from surfr.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
+from surfr.errors import InputError
+from surfr.region import Region
 
 log = logging.getLogger("surfr.cli")
 
@@ -71,9 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def reconstruct(args: argparse.Namespace) -> None:
-    from service.engine import DEFAULT_POSTPROCESS, Engine
-    from service.postprocess import PostProcess
-    from service.formats import (
+    from surfr.engine import DEFAULT_POSTPROCESS, Engine
+    from surfr.postprocess import PostProcess
+    from surfr.formats import (
         CLOUD_FORMATS,
         MESH_FORMATS,
         format_from_name,
@@ -114,7 +114,7 @@ def reconstruct(args: argparse.Namespace) -> None:
 
 
 def info(args: argparse.Namespace) -> None:
-    from service.engine import load_artifacts
+    from surfr.engine import load_artifacts
 
     card, _ = load_artifacts(args.artifacts)
     print(json.dumps(card, indent=1))
@@ -123,14 +123,14 @@ def info(args: argparse.Namespace) -> None:
 def serve(args: argparse.Namespace) -> None:
     import uvicorn
 
-    from service.api.app import app
+    from surfr.api.app import app
 
     uvicorn.run(app, host=args.host, port=args.port)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``surfr``; returns the exit status (2: bad input, 1: broken model files)."""
-    from service.engine import ModelIntegrityError
+    from surfr.engine import ModelIntegrityError
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(format="%(name)s: %(message)s", stream=sys.stderr)

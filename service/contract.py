@@ -8,7 +8,7 @@ The graphs (DESIGN §4, with the exact algebra of issue 8 across the split):
 
 - ``encoder``: ``points`` [P, 3] → per scale s ``point_features_s`` [P, 64] and
   ``cell_point_features_s`` [P, 128], each point's input to its cell's channel-wise max (the
-  engine takes that max per occupied cell, in chunks of points; see ``service.encoding``).
+  engine takes that max per occupied cell, in chunks of points; see ``surfr.encoding``).
 - ``cells``: per scale ``cell_features_s`` [C_s, 128] (occupied cells) →
   ``cell_projections_s`` [C_s, 594]: the cell feature's share of the decoder's token
   projections (q, k and the fused value·output projection), once per occupied cell.

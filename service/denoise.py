@@ -22,8 +22,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.features import MODEL_EXTENT
-from service.meshing import hashed_sample
+from surfr.features import MODEL_EXTENT
+from surfr.meshing import hashed_sample
 
 PROJECT_DENSE_CLOUDS = True
 """The rule's switch (``bench.quality --mesh-options no-projection`` measures it off)."""

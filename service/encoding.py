@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from service.errors import InputError
-from service.features import Normalisation
-from service.lattice import ValueLattice
+from surfr.errors import InputError
+from surfr.features import Normalisation
+from surfr.lattice import ValueLattice
 
 ENCODING_FORMAT = 4
 """Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other (format 3:
@@ -91,9 +91,9 @@ class Encoding:
     ``point_features[i]`` [P, 64]; ``cell_rows[i]`` [s³] int64, each cell's row in the compact
     per-cell arrays (0: an empty cell, whose row is zeros); ``cell_features[i]`` [1 + C, 128] and
     ``cell_projections[i]`` [1 + C, 594] (the cell share of the decoder's token projections).
-    ``outliers`` counts the uploaded points left out as strays (``service.outliers``): the
+    ``outliers`` counts the uploaded points left out as strays (``surfr.outliers``): the
     cloud as uploaded had ``len(points) + outliers`` points.
-    ``values`` are the SDF values decoded so far on the meshing lattice (``service.lattice``),
+    ``values`` are the SDF values decoded so far on the meshing lattice (``surfr.lattice``),
     stored beside the encoding by the caches. ``timings`` is informative, not serialised.
     """
 

@@ -1,9 +1,9 @@
 """The CPU engine: the ONNX graphs, signed distances and meshes of an :class:`Encoding`.
 
-A cloud is encoded once (``Engine.encode``) into an Encoding (``service.encoding``), which holds
+A cloud is encoded once (``Engine.encode``) into an Encoding (``surfr.encoding``), which holds
 everything a signed-distance query or a mesh at any resolution needs; the service caches it,
-with the SDF values meshing has decoded so far (``service.lattice``). Graphs come from
-``model_artifacts`` (package data) unless a folder is given (``service.artifacts``). The runtime
+with the SDF values meshing has decoded so far (``surfr.lattice``). Graphs come from
+``model_artifacts`` (package data) unless a folder is given (``surfr.artifacts``). The runtime
 never imports torch.
 """
 from __future__ import annotations
@@ -21,16 +21,16 @@ import onnxruntime as ort
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from service import contract, denoise, meshing, outliers
-from service.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
+from surfr import contract, denoise, meshing, outliers
+from surfr.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
                                check_graph_interface, load_artifacts, model_contract)
-from service.encoding import CellMaxima, Encoding, cell_order
-from service.errors import InputError, NoSurfaceError
-from service.features import InCellKNN, Normalisation, bounds, cell_ids
-from service.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
-from service.postprocess import PostProcess
-from service.region import Region
-from service.timing import StageTimer
+from surfr.encoding import CellMaxima, Encoding, cell_order
+from surfr.errors import InputError, NoSurfaceError
+from surfr.features import InCellKNN, Normalisation, bounds, cell_ids
+from surfr.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
+from surfr.postprocess import PostProcess
+from surfr.region import Region
+from surfr.timing import StageTimer
 
 __all__ = ["Encoding", "Engine", "MeshResult", "ModelIntegrityError", "load_artifacts",
            "check_points", "as_xyz"]
@@ -149,7 +149,7 @@ def check_ensemble(ensemble: object) -> None:
 
 
 def graphs_id(model_version: str, precision: str) -> str:
-    """Names the graphs and the input rules (``service.outliers``, ``service.denoise``) in the
+    """Names the graphs and the input rules (``surfr.outliers``, ``surfr.denoise``) in the
     caches (encodings, decoded values, ETags): another model's, precision's or rule's differ."""
     return f"{model_version}/{precision}/{outliers.rule_id()}/{denoise.rule_id()}"
 
@@ -204,9 +204,9 @@ class Engine:
     def encode(self, points: np.ndarray) -> Encoding:
         """Validate an input-frame cloud [P, 3] and encode it (InputError if bad).
 
-        Stray points far from the cloud's main body are left out first (``service.outliers``;
+        Stray points far from the cloud's main body are left out first (``surfr.outliers``;
         the model frame is fitted to the rest, and ``Encoding.outliers`` counts them). A dense,
-        noisy cloud's points are then moved onto their local planes (``service.denoise``); the
+        noisy cloud's points are then moved onto their local planes (``surfr.denoise``); the
         encoding keeps the moved points. The encoder graph runs on
         ``ENCODE_CHUNK`` points at a time; each chunk's per-point cell features are folded into
         the per-cell maxima (``CellMaxima``), and the cells graph then projects the occupied

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from service.contract import K as DEFAULT_K  # the model contract's K, under its old name
-from service.contract import SCALES  # noqa: F401  (re-exported for training/)
+from surfr.contract import K as DEFAULT_K  # the model contract's K, under its old name
+from surfr.contract import SCALES  # noqa: F401  (re-exported for training/)
 
 MODEL_EXTENT: float = 1.8
 """Largest side of the cloud's bounding box in the model frame."""

@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.errors import InputError
+from surfr.errors import InputError
 
 if TYPE_CHECKING:
-    from service.engine import MeshResult
+    from surfr.engine import MeshResult
 
 CLOUD_FORMATS: tuple[str, ...] = ("ply", "xyz", "pts", "npy")
 MESH_FORMATS: tuple[str, ...] = ("glb", "ply", "obj", "stl")

@@ -1,7 +1,7 @@
 """From SDF samples near the points to a mesh: the grid, sign propagation and marching cubes.
 
 DESIGN.md §5 (after Points2Surf's ``sdf.py``). Everything here works in the *model frame* (see
-``service.features``) on a regular grid of sample points ("voxels"); the engine evaluates the
+``surfr.features``) on a regular grid of sample points ("voxels"); the engine evaluates the
 decoder at the voxels this module selects, and maps the mesh back to the input frame.
 
 Only voxels near the input points are evaluated (the surface passes through the points), and
@@ -11,7 +11,7 @@ grid is evaluated only at the ends of the edges where the signs interpolated fro
 change. Every other voxel gets a propagated sign and a magnitude of one voxel, so marching cubes
 places triangles at evaluated zero crossings, or halfway between two unknown voxels where the
 propagated signs meet (across a hole in the band). On the coarsest grid, lines of sight to the
-border (``service.visibility``) overrule the decoder: inside voxels that many lines leave without
+border (``surfr.visibility``) overrule the decoder: inside voxels that many lines leave without
 meeting a point turn outside (``seen_empty``: webs between nearby parts), and outside voxels
 beyond the band that no line leaves turn inside (``hidden_cavities``: bubbles in thick parts).
 The mesh is the zero set of the decoder's SDF minus the cloud's *surface level*
@@ -28,17 +28,17 @@ import numpy as np
 from scipy import ndimage
 from skimage import measure
 
-from service.errors import InputError
-from service.features import MODEL_EXTENT, bounds
-from service.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
-from service.timing import StageTimer
-from service.visibility import DIRECTIONS, open_directions
+from surfr.errors import InputError
+from surfr.features import MODEL_EXTENT, bounds
+from surfr.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
+from surfr.timing import StageTimer
+from surfr.visibility import DIRECTIONS, open_directions
 
 log = logging.getLogger("surfr.meshing")
 
 Evaluate = Callable[["Grid", np.ndarray], np.ndarray]
 """What meshing asks of the decoder: the SDF (model units, negative inside) of a grid's voxels
-given by row-major flat indices. ``service.lattice.CachedEvaluator`` answers from the cloud's
+given by row-major flat indices. ``surfr.lattice.CachedEvaluator`` answers from the cloud's
 value cache first; ``at_positions`` adapts a plain function of model-frame positions."""
 
 MIN_RESOLUTION = 32
@@ -66,7 +66,7 @@ meshed with the band and sign propagation of ``sign_grid``. Measured on examples
 
 MIN_OPEN_DIRECTIONS = 6
 """A voxel of the coarsest level that the decoder calls inside is outside when at least this many
-of the 26 ``service.visibility.DIRECTIONS`` see the grid border past the band (``seen_empty``):
+of the 26 ``surfr.visibility.DIRECTIONS`` see the grid border past the band (``seen_empty``):
 webs between parts and sheets in concavities, far from every point. The slot between two long
 parallel parts sees out along 8 directions (the ring of its plane), so the threshold must be
 below 8 to clear it; ``bench.visibility`` on the validation shapes (bench/NOTES.md, session 7)
@@ -253,7 +253,7 @@ class Grid:
     """A regular grid of sample points in the model frame.
 
     Voxel ``(i, j, k)`` sits at ``origin + (i, j, k) * voxel``; ``shape`` counts samples per axis.
-    A grid on the value lattice (``service.lattice``; every grid this module makes) also has
+    A grid on the value lattice (``surfr.lattice``; every grid this module makes) also has
     ``family`` (its key resolution), ``start`` (lattice coordinates of voxel 0) and ``step``
     (lattice units per voxel): voxel ``ijk`` is lattice point ``start + ijk · step``, at
     ``(start + ijk · step) · MODEL_EXTENT / family`` exactly.
@@ -608,7 +608,7 @@ def open_counts(grid: Grid, points: np.ndarray, band: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray]:
     """uint8 over ``grid``: how many of the 26 lines of sight from each voxel reach the border of
     the whole cloud's grid at ``VISIBILITY_RESOLUTION`` past that grid's band (the count of the
-    nearest voxel there; ``service.visibility``), and whether that voxel is in that band. The
+    nearest voxel there; ``surfr.visibility``), and whether that voxel is in that band. The
     lines run on the whole cloud's grid for every request, so a region and the whole cloud, and
     every resolution, see the same space. ``band`` is ``near_voxels(grid, points)``, reused when
     ``grid`` is that grid."""

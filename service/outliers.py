@@ -2,7 +2,7 @@
 
 Scanners, photogrammetry and depth sensors return points that belong to no surface: a far
 glitch, a speck of dust, a reflection. One such point moves the bounding box the model frame is
-fitted to (``service.features.Normalisation``), so the whole object shrinks in the grid, and a
+fitted to (``surfr.features.Normalisation``), so the whole object shrinks in the grid, and a
 floating clump meshes as a blob.
 
 The rule, in units of the cloud's own spacing ``s`` (the median distance from a point to its
@@ -24,8 +24,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from service.features import bounds
-from service.meshing import hashed_sample
+from surfr.features import bounds
+from surfr.meshing import hashed_sample
 
 REMOVE_OUTLIERS = True
 """The rule's switch."""

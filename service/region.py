@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.errors import InputError
+from surfr.errors import InputError
 
 
 @dataclass(frozen=True)

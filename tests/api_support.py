@@ -109,7 +109,7 @@ class RedisServer:
 
 
 class ServiceProcess:
-    """``uvicorn service.api.app:app`` in a subprocess on a free loopback port, configured
+    """``uvicorn surfr.api.app:app`` in a subprocess on a free loopback port, configured
     through SURFR_* environment variables like a deployed replica."""
 
     def __init__(self, env: dict[str, str], log_path: Path):
@@ -117,7 +117,7 @@ class ServiceProcess:
         self.url = f"http://127.0.0.1:{self.port}"
         self._log = open(log_path, "wb")
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "service.api.app:app", "--host", "127.0.0.1",
+            [sys.executable, "-m", "uvicorn", "surfr.api.app:app", "--host", "127.0.0.1",
              "--port", str(self.port)],
             cwd=REPO, env={**os.environ, **env}, stdout=self._log, stderr=subprocess.STDOUT)
         self.log_path = log_path

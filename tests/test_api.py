@@ -15,10 +15,10 @@ import trimesh
 from fastapi.testclient import TestClient
 
 from api_support import npy_bytes, ply_bytes, sphere_cloud, xyz_bytes
-from service.api.app import create_app
-from service.api.dependencies import get_engine
-from service.api.settings import Settings
-from service.artifacts import ModelIntegrityError
+from surfr.api.app import create_app
+from surfr.api.dependencies import get_engine
+from surfr.api.settings import Settings
+from surfr.artifacts import ModelIntegrityError
 
 MAX_POINTS = 3000
 MAX_UPLOAD_BYTES = 1 << 20
@@ -451,7 +451,7 @@ def test_saturated_service_answers_503_with_retry_after():
 
 
 def test_a_model_that_fails_its_warm_up_stops_the_service(monkeypatch):
-    from service.api import app as app_module
+    from surfr.api import app as app_module
 
     class NoSurfaceEngine(app_module.Engine):
         def warm_up(self) -> float:

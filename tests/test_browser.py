@@ -314,8 +314,8 @@ class KeyRequired:
 def keyed_service():
     import uvicorn
 
-    from service.api.app import create_app
-    from service.api.settings import Settings
+    from surfr.api.app import create_app
+    from surfr.api.settings import Settings
 
     app = KeyRequired(create_app(Settings(threads=2)), key="s3cret")
     port = free_port()
@@ -353,7 +353,7 @@ def test_page_asks_for_the_api_key_on_401_and_sends_it(keyed_service, browser):
 
 
 def service_checks_keys() -> bool:
-    from service.api.settings import Settings
+    from surfr.api.settings import Settings
 
     return "api_keys" in Settings.model_fields
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from api_support import RedisServer, free_port
-from service.cache import MemoryCache, RedisCache
-from service.encoding import Encoding
-from service.features import Normalisation
+from surfr.cache import MemoryCache, RedisCache
+from surfr.encoding import Encoding
+from surfr.features import Normalisation
 
 
 def make_encoding(num_points: int, seed: int = 0) -> Encoding:

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from conftest import REPO
 
-from service.cli import main
+from surfr.cli import main
 
 
 def cloud_file(points: np.ndarray, kind: str) -> tuple[bytes, str]:
@@ -55,10 +55,10 @@ def test_reconstruct_round_trips_each_format(tmp_path, cloud, kind, out_format):
 
 
 def test_verbose_logs_each_stage_time(tmp_path, cloud):
-    """As installed: ``python -m service.cli`` in a fresh process, from another directory."""
+    """As installed: ``python -m surfr.cli`` in a fresh process, from another directory."""
     source, target = tmp_path / "cloud.xyz", tmp_path / "mesh.ply"
     source.write_bytes(cloud_file(cloud, "xyz")[0])
-    run = subprocess.run([sys.executable, "-m", "service.cli", "reconstruct", str(source),
+    run = subprocess.run([sys.executable, "-m", "surfr.cli", "reconstruct", str(source),
                           "-o", str(target), "--resolution", "32", "--verbose"],
                          capture_output=True, text=True, cwd=tmp_path,
                          env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}, timeout=300)

@@ -12,14 +12,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from conftest import REPO, chamfer_distance, largest_component, sample_cloud
 
-from service import engine as engine_module
-from service import meshing
-from service.artifacts import DEFAULT_PRECISION, ModelIntegrityError
-from service.encoding import Encoding
-from service.engine import Engine
-from service.errors import InputError
-from service.lattice import ValueLattice
-from service.region import Region
+from surfr import engine as engine_module
+from surfr import meshing
+from surfr.artifacts import DEFAULT_PRECISION, ModelIntegrityError
+from surfr.encoding import Encoding
+from surfr.engine import Engine
+from surfr.errors import InputError
+from surfr.lattice import ValueLattice
+from surfr.region import Region
 
 GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "encoder.int8.onnx",
                "decoder.int8.onnx")
@@ -305,7 +305,7 @@ def test_missing_graph_is_refused(artifacts_copy):
 def test_engine_finds_the_graphs_as_package_data():
     import importlib.resources
 
-    root = importlib.resources.files("model_artifacts")
+    root = importlib.resources.files("surfr.model_artifacts")
     assert (root / "encoder.onnx").is_file() and (root / "decoder.onnx").is_file()
     assert Engine().model_card["graphs"]["decoder"]["file"] == "decoder.onnx"
 

@@ -16,9 +16,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import npy_bytes, ply_bytes, sphere_cloud
-from service.api.app import create_app
-from service.api.settings import Settings
-from service.cli import main as cli_main
+from surfr.api.app import create_app
+from surfr.api.settings import Settings
+from surfr.cli import main as cli_main
 
 OCTET = {"content-type": "application/octet-stream"}
 CLOUD = sphere_cloud(300, seed=91)
@@ -169,7 +169,7 @@ def test_over_limit_ply_in_a_multipart_form_is_refused_from_its_header(client):
 
 
 def test_clouds_are_parsed_off_the_event_loop(client, monkeypatch):
-    import service.api.uploads as uploads
+    import surfr.api.uploads as uploads
 
     threads = []
     real_parse = uploads.parse_cloud
@@ -226,7 +226,7 @@ def test_bodies_in_flight_are_capped_with_503_and_retry_after():
 # ---------------------------------------------------------------------- 6: one encode per cloud
 
 def test_six_identical_uploads_at_once_encode_once(monkeypatch):
-    import service.api.uploads as uploads
+    import surfr.api.uploads as uploads
 
     with TestClient(create_app(Settings(threads=1)), raise_server_exceptions=False) as client:
         engine = client.app.state.engine

@@ -13,9 +13,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import RedisServer, npy_bytes, sphere_cloud
-from service.api.app import create_app
-from service.api.settings import Settings
-from service.engine import Encoding, graphs_id
+from surfr.api.app import create_app
+from surfr.api.settings import Settings
+from surfr.engine import Encoding, graphs_id
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")
@@ -129,7 +129,7 @@ def test_upload_while_redis_is_down_is_written_when_it_returns():
 
 
 def test_identical_uploads_to_two_replicas_encode_once(redis_server, monkeypatch):
-    import service.api.uploads as uploads
+    import surfr.api.uploads as uploads
 
     parsed, encodes, gate = [], [], threading.Event()
     real_parse = uploads.parse_cloud

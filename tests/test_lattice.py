@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.errors import InputError
-from service import lattice as lattice_module
-from service.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
+from surfr.errors import InputError
+from surfr import lattice as lattice_module
+from surfr.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
 
 
 @pytest.mark.parametrize("resolution, family", [(128, 4096), (512, 4096), (96, 3072),

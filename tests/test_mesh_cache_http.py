@@ -6,8 +6,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import ply_bytes, sphere_cloud
-from service.api.app import create_app
-from service.api.settings import Settings
+from surfr.api.app import create_app
+from surfr.api.settings import Settings
 
 CLOUD = sphere_cloud(800, seed=5)
 
@@ -95,7 +95,7 @@ def test_etag_answers_if_none_match_with_304(client, cloud_id):
 
 def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
     """The same cloud, model and parameters meshed under other rules is another mesh."""
-    from service import meshing
+    from surfr import meshing
     etag = mesh(client, cloud_id, format="glb").headers["etag"]
     monkeypatch.setattr(meshing, "MIN_OPEN_DIRECTIONS", meshing.MIN_OPEN_DIRECTIONS + 1)
     changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},

@@ -10,11 +10,11 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage import measure
 
-from service import meshing
-from service.errors import InputError
-from service.features import MODEL_EXTENT, Normalisation
-from service.lattice import CachedEvaluator, ValueLattice
-from service.timing import StageTimer
+from surfr import meshing
+from surfr.errors import InputError
+from surfr.features import MODEL_EXTENT, Normalisation
+from surfr.lattice import CachedEvaluator, ValueLattice
+from surfr.timing import StageTimer
 
 RADIUS = 0.5  # conftest's unit-frame sphere
 MAJOR, MINOR = 0.35, 0.15  # conftest's torus (around z; already of largest side 1)

@@ -1,11 +1,11 @@
-"""The upload's file field found in a multipart body (service.api.multipart): fields before it,
+"""The upload's file field found in a multipart body (surfr.api.multipart): fields before it,
 quoted names, and the malformed forms a client can send (each a 400 MalformedFile)."""
 from __future__ import annotations
 
 import pytest
 
-from service.api.errors import MalformedFile
-from service.api.multipart import form_file
+from surfr.api.errors import MalformedFile
+from surfr.api.multipart import form_file
 
 CONTENT_TYPE = "multipart/form-data; boundary=XyZ"
 

@@ -5,11 +5,11 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
-from service.api.app import create_app
-from service.api.settings import Settings
-from service.cli import main as cli_main
-from service.errors import InputError
-from service.postprocess import PostProcess, drop_small_components
+from surfr.api.app import create_app
+from surfr.api.settings import Settings
+from surfr.cli import main as cli_main
+from surfr.errors import InputError
+from surfr.postprocess import PostProcess, drop_small_components
 from tests.api_support import ply_bytes, sphere_cloud
 from tests.conftest import chamfer_distance
 

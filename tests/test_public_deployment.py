@@ -7,9 +7,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from api_support import npy_bytes, sphere_cloud
-from service.api.app import create_app
-from service.api.ratelimit import TokenBuckets
-from service.api.settings import Settings
+from surfr.api.app import create_app
+from surfr.api.ratelimit import TokenBuckets
+from surfr.api.settings import Settings
 
 OCTET = {"content-type": "application/octet-stream"}
 KEY_A, KEY_B = {"X-API-Key": "alpha-key"}, {"Authorization": "Bearer beta-key"}

@@ -11,9 +11,9 @@ from urllib.parse import urljoin, urlparse
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api.app import create_app
-from service.api.routers.web import STATIC_PATH, WEB_DIR
-from service.api.settings import Settings
+from surfr.api.app import create_app
+from surfr.api.routers.web import STATIC_PATH, WEB_DIR
+from surfr.api.settings import Settings
 
 REPO = Path(__file__).resolve().parents[1]
 PAGE_MODULES = ("app.js", "api.js", "clouds.js", "viewer.js")
@@ -155,7 +155,7 @@ def test_vendored_versions_and_licences():
 def test_package_data_ships_every_web_file():
     """pyproject's package-data globs for service.api cover every file under the web folder."""
     config = tomllib.loads((REPO / "pyproject.toml").read_text())
-    patterns = config["tool"]["setuptools"]["package-data"]["service.api"]
+    patterns = config["tool"]["setuptools"]["package-data"]["surfr.api"]
     package = REPO / "service" / "api"
     shipped = {path for pattern in patterns for path in package.glob(pattern) if path.is_file()}
     files = {path for path in WEB_DIR.rglob("*") if path.is_file()}

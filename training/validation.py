@@ -19,10 +19,10 @@ import trimesh
 from tqdm import tqdm
 
 from bench.metrics import SurfaceSamples, score_mesh
-from service import meshing
-from service.contract import served_sdf
-from service.features import InCellKNN, Normalisation
-from service.timing import StageTimer
+from surfr import meshing
+from surfr.contract import served_sdf
+from surfr.features import InCellKNN, Normalisation
+from surfr.timing import StageTimer
 from training.model import SurfR
 from training.organic import FAMILIES
 from training.scanner import scan

@@ -1,1 +1,1 @@
-"""The HTTP service: the FastAPI app (``service.api.app``) and its parts."""
+"""The HTTP service: the FastAPI app (``surfr.api.app``) and its parts."""

@@ -1,4 +1,4 @@
-"""The FastAPI app: ``create_app(settings)``, and ``app`` for ``uvicorn service.api.app:app``.
+"""The FastAPI app: ``create_app(settings)``, and ``app`` for ``uvicorn surfr.api.app:app``.
 
 The lifespan loads the engine (its ONNX graphs, hash-checked) once per process, warms it up on
 a sphere (``Engine.warm_up``, unless ``SURFR_WARM_UP=false``) and opens the encoding cache:
@@ -13,18 +13,18 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from starlette.middleware.cors import CORSMiddleware
 
-from service.api.auth import ApiKeyMiddleware, cors_options
-from service.api.errors import install_error_handlers
-from service.api.jobs import JobRunner
-from service.api.metrics import Metrics, MetricsMiddleware
-from service.api.ownership import build_ownership
-from service.api.ratelimit import RateLimitMiddleware
-from service.api.routers import clouds, health, reconstruct, web
-from service.api.settings import Settings
-from service.api.uploads import BodyBudget
-from service.cache import EncodingCache, MemoryCache, RedisCache
-from service.engine import Engine
-from service.singleflight import SingleFlight
+from surfr.api.auth import ApiKeyMiddleware, cors_options
+from surfr.api.errors import install_error_handlers
+from surfr.api.jobs import JobRunner
+from surfr.api.metrics import Metrics, MetricsMiddleware
+from surfr.api.ownership import build_ownership
+from surfr.api.ratelimit import RateLimitMiddleware
+from surfr.api.routers import clouds, health, reconstruct, web
+from surfr.api.settings import Settings
+from surfr.api.uploads import BodyBudget
+from surfr.cache import EncodingCache, MemoryCache, RedisCache
+from surfr.engine import Engine
+from surfr.singleflight import SingleFlight
 
 log = logging.getLogger("surfr.api")
 LOG_FORMAT = "%(asctime)s %(name)s %(levelname)s %(message)s"

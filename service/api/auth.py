@@ -3,7 +3,7 @@
 With keys on, every ``/v1`` request needs a configured key, as ``Authorization: Bearer <key>``
 or ``X-API-Key: <key>``, else 401. ``/metrics`` and the OpenAPI docs follow their settings;
 ``/healthz``, ``/readyz`` and everything else (the web page and its assets) stay open. The
-middleware puts the caller's owner id (:func:`service.api.ownership.owner_of`) in the request
+middleware puts the caller's owner id (:func:`surfr.api.ownership.owner_of`) in the request
 state for the routes (cloud ownership) and the rate limiter.
 """
 from __future__ import annotations
@@ -12,9 +12,9 @@ import hmac
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.api.errors import Unauthorized, api_error_response
-from service.api.ownership import owner_of
-from service.api.settings import Settings
+from surfr.api.errors import Unauthorized, api_error_response
+from surfr.api.ownership import owner_of
+from surfr.api.settings import Settings
 
 API_PREFIX = "/v1/"
 DOCS_PATHS = ("/docs", "/redoc", "/openapi.json")

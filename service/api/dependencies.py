@@ -7,15 +7,15 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from service.api.auth import OWNER_STATE
-from service.api.jobs import RequestJobs
-from service.api.metrics import Metrics
-from service.api.ownership import Ownership
-from service.api.settings import Settings
-from service.api.uploads import BodyBudget
-from service.cache import EncodingCache
-from service.engine import Engine
-from service.singleflight import SingleFlight
+from surfr.api.auth import OWNER_STATE
+from surfr.api.jobs import RequestJobs
+from surfr.api.metrics import Metrics
+from surfr.api.ownership import Ownership
+from surfr.api.settings import Settings
+from surfr.api.uploads import BodyBudget
+from surfr.cache import EncodingCache
+from surfr.engine import Engine
+from surfr.singleflight import SingleFlight
 
 
 def get_settings(request: Request) -> Settings:

@@ -11,12 +11,12 @@ import logging
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
-from service.api.jobs import RequestJobs
-from service.api.mesh_endpoints import encode
-from service.api.metrics import Metrics
-from service.cache import EncodingCache
-from service.engine import Encoding, Engine
-from service.singleflight import SingleFlight
+from surfr.api.jobs import RequestJobs
+from surfr.api.mesh_endpoints import encode
+from surfr.api.metrics import Metrics
+from surfr.cache import EncodingCache
+from surfr.engine import Encoding, Engine
+from surfr.singleflight import SingleFlight
 
 log = logging.getLogger("surfr.api")
 

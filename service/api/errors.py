@@ -14,8 +14,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.api.schemas import ErrorBody, FieldError
-from service.errors import InputError, NoSurfaceError
+from surfr.api.schemas import ErrorBody, FieldError
+from surfr.errors import InputError, NoSurfaceError
 
 log = logging.getLogger("surfr.api")
 

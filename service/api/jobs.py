@@ -5,7 +5,7 @@ event loop keeps answering (health checks, cache hits), and at most ``max_concur
 once so the cores are not oversubscribed. A request that finds every slot busy waits up to
 ``queue_timeout_s`` and is then refused with :class:`Saturated` (503 + Retry-After); one whose
 client goes away while it waits is dropped (499) before it takes a slot. After each job glibc is
-asked to return freed heap pages to the system (:func:`service.memory.release_memory`,
+asked to return freed heap pages to the system (:func:`surfr.memory.release_memory`,
 SURFR_TRIM_MEMORY).
 """
 from __future__ import annotations
@@ -17,9 +17,9 @@ from typing import TypeVar
 from anyio import to_thread
 from fastapi import Request
 
-from service.api.errors import ClientClosedRequest, Saturated
-from service.api.metrics import Metrics
-from service.memory import release_memory
+from surfr.api.errors import ClientClosedRequest, Saturated
+from surfr.api.metrics import Metrics
+from surfr.memory import release_memory
 
 T = TypeVar("T")
 

@@ -12,18 +12,18 @@ from fastapi import Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.errors import UnknownCloud, UnsupportedFormat
-from service.api.jobs import JobRunner
-from service.api.metrics import Metrics
-from service.cache import EncodingCache
-from service.encoding import Encoding
-from service.features import bounds
-from service.engine import DEFAULT_POSTPROCESS, MAX_ENSEMBLE, Engine
-from service.postprocess import PostProcess
-from service.formats import MESH_MEDIA_TYPES, write_mesh
-from service import meshing
-from service.meshing import MAX_RESOLUTION, MIN_RESOLUTION
-from service.region import Region as MeshRegion
+from surfr.api.errors import UnknownCloud, UnsupportedFormat
+from surfr.api.jobs import JobRunner
+from surfr.api.metrics import Metrics
+from surfr.cache import EncodingCache
+from surfr.encoding import Encoding
+from surfr.features import bounds
+from surfr.engine import DEFAULT_POSTPROCESS, MAX_ENSEMBLE, Engine
+from surfr.postprocess import PostProcess
+from surfr.formats import MESH_MEDIA_TYPES, write_mesh
+from surfr import meshing
+from surfr.meshing import MAX_RESOLUTION, MIN_RESOLUTION
+from surfr.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
 

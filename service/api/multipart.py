@@ -11,7 +11,7 @@ try:
 except ImportError:  # python-multipart < 0.0.13
     from multipart.multipart import parse_options_header
 
-from service.api.errors import MalformedFile
+from surfr.api.errors import MalformedFile
 
 MAX_PARTS = 16
 """Parts looked at before the form is refused (a form is a file and a few fields)."""

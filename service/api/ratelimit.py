@@ -11,8 +11,8 @@ import time
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.api.auth import API_PREFIX, OWNER_STATE
-from service.api.errors import RateLimited, api_error_response
+from surfr.api.auth import API_PREFIX, OWNER_STATE
+from surfr.api.errors import RateLimited, api_error_response
 
 MAX_BUCKETS = 10_000
 """Buckets kept before full (idle) ones are dropped, so unknown addresses cannot grow memory."""

@@ -1,6 +1,6 @@
 """Service settings, read from the environment (prefix ``SURFR_``) by pydantic-settings.
 
-Example: ``SURFR_REDIS_URL=redis://redis:6379/0 uvicorn service.api.app:app``.
+Example: ``SURFR_REDIS_URL=redis://redis:6379/0 uvicorn surfr.api.app:app``.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.artifacts import DEFAULT_PRECISION
+from surfr.artifacts import DEFAULT_PRECISION
 
 
 class Settings(BaseSettings):

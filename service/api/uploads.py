@@ -23,14 +23,14 @@ from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
-from service.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
+from surfr.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
                                 PayloadTooLarge, Saturated, UnsupportedFormat)
-from service.api.multipart import form_file
-from service.api.schemas import SdfRequest
-from service.api.settings import Settings
-from service.engine import check_points
-from service.errors import InputError
-from service.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
+from surfr.api.multipart import form_file
+from surfr.api.schemas import SdfRequest
+from surfr.api.settings import Settings
+from surfr.engine import check_points
+from surfr.errors import InputError
+from surfr.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
                              declared_point_count, format_from_name, read_cloud)
 
 UPLOAD_FIELD = "file"

@@ -8,27 +8,27 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.dependencies import (get_body_budget, get_cache, get_engine, get_flights,
+from surfr.api.dependencies import (get_body_budget, get_cache, get_engine, get_flights,
                                       get_jobs, get_metrics, get_owner, get_ownership,
                                       get_settings)
-from service.api.encodings import encoding_for
-from service.api.errors import UnknownCloud
-from service.api.jobs import RequestJobs
-from service.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
+from surfr.api.encodings import encoding_for
+from surfr.api.errors import UnknownCloud
+from surfr.api.jobs import RequestJobs
+from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
                                         Region, Resolution, cached_encoding,
                                         encoding_bounds, mesh_etag, mesh_format,
                                         mesh_response, not_modified, parse_region)
-from service.api.metrics import Metrics
-from service.api.ownership import Ownership
-from service.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
+from surfr.api.metrics import Metrics
+from surfr.api.ownership import Ownership
+from surfr.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
                                  error_responses)
-from service.api.settings import Settings
-from service.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud_upload,
+from surfr.api.settings import Settings
+from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud_upload,
                                  read_sdf_queries)
-from service.cache import EncodingCache
-from service.engine import Engine
-from service.far_field import box_distance, in_model_cube, model_cube_bounds
-from service.singleflight import SingleFlight
+from surfr.cache import EncodingCache
+from surfr.engine import Engine
+from surfr.far_field import box_distance, in_model_cube, model_cube_bounds
+from surfr.singleflight import SingleFlight
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
 

@@ -5,8 +5,8 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.routers.clouds import CacheDep, EngineDep, MetricsDep
-from service.api.schemas import CacheStatus, Health, Readiness
+from surfr.api.routers.clouds import CacheDep, EngineDep, MetricsDep
+from surfr.api.schemas import CacheStatus, Health, Readiness
 
 router = APIRouter(tags=["health"])
 

@@ -5,14 +5,14 @@ from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.encodings import encoding_for
-from service.api.mesh_endpoints import (MESH_RESPONSES, Ensemble, MeshFormat, Raw, Region,
+from surfr.api.encodings import encoding_for
+from surfr.api.mesh_endpoints import (MESH_RESPONSES, Ensemble, MeshFormat, Raw, Region,
                                         Resolution, mesh_format, mesh_response, parse_region)
-from service.api.routers.clouds import (CLOUD_BODY, BudgetDep, CacheDep, EngineDep,
+from surfr.api.routers.clouds import (CLOUD_BODY, BudgetDep, CacheDep, EngineDep,
                                         FlightsDep, JobsDep, MetricsDep, OwnerDep,
                                         OwnershipDep, SettingsDep)
-from service.api.schemas import error_responses
-from service.api.uploads import CloudFormat, read_cloud_upload
+from surfr.api.schemas import error_responses
+from surfr.api.uploads import CloudFormat, read_cloud_upload
 
 router = APIRouter(prefix="/v1", tags=["reconstruct"])
 
