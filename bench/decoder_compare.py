@@ -18,9 +18,9 @@ import numpy as np
 import onnxruntime as ort
 
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
-from surfr import contract
-from surfr.engine import DECODE_BATCH, Engine
-from surfr.features import InCellKNN
+from surfr.core import contract
+from surfr.model.engine import DECODE_BATCH, Engine
+from surfr.core.features import InCellKNN
 
 
 def main(argv: list[str] | None = None) -> None:

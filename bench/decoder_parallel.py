@@ -1,5 +1,5 @@
 """The decoder graph run two ways on the same queries: one run on all threads, or single-threaded
-runs side by side (what ``surfr.engine.Engine`` does), at a few batch sizes.
+runs side by side (what ``surfr.model.engine.Engine`` does), at a few batch sizes.
 
     python -m bench.decoder_parallel [--queries 16384] [--repeats 3] [--threads 2]
 
@@ -19,10 +19,10 @@ import numpy as np
 import onnxruntime as ort
 
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
-from surfr import contract
-from surfr.artifacts import PRECISION_GRAPHS, load_artifacts
-from surfr.engine import Engine, cloud_feed, session_options
-from surfr.features import InCellKNN
+from surfr.core import contract
+from surfr.model.artifacts import PRECISION_GRAPHS, load_artifacts
+from surfr.model.engine import Engine, cloud_feed, session_options
+from surfr.core.features import InCellKNN
 
 
 def session(graph: bytes, threads: int) -> ort.InferenceSession:

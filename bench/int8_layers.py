@@ -23,9 +23,9 @@ import onnxruntime as ort
 from tqdm import tqdm
 
 from export.quantize import INT8_GRAPHS, gemm_to_matmul_add, quantize_graph, small_matmuls
-from surfr.artifacts import load_artifacts
-from surfr.engine import Engine, session_options
-from surfr.meshing import check_resolution
+from surfr.model.artifacts import load_artifacts
+from surfr.model.engine import Engine, session_options
+from surfr.mesh.grid import check_resolution
 from training.organic import FAMILIES
 from training.scanner import scan
 from training.shapes import list_mesh_files, load_mesh, rotate_and_normalise
@@ -55,17 +55,17 @@ def recorded_queries(engine: Engine, points: np.ndarray, resolution: int) -> tup
     (recorded by wrapping the engine's decoder call for one mesh)."""
     encoding = engine.encode(points)
     recorded: list[np.ndarray] = []
-    model_sdf = engine._model_sdf
+    model_sdf = engine.model_sdf
 
     def recording(encoding_, queries, timer, knn):
         recorded.append(np.array(queries, dtype=np.float32))
         return model_sdf(encoding_, queries, timer, knn)
 
-    engine._model_sdf = recording
+    engine.model_sdf = recording
     try:
         engine.mesh(encoding, resolution, use_cache=False)
     finally:
-        del engine._model_sdf
+        del engine.model_sdf
     return encoding, np.concatenate(recorded)
 
 

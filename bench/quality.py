@@ -6,7 +6,7 @@
 
 For every cloud of every variant, SurfR encodes once and meshes at each resolution (its time is
 the cold time: encode + mesh), and Poisson runs once, in the same run, on the same machine. Every
-reconstruction is scored against the set's ground truth with ``bench.metrics`` (CD×100, NC, F1 at
+reconstruction is scored against the set's ground truth with ``training.metrics`` (CD×100, NC, F1 at
 tau = 0.01). A reconstruction that raises or comes back empty is a failure row: the tables count
 failures and average the figures over the shapes that did reconstruct.
 
@@ -16,7 +16,6 @@ against mean time per variant (the paper's Fig. 1), and prints one table per set
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import json
 import logging
@@ -32,10 +31,10 @@ import open3d as o3d
 from tqdm import tqdm
 
 from bench import poisson
-from bench.metrics import F_SCORE_TAU, NUM_SAMPLES, Scores, SurfaceSamples, score_mesh
+from training.metrics import F_SCORE_TAU, NUM_SAMPLES, Scores, SurfaceSamples, score_mesh
 from bench.testsets import (DEFAULT_DATA, RESULTS, SETS, VARIANTS, cloud_path, load_cloud,
                             load_ground_truth, parse_list, shape_names)
-from surfr.artifacts import DEFAULT_PRECISION
+from surfr.model.artifacts import DEFAULT_PRECISION
 
 log = logging.getLogger("surfr.bench.quality")
 
@@ -46,35 +45,24 @@ SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
 MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble2", "ensemble4", "zero-level",
                                   "no-projection")
-"""SurfR mesh options measured side by side (``--mesh-options``): the engine's default
-post-processing, the raw marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation
-ensemble (rows ``surfr-ensemble2``, ``surfr-ensemble4``), the zero set of the decoder's SDF
-instead of the cloud's surface level (rows ``surfr-zero-level``; ``meshing.MESH_SURFACE_LEVEL``
-off), and dense clouds encoded as they came (rows ``surfr-no-projection``;
-``denoise.PROJECT_DENSE_CLOUDS`` off)."""
+"""SurfR mesh options measured side by side (``--mesh-options``): the defaults, the raw
+marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation ensemble (rows ``surfr-ensemble2``,
+``surfr-ensemble4``), the zero set of the decoder's SDF instead of the cloud's surface level
+(rows ``surfr-zero-level``; ``MeshOptions.mesh_surface_level`` off), and dense clouds encoded as
+they came (rows ``surfr-no-projection``; ``PrepareOptions.project_dense_clouds`` off)."""
 
 
-def mesh_kwargs(option: str) -> dict:
-    """``Engine.mesh`` keyword arguments of a ``MESH_OPTIONS`` name."""
-    from surfr.postprocess import PostProcess
+def option_settings(option: str):
+    """The ``PrepareOptions`` and the ``Engine.mesh`` keyword arguments of a ``MESH_OPTIONS``
+    name."""
+    from surfr.options import DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions
+    prepare = DEFAULT_PREPARE.replace(project_dense_clouds=option != "no-projection")
+    kwargs: dict = {"meshing": DEFAULT_MESH.replace(mesh_surface_level=option != "zero-level")}
     if option == "raw":
-        return {"postprocess": PostProcess.none()}
+        kwargs["cleanup"] = CleanupOptions.none()
     if option.startswith("ensemble"):
-        return {"ensemble": int(option.removeprefix("ensemble"))}
-    return {}
-
-
-@contextlib.contextmanager
-def mesh_rules(option: str):
-    """Meshing's module switches as a ``MESH_OPTIONS`` name needs them, for the block's span."""
-    from surfr import denoise, meshing
-    held = meshing.MESH_SURFACE_LEVEL, denoise.PROJECT_DENSE_CLOUDS
-    meshing.MESH_SURFACE_LEVEL = held[0] and option != "zero-level"
-    denoise.PROJECT_DENSE_CLOUDS = held[1] and option != "no-projection"
-    try:
-        yield
-    finally:
-        meshing.MESH_SURFACE_LEVEL, denoise.PROJECT_DENSE_CLOUDS = held
+        kwargs["ensemble"] = int(option.removeprefix("ensemble"))
+    return prepare, kwargs
 
 
 def json_safe(value):
@@ -229,8 +217,12 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
         mesh_options: tuple[str, ...] = ("default",)) -> tuple[list[dict], dict]:
     engines = {}
     if "surfr" in methods:
-        from surfr.engine import Engine
-        engines = {SURFR_METHODS[p]: Engine(artifacts, precision=p) for p in precisions}
+        from surfr.model.engine import Engine
+        for p in precisions:
+            for option in mesh_options:
+                prepare, _ = option_settings(option)
+                if (p, prepare) not in engines:
+                    engines[p, prepare] = Engine(artifacts, precision=p, prepare=prepare)
     engine = next(iter(engines.values()), None)
     jobs = [(s, shape) for s in sets for shape in shape_names(data, s, limit)]
     records: list[dict] = []
@@ -241,12 +233,13 @@ def run(data: Path, sets: list[str], variants: list[str], resolutions: list[int]
             progress.set_postfix_str(f"{set_name}/{variant}/{shape}")
             points = load_cloud(cloud_path(data, set_name, variant, shape))
             found = []
-            for method, surfr_engine in engines.items():
+            for precision in (precisions if engines else ()):
+                method = SURFR_METHODS[precision]
                 for option in mesh_options:
                     name = method if option == "default" else f"{method}-{option}"
-                    with mesh_rules(option):
-                        found += surfr_records(surfr_engine, points, ground_truth, resolutions,
-                                               name, mesh_kwargs(option))
+                    prepare, kwargs = option_settings(option)
+                    found += surfr_records(engines[precision, prepare], points, ground_truth,
+                                           resolutions, name, kwargs)
             if "poisson" in methods:
                 found.append(poisson_record(points, ground_truth))
             for record in found:

@@ -67,7 +67,7 @@ def timed_mesh(engine, encoding, resolution: int, ensemble: int = 1) -> dict:
 def time_cloud(engine, points: np.ndarray, resolutions: list[int], ensemble: int = 0) -> dict:
     """Encode once; per resolution the cold, re-mesh and after-half cases and, with
     ``ensemble`` > 1, the ensemble's cold, after-single and again cases (see module doc)."""
-    from surfr.lattice import ValueLattice
+    from surfr.model.lattice import ValueLattice
 
     start = time.perf_counter()
     encoding = engine.encode(points)
@@ -167,8 +167,8 @@ def _peak_child(task: tuple, queue) -> None:
     resampled cloud of ``n`` points, or mesh at a resolution, then the same again with new
     jitter (an encode) or an empty value cache (a mesh); puts (first seconds, peak RSS in MB
     after the first, repeat seconds, extra figures)."""
-    from surfr.engine import Engine
-    from surfr.lattice import ValueLattice
+    from surfr.model.engine import Engine
+    from surfr.model.lattice import ValueLattice
 
     kind, n, points, threads = task
     engine = Engine(threads=threads)
@@ -256,8 +256,8 @@ def main(argv: list[str] | None = None) -> None:
     resolutions = integers(args.resolutions, "resolutions")
     precisions = [p for p in args.precisions.split(",") if p]
 
-    from surfr.artifacts import PRECISION_GRAPHS, load_artifacts
-    from surfr.engine import Engine
+    from surfr.model.artifacts import PRECISION_GRAPHS, load_artifacts
+    from surfr.model.engine import Engine
     unknown = sorted(set(precisions) - set(PRECISION_GRAPHS))
     if unknown:
         raise SystemExit(f"--precisions: unknown {unknown}; use {sorted(PRECISION_GRAPHS)}")

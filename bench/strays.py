@@ -1,4 +1,4 @@
-"""Meshes of clouds with stray points added, with the outlier rule (``surfr.outliers``) on and off.
+"""Meshes of clouds with stray points added, with the outlier rule (``surfr.prepare.outliers``) on and off.
 
     python -m bench.strays [--data ../shared/data] [--sets famous] [--variant no-noise]
                            [--cases none,far,clump,uniform1,uniform5] [--limit N]
@@ -22,13 +22,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bench.metrics import Scores, SurfaceSamples, score_mesh
+from training.metrics import Scores, SurfaceSamples, score_mesh
 from bench.testsets import (DEFAULT_DATA, RESULTS, cloud_path, load_cloud, load_ground_truth,
                             shape_names)
-from surfr import outliers
-from surfr.engine import Engine
+from surfr.options import DEFAULT_PREPARE
+from surfr.prepare import outliers
+from surfr.model.engine import Engine
 from surfr.errors import InputError, NoSurfaceError
-from surfr.features import bounds
+from surfr.core.features import bounds
 
 CASES = ("none", "far", "clump", "uniform1", "uniform5")
 
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(cases) - set(CASES))
     if unknown:
         raise SystemExit(f"unknown cases {unknown}; choose from {', '.join(CASES)}")
-    engine = Engine()
+    engines = {rule: Engine(prepare=DEFAULT_PREPARE.replace(remove_outliers=rule))
+               for rule in (True, False)}
     jobs = [(s, shape) for s in args.sets.split(",") for shape in
             shape_names(args.data, s, args.limit)]
     rows = []
@@ -73,9 +75,8 @@ def main(argv: list[str] | None = None) -> None:
         for case in cases:
             strays = add_strays(points, case, np.random.default_rng(len(rows)))
             cloud = np.vstack([points, strays]).astype(np.float32)
-            for rule in (True, False):
-                outliers.REMOVE_OUTLIERS = rule
-                removed = outliers.find_outliers(cloud, engine.workers)
+            for rule, engine in engines.items():
+                removed = outliers.find_outliers(cloud, engine.prepare, engine.workers)
                 try:
                     result = engine.mesh(engine.encode(cloud), args.resolution)
                     scores = score_mesh(result.vertices, result.faces, truth)
@@ -86,7 +87,6 @@ def main(argv: list[str] | None = None) -> None:
                              "genuine_removed": int(removed[:len(points)].sum()),
                              "strays_removed": int(removed[len(points):].sum()),
                              **scores.to_dict()})
-    outliers.REMOVE_OUTLIERS = True
     table = defaultdict(list)
     for row in rows:
         table[(row["case"], row["rule"])].append(row)
@@ -111,7 +111,8 @@ def main(argv: list[str] | None = None) -> None:
                   f"{mean['strays_removed']:7d} of {mean['strays']:<6d}  {mean['failures']:8d}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"variant": args.variant, "resolution": args.resolution,
-                                    "rule": outliers.rule_id(), "model": engine.model_version,
+                                    "rule": DEFAULT_PREPARE.identity(),
+                                    "model": engines[True].model_version,
                                     "means": means, "rows": rows}, indent=1))
 
 

@@ -3,7 +3,7 @@
     python -m bench.train_speed --steps 6 [--compile] [--processes 2] [--no-bf16]
 
 Every step trains the same network (same initial weights) on the same synthetic batch (B clouds
-of P points on random spheres, Q queries, in-cell kNN from ``surfr.features``); the variants
+of P points on random spheres, Q queries, in-cell kNN from ``surfr.core.features``); the variants
 alternate so that load on the machine hits them alike. *reference*: ``training/model.py`` as of
 commit ``REFERENCE_COMMIT`` (read with git), eager, Adam: the step the first model was trained
 with. *current*: today's ``training.model``, eager, fused Adam: ``training.train``'s step.
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from bench.testsets import RESULTS
-from surfr.features import InCellKNN
+from surfr.core.features import InCellKNN
 from training import allocator, parallel
 from training.model import SurfR, surfr_loss
 

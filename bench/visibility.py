@@ -1,6 +1,6 @@
-"""The rules of meshing — lines of sight (``meshing.seen_empty``, ``meshing.hidden_cavities``),
-the surface level (``meshing.surface_level``) and the dense clouds' plane projection
-(``surfr.denoise``) — against their settings, on held-apart validation shapes, not the test
+"""The rules of meshing — lines of sight (``surfr.mesh.sight``: ``seen_empty``,
+``hidden_cavities``), the surface level (``surfr.mesh.surface_level``) and the dense clouds' plane projection
+(``surfr.prepare.denoise``) — against their settings, on held-apart validation shapes, not the test
 sets.
 
     python -m bench.visibility [--settings 27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1]
@@ -13,7 +13,8 @@ benchmark's scanner: *clean* (10 views), *noisy* (10 views, σ 0.01) and *sparse
 σ 0.01, at most 3,000 points) by default, and on request *dense* (30 views, σ 0.01, at most
 50,000) and *max* (10 views, σ 0.05), the dev sets' other set-ups. Each cloud is encoded once
 by the shipped graphs (``Engine``) and meshed at every setting
-``MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/MESH_SURFACE_LEVEL[/PROJECT_DENSE_CLOUDS]]``
+``min_open_directions/max_far_cut/fill_hidden_cavities[/mesh_surface_level[/project_dense_clouds]]``
+(``MeshOptions`` and ``PrepareOptions`` fields)
 (a threshold above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule,
 a fourth field 0 the surface level, a fifth 0 the projection; both are on when left out); the
 cloud is encoded once per projection setting, and the decoder's values are reused between the
@@ -30,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bench.metrics import Scores, SurfaceSamples, score_mesh
+from training.metrics import Scores, SurfaceSamples, score_mesh
 from bench.testsets import RESULTS
-from surfr import denoise, meshing
-from surfr.engine import Engine
+from surfr.model.engine import Engine
+from surfr.options import DEFAULT_MESH, DEFAULT_PREPARE
 from surfr.errors import NoSurfaceError
 from training.samples import DEFAULT_VAL_MESHES
 from training.scanner import scan
@@ -45,8 +46,8 @@ SCANS = {"clean": (10, 0.0, 8000), "noisy": (10, 0.01, 8000), "sparse": (5, 0.01
 
 
 def parse_setting(text: str) -> tuple[int, float, bool, bool, bool]:
-    """``t/f/c``, ``t/f/c/l`` or ``t/f/c/l/p`` as (MIN_OPEN_DIRECTIONS, MAX_FAR_CUT,
-    FILL_HIDDEN_CAVITIES, MESH_SURFACE_LEVEL, PROJECT_DENSE_CLOUDS); the last two are on when
+    """``t/f/c``, ``t/f/c/l`` or ``t/f/c/l/p`` as (min_open_directions, max_far_cut,
+    fill_hidden_cavities, mesh_surface_level, project_dense_clouds); the last two are on when
     left out."""
     fields = text.split("/")
     if len(fields) not in (3, 4, 5):
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--settings",
                         default="27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1",
-                        help="MIN_OPEN_DIRECTIONS/MAX_FAR_CUT/FILL_HIDDEN_CAVITIES[/level[/projection]]")
+                        help="min_open_directions/max_far_cut/fill_hidden_cavities[/level[/projection]]")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
     parser.add_argument("--scans", default="clean,noisy,sparse", help=f"of {', '.join(SCANS)}")
@@ -73,7 +74,9 @@ def main(argv: list[str] | None = None) -> None:
     settings = [parse_setting(text) for text in args.settings.split(",")]
     scans = {name: SCANS[name] for name in args.scans.split(",")}
     groups = args.groups.split(",")
-    engine = Engine(threads=args.threads)
+    engines = {projection: Engine(threads=args.threads,
+                                  prepare=DEFAULT_PREPARE.replace(project_dense_clouds=projection))
+               for projection in sorted({setting[4] for setting in settings})}
     rng = np.random.default_rng(VALIDATION_SEED + 7)
     shapes = [s for s in validation_shapes(DEFAULT_VAL_MESHES, procedural="procedural" in groups)
               if s[1] in groups]
@@ -85,15 +88,15 @@ def main(argv: list[str] | None = None) -> None:
             if len(cloud) > most:
                 cloud = cloud[rng.choice(len(cloud), most, replace=False)]
             encodings = {}
-            for projection in sorted({setting[4] for setting in settings}):
-                denoise.PROJECT_DENSE_CLOUDS = projection
+            for projection, engine in engines.items():
                 encodings[projection] = engine.encode(cloud)
             for setting in settings:
-                (meshing.MIN_OPEN_DIRECTIONS, meshing.MAX_FAR_CUT,
-                 meshing.FILL_HIDDEN_CAVITIES, meshing.MESH_SURFACE_LEVEL) = setting[:4]
+                meshing = DEFAULT_MESH.replace(
+                    min_open_directions=setting[0], max_far_cut=setting[1],
+                    fill_hidden_cavities=setting[2], mesh_surface_level=setting[3])
                 encoding = encodings[setting[4]]
                 try:
-                    result = engine.mesh(encoding, args.resolution)
+                    result = engines[setting[4]].mesh(encoding, args.resolution, meshing=meshing)
                     scores = score_mesh(result.vertices, result.faces, truth)
                 except NoSurfaceError as error:
                     scores = Scores.failed_because(str(error))

@@ -2,7 +2,7 @@
 
     python -m export --checkpoint runs/shipped/checkpoint.pt --out model_artifacts
 
-Graph names and tensor names come from ``surfr.contract``; the card (``export.card``) records
+Graph names and tensor names come from ``surfr.core.contract``; the card (``export.card``) records
 the architecture, whose scales and K the engine reads.
 """
 from __future__ import annotations
@@ -19,9 +19,9 @@ import torch
 from export.card import write_model_card
 from export.quantize import quantize_graphs
 from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
-from surfr import contract
-from surfr.features import cell_ids
-from surfr.features import InCellKNN
+from surfr.core import contract
+from surfr.core.features import cell_ids
+from surfr.core.features import InCellKNN
 from training.model import SurfR, load_checkpoint
 
 OPSET = 18
@@ -40,7 +40,7 @@ def example_inputs(model: SurfR, num_points: int = 2000, num_queries: int = 500,
 
 def compact_cells(model: SurfR, points: torch.Tensor, cell_point_features: list[torch.Tensor]):
     """Per scale (cell_rows [s³] int64, occupied cell features [C, F2]): the per-cell max the
-    engine takes outside the graphs (``surfr.encoding.CellMaxima``), in torch for the export's
+    engine takes outside the graphs (``surfr.model.encoding.CellMaxima``), in torch for the export's
     example inputs and the parity tests."""
     out = []
     for s, features in zip(model.cfg.scales, cell_point_features):

@@ -17,8 +17,8 @@ import hashlib
 import json
 from pathlib import Path
 
-from surfr.artifacts import CARD_FILE
-from surfr.features import MODEL_EXTENT
+from surfr.model.artifacts import CARD_FILE
+from surfr.core.features import MODEL_EXTENT
 
 CARD = Path(__file__).resolve().parents[1] / "model_artifacts" / CARD_FILE
 FIGURES = ("chamfer_x100", "normal_consistency", "f_score", "seconds")

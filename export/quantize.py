@@ -26,7 +26,7 @@ from onnx import helper, numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from export.card import record_graph
-from surfr.artifacts import CARD_FILE, PRECISION_GRAPHS
+from surfr.model.artifacts import CARD_FILE, PRECISION_GRAPHS
 
 log = logging.getLogger("surfr.export.quantize")
 

@@ -1,7 +1,7 @@
 """One small module per ONNX graph around the trained SurfR, with a plain tensor interface.
 
 As segment-anything does for its image encoder and mask decoder: no control flow, no batch
-dimension, the inputs and outputs of ``surfr.contract``, BatchNorm folded into the preceding
+dimension, the inputs and outputs of ``surfr.core.contract``, BatchNorm folded into the preceding
 Linear. The split moves exact algebra out of the per-query path (DESIGN §4, issue 8):
 
 - the per-cell max is not in a graph: the encoder graph is per point, so the engine can run it
@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 from torch.nn.utils.fusion import fuse_linear_bn_eval
 
-from surfr.features import cell_index, cell_local, flat_cell_id
+from surfr.core.features import cell_index, cell_local, flat_cell_id
 from training.model import CrossScaleAttention, SurfR
 
 

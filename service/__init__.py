@@ -1,1 +1,17 @@
-"""SurfR runtime: torch-free feature assembly, ONNX engine, meshing, formats, cache and API."""
+"""SurfR: watertight meshes from raw, unoriented point clouds, on CPUs (onnxruntime).
+
+``surfr.reconstruct(points, resolution=128)`` meshes one cloud; ``surfr.Engine`` encodes a cloud
+once and meshes it many times (``Engine.encode``, ``Engine.mesh``, ``Engine.sdf``). Settings are
+frozen option objects: ``PrepareOptions``, ``MeshOptions``, ``CleanupOptions``.
+"""
+from surfr.errors import InputError, NoSurfaceError
+from surfr.mesh.region import Region
+from surfr.model.artifacts import ModelIntegrityError
+from surfr.model.encoding import Encoding
+from surfr.model.engine import Engine
+from surfr.options import CleanupOptions, MeshOptions, PrepareOptions
+from surfr.pipeline import reconstruct
+from surfr.result import Mesh
+
+__all__ = ["reconstruct", "Engine", "Encoding", "Mesh", "Region", "PrepareOptions",
+           "MeshOptions", "CleanupOptions", "InputError", "NoSurfaceError", "ModelIntegrityError"]

@@ -20,8 +20,8 @@ import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
-from surfr.encoding import Encoding
-from surfr.lattice import ValueLattice
+from surfr.model.encoding import Encoding
+from surfr.model.lattice import ValueLattice
 from surfr.errors import InputError
 
 log = logging.getLogger("surfr.cache")
@@ -48,7 +48,7 @@ class EncodingCache(Protocol):
     def put_values(self, cloud_id: str, encoding: Encoding, decoded: bool = True) -> None:
         """Store the decoded values that meshing added to ``encoding.values`` (counted in the
         byte budget, kept under the graphs id); ``decoded`` False: only levels built from
-        values held already were added (``meshing.BuiltLevels``, in memory alone): count them.
+        values held already were added (``surfr.mesh.level_store.BuiltLevels``, in memory alone): count them.
         Never raises for a backend failure."""
 
     def contains(self, cloud_id: str) -> bool:
@@ -190,7 +190,7 @@ class RedisCache:
     def __init__(self, url: str, graphs_id: str, ttl_s: int, fallback: MemoryCache,
                  timeout_s: float = 1.0, retry_s: float = 5.0,
                  scales: tuple[int, ...] | None = None):
-        self.graphs_id = graphs_id  # Engine.graphs_id: model version and precision
+        self.graphs_id = graphs_id  # Engine.graphs_id: model version, precision, preparation
         self.ttl_s = ttl_s
         self.retry_s = retry_s
         self.fallback = fallback

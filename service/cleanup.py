@@ -1,18 +1,15 @@
 """Clean-up of a marching-cubes mesh: drop tiny disconnected pieces, Taubin smoothing.
 
-Both act on the mesh alone (no decoder queries), after marching cubes, in the model frame.
+Both act on the mesh alone (no decoder queries), after marching cubes, in the model frame, with
+the settings of ``CleanupOptions``.
 - *Tiny components*: sign errors of the decoder away from the surface leave small closed
   bubbles; a component whose area is below ``min_component_share`` of the largest one's is
   dropped (never the largest).
 - *Taubin smoothing* (λ|μ, trimesh's ``filter_taubin``): removes the voxel-scale roughness of a
-  noisy SDF without shrinking the shape as plain Laplacian smoothing does. The decoder's noise
-  has a size in the model frame, not in voxels, so finer grids get more iterations
-  (``taubin_steps``): the smoothed distance grows with the square root of the iterations.
-Defaults are chosen by measurement (``bench.quality --postprocess``; bench/NOTES.md).
+  noisy SDF without shrinking the shape as plain Laplacian smoothing does; finer grids get more
+  iterations (``CleanupOptions.taubin_steps``).
 """
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 import trimesh
@@ -20,69 +17,40 @@ import trimesh.smoothing
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from surfr.options import CleanupOptions
 
-@dataclass(frozen=True)
-class PostProcess:
-    """What to do after marching cubes; ``PostProcess.none()`` keeps the raw mesh."""
 
-    min_component_share: float = 0.01   # area share of the largest component; 0: keep all
-    taubin_iterations: int = 10         # 0: no smoothing; at taubin_resolution
-    taubin_resolution: int = 128
-    max_taubin_factor: float = 4.0
-    """Finer grids than ``taubin_resolution`` run ``(resolution / taubin_resolution)²`` times
-    the iterations, at most ``max_taubin_factor`` times: 4× at 256 (famous NC 0.905 → 0.914 at
-    CD ±0.007, bench/NOTES.md, session 11), and 4× at 512 too, where 16× would cost ~2 s of a
-    6 s mesh. Fields, not constants, so that a mesh's ETag (which names the post-processing)
-    changes with them."""
-    taubin_lambda: float = 0.5
-    taubin_mu: float = -0.53
-
-    @classmethod
-    def none(cls) -> "PostProcess":
-        return cls(min_component_share=0.0, taubin_iterations=0)
-
-    def taubin_steps(self, lattice_resolution: float) -> int:
-        """Taubin iterations for a mesh whose grid has ``lattice_resolution`` voxels along the
-        model frame's largest side (``meshing.lattice_resolution``): ``taubin_iterations`` up to
-        ``taubin_resolution``, more above it (``max_taubin_factor``)."""
-        factor = min(max((lattice_resolution / self.taubin_resolution) ** 2, 1.0),
-                     self.max_taubin_factor)
-        return int(round(self.taubin_iterations * factor))
-
-    def apply(self, vertices: np.ndarray, faces: np.ndarray,
-              lattice_resolution: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Cleaned float64 vertices [V, 3] and int64 faces [F, 3] of a mesh made on a grid of
-        ``lattice_resolution`` (``taubin_steps``; None: ``taubin_resolution``); face winding is
-        kept."""
-        vertices = np.asarray(vertices, np.float64)
-        faces = np.asarray(faces, np.int64)
-        if len(faces) == 0:
-            return vertices, faces
-        iterations = self.taubin_steps(self.taubin_resolution if lattice_resolution is None
-                                       else lattice_resolution)
-        if self.min_component_share <= 0 and iterations <= 0:
-            return vertices, faces
-        adjacency = vertex_adjacency(faces, len(vertices))
-        if self.min_component_share > 0:
-            vertices, faces, used = drop_small_components(vertices, faces,
-                                                          self.min_component_share, adjacency)
-            if used is not None:  # the kept vertices' edges are all among themselves
-                adjacency = adjacency[used][:, used]
-        if iterations > 0:
-            mesh = trimesh.Trimesh(vertices, faces, process=False)
-            trimesh.smoothing.filter_taubin(
-                mesh, lamb=self.taubin_lambda, nu=-self.taubin_mu,
-                iterations=iterations,
-                laplacian_operator=umbrella_operator(adjacency))
-            vertices = np.asarray(mesh.vertices, np.float64)
+def clean_up(vertices: np.ndarray, faces: np.ndarray, lattice_resolution: float,
+             options: CleanupOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Cleaned float64 vertices [V, 3] and int64 faces [F, 3] of a mesh made on a grid of
+    ``lattice_resolution`` voxels along the model frame's largest side; face winding is kept."""
+    vertices = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if len(faces) == 0:
         return vertices, faces
+    iterations = options.taubin_steps(lattice_resolution)
+    if options.min_component_share <= 0 and iterations <= 0:
+        return vertices, faces
+    adjacency = vertex_adjacency(faces, len(vertices))
+    if options.min_component_share > 0:
+        vertices, faces, used = drop_small_components(vertices, faces,
+                                                      options.min_component_share, adjacency)
+        if used is not None:  # the kept vertices' edges are all among themselves
+            adjacency = adjacency[used][:, used]
+    if iterations > 0:
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        trimesh.smoothing.filter_taubin(
+            mesh, lamb=options.taubin_lambda, nu=-options.taubin_mu, iterations=iterations,
+            laplacian_operator=umbrella_operator(adjacency))
+        vertices = np.asarray(mesh.vertices, np.float64)
+    return vertices, faces
 
 
 def vertex_adjacency(faces: np.ndarray, num_vertices: int) -> sparse.csr_matrix:
     """Symmetric 0/1 adjacency [V, V] of the vertices that share a face edge.
 
     Built straight from the face array (int32 pairs), because trimesh's cached edge and
-    face-adjacency arrays cost ~400 MB on the 1M-face meshes of resolution 512 (bench/NOTES.md).
+    face-adjacency arrays cost ~400 MB on the 1M-face meshes of resolution 512.
     """
     tails, heads = half_edges(faces)                       # and each reversed
     adjacency = sparse.csr_matrix(

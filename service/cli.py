@@ -13,9 +13,11 @@ import sys
 import time
 from pathlib import Path
 
-from surfr.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
+from surfr.model.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
 from surfr.errors import InputError
-from surfr.region import Region
+from surfr.mesh.region import Region
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
+                           MeshOptions, PrepareOptions)
 
 log = logging.getLogger("surfr.cli")
 
@@ -49,6 +51,12 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--raw", action="store_true",
                      help="keep the raw marching-cubes mesh: no Taubin smoothing, tiny "
                           "disconnected pieces kept")
+    rec.add_argument("--keep-outliers", action="store_true",
+                     help="encode every point: no stray points left out (PrepareOptions)")
+    rec.add_argument("--no-denoise", action="store_true",
+                     help="do not move dense, noisy clouds' points onto their local planes")
+    rec.add_argument("--zero-level", action="store_true",
+                     help="mesh the SDF's zero level, not the level at the points (MeshOptions)")
     rec.add_argument("--threads", type=int, default=None,
                      help="encoder chunks and decoder batches run side by side, one thread "
                           "each (default: all cores)")
@@ -70,10 +78,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def options_of(args: argparse.Namespace) -> tuple[PrepareOptions, MeshOptions, CleanupOptions]:
+    """The option objects the ``reconstruct`` flags ask for (the defaults otherwise)."""
+    prepare = DEFAULT_PREPARE.replace(remove_outliers=not args.keep_outliers,
+                                      project_dense_clouds=not args.no_denoise)
+    meshing = DEFAULT_MESH.replace(mesh_surface_level=not args.zero_level)
+    return prepare, meshing, CleanupOptions.none() if args.raw else DEFAULT_CLEANUP
+
+
 def reconstruct(args: argparse.Namespace) -> None:
-    from surfr.engine import DEFAULT_POSTPROCESS, Engine
-    from surfr.postprocess import PostProcess
-    from surfr.formats import (
+    from surfr.model.engine import Engine
+    from surfr.io.formats import (
         CLOUD_FORMATS,
         MESH_FORMATS,
         format_from_name,
@@ -92,8 +107,9 @@ def reconstruct(args: argparse.Namespace) -> None:
         raise InputError(f"cannot read {args.input}: {error.strerror}") from error
 
     start = time.perf_counter()
+    prepare, meshing, cleanup = options_of(args)
     engine = Engine(artifacts=args.artifacts, threads=args.threads,
-                    precision=args.precision)
+                    precision=args.precision, prepare=prepare)
     log.info("load graphs: %.3f s", time.perf_counter() - start)
     start = time.perf_counter()
     points = read_cloud(data, in_format)
@@ -101,8 +117,7 @@ def reconstruct(args: argparse.Namespace) -> None:
     encoding = engine.encode(points)
     log.info("encode: %.3f s", encoding.timings["encode"])
     mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
-                       ensemble=args.ensemble,
-                       postprocess=PostProcess.none() if args.raw else DEFAULT_POSTPROCESS)
+                       ensemble=args.ensemble, meshing=meshing, cleanup=cleanup)
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)
     start = time.perf_counter()
@@ -114,7 +129,7 @@ def reconstruct(args: argparse.Namespace) -> None:
 
 
 def info(args: argparse.Namespace) -> None:
-    from surfr.engine import load_artifacts
+    from surfr.model.engine import load_artifacts
 
     card, _ = load_artifacts(args.artifacts)
     print(json.dumps(card, indent=1))
@@ -130,7 +145,7 @@ def serve(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``surfr``; returns the exit status (2: bad input, 1: broken model files)."""
-    from surfr.engine import ModelIntegrityError
+    from surfr.model.engine import ModelIntegrityError
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(format="%(name)s: %(message)s", stream=sys.stderr)

@@ -2,7 +2,7 @@
 
 glibc keeps freed small-block arenas (and the top of the main heap) mapped for reuse, so a
 process that once parsed and encoded a 500k-point cloud keeps its peak resident size long after.
-``malloc_trim(0)`` returns those pages; bench/NOTES.md has what it measured. Elsewhere than
+``malloc_trim(0)`` returns those pages (docs/results.md, "Memory"). Elsewhere than
 glibc (musl, macOS) it does nothing.
 """
 from __future__ import annotations

@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from surfr.engine import Engine
+from surfr.model.engine import Engine
 
 REPO = Path(__file__).resolve().parents[1]
 

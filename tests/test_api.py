@@ -18,7 +18,7 @@ from api_support import npy_bytes, ply_bytes, sphere_cloud, xyz_bytes
 from surfr.api.app import create_app
 from surfr.api.dependencies import get_engine
 from surfr.api.settings import Settings
-from surfr.artifacts import ModelIntegrityError
+from surfr.model.artifacts import ModelIntegrityError
 
 MAX_POINTS = 3000
 MAX_UPLOAD_BYTES = 1 << 20

@@ -25,7 +25,7 @@ from hypothesis import strategies as st
 from api_support import npy_bytes, ply_bytes, sphere_cloud, xyz_bytes
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
-from surfr.formats import CLOUD_FORMATS
+from surfr.io.formats import CLOUD_FORMATS
 
 APP = create_app(Settings(threads=1, max_points=64, max_upload_bytes=8192, max_queries=64,
                           queue_timeout_s=60))

@@ -9,8 +9,8 @@ import pytest
 
 from api_support import RedisServer, free_port
 from surfr.cache import MemoryCache, RedisCache
-from surfr.encoding import Encoding
-from surfr.features import Normalisation
+from surfr.model.encoding import Encoding
+from surfr.core.features import Normalisation
 
 
 def make_encoding(num_points: int, seed: int = 0) -> Encoding:

@@ -1,12 +1,12 @@
-"""Dense clouds moved onto their local planes before encoding (``surfr.denoise``)."""
+"""Dense clouds moved onto their local planes before encoding (``surfr.prepare.denoise``)."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from conftest import sample_cloud, sphere_mesh
-from surfr import denoise
-from surfr.features import Normalisation
+from surfr.prepare import denoise
+from surfr.core.features import Normalisation
 
 RADIUS = 0.5   # the unit-frame sphere's
 

@@ -12,14 +12,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from conftest import REPO, chamfer_distance, largest_component, sample_cloud
 
-from surfr import engine as engine_module
-from surfr import meshing
-from surfr.artifacts import DEFAULT_PRECISION, ModelIntegrityError
-from surfr.encoding import Encoding
-from surfr.engine import Engine
+from surfr.model import engine as engine_module
+from surfr.mesh import meshing
+from surfr.model.artifacts import DEFAULT_PRECISION, ModelIntegrityError
+from surfr.model.encoding import Encoding
+from surfr.model.engine import Engine
 from surfr.errors import InputError
-from surfr.lattice import ValueLattice
-from surfr.region import Region
+from surfr.model.lattice import ValueLattice
+from surfr.mesh.region import Region
 
 GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "encoder.int8.onnx",
                "decoder.int8.onnx")

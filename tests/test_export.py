@@ -15,11 +15,12 @@ from export.__main__ import (GRAPH_FILES, OPSET, decoder_feed, example_inputs,  
                              export_graphs, load_checkpoint)
 from export.card import sha256  # noqa: E402
 from export.wrappers import DecoderGraph, fold_batchnorm  # noqa: E402
-from surfr import contract, meshing  # noqa: E402
-from surfr.encoding import CellMaxima  # noqa: E402
-from surfr.features import cell_ids  # noqa: E402
-from surfr.engine import Engine  # noqa: E402
-from surfr.features import InCellKNN  # noqa: E402
+from surfr.core import contract  # noqa: E402
+from surfr.mesh import meshing  # noqa: E402
+from surfr.model.encoding import CellMaxima  # noqa: E402
+from surfr.core.features import cell_ids  # noqa: E402
+from surfr.model.engine import Engine  # noqa: E402
+from surfr.core.features import InCellKNN  # noqa: E402
 from training.model import cell_max  # noqa: E402
 from training.scanner import scan  # noqa: E402
 

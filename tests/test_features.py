@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from surfr.features import (DEFAULT_K, MODEL_EXTENT, SCALES, InCellKNN, Normalisation, bounds,
+from surfr.core.features import (DEFAULT_K, MODEL_EXTENT, SCALES, InCellKNN, Normalisation, bounds,
                               cell_index, cell_local, flat_cell_id)
 
 

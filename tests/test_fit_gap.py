@@ -6,7 +6,7 @@ import trimesh
 pytest.importorskip("torch")
 pytest.importorskip("open3d")
 
-from surfr.features import Normalisation  # noqa: E402
+from surfr.core.features import Normalisation  # noqa: E402
 from training.fit_gap import (COVERAGE_OFFSET, coverage_figures, over_scanned_surface,  # noqa: E402
                               unambiguous)
 from training.validation import ValCloud  # noqa: E402

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from surfr.engine import MeshResult
+from surfr.model.engine import MeshResult
 from surfr.errors import InputError
-from surfr.formats import (CLOUD_FORMATS, MESH_FORMATS, MESH_MEDIA_TYPES, format_from_name,
+from surfr.io.formats import (CLOUD_FORMATS, MESH_FORMATS, MESH_MEDIA_TYPES, format_from_name,
                              read_cloud, write_mesh)
 
 POINTS = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32).astype(np.float64)

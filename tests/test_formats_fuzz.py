@@ -21,7 +21,7 @@ from api_support import npy_bytes, ply_bytes, xyz_bytes
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.errors import InputError
-from surfr.formats import CLOUD_FORMATS, read_cloud
+from surfr.io.formats import CLOUD_FORMATS, read_cloud
 
 EXTREME_COUNTS = st.sampled_from([0, 1, 15, 2**31 - 1, 2**31, 2**32 + 3, 2**40, 2**63 - 1,
                                   10**30, -1])

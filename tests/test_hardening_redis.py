@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from api_support import RedisServer, npy_bytes, sphere_cloud
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
-from surfr.engine import Encoding, graphs_id
+from surfr.model.engine import Encoding, graphs_id
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")

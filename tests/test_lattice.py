@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from surfr.errors import InputError
-from surfr import lattice as lattice_module
-from surfr.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
+from surfr.model import lattice as lattice_module
+from surfr.model.lattice import KEY_RESOLUTION, ValueLattice, key_resolution, pack_keys
 
 
 @pytest.mark.parametrize("resolution, family", [(128, 4096), (512, 4096), (96, 3072),

@@ -95,7 +95,7 @@ def test_etag_answers_if_none_match_with_304(client, cloud_id):
 
 def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
     """The same cloud, model and parameters meshed under other rules is another mesh."""
-    from surfr import meshing
+    from surfr.mesh import meshing
     etag = mesh(client, cloud_id, format="glb").headers["etag"]
     monkeypatch.setattr(meshing, "MIN_OPEN_DIRECTIONS", meshing.MIN_OPEN_DIRECTIONS + 1)
     changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},

@@ -10,10 +10,10 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage import measure
 
-from surfr import meshing
+from surfr.mesh import meshing
 from surfr.errors import InputError
-from surfr.features import MODEL_EXTENT, Normalisation
-from surfr.lattice import CachedEvaluator, ValueLattice
+from surfr.core.features import MODEL_EXTENT, Normalisation
+from surfr.model.lattice import CachedEvaluator, ValueLattice
 from surfr.timing import StageTimer
 
 RADIUS = 0.5  # conftest's unit-frame sphere

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from bench.metrics import F_SCORE_TAU, SurfaceSamples, compare, score_mesh
+from training.metrics import F_SCORE_TAU, SurfaceSamples, compare, score_mesh
 
 RADIUS = 0.4
 

@@ -4,7 +4,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from surfr.features import MODEL_EXTENT, InCellKNN  # noqa: E402
+from surfr.core.features import MODEL_EXTENT, InCellKNN  # noqa: E402
 from training.model import (LossWeights, SurfR, SurfRConfig, surfr_loss,  # noqa: E402
                             unscanned_query_weight)
 
@@ -46,7 +46,7 @@ def test_empty_cells_have_zero_features():
     with torch.no_grad():
         _, cells16 = model.encode(points)[2]
     occupied = torch.zeros(16 ** 3, dtype=torch.bool)
-    from surfr.features import cell_index, flat_cell_id
+    from surfr.core.features import cell_index, flat_cell_id
     occupied[flat_cell_id(cell_index(points[0], 16), 16).long()] = True
     assert torch.all(cells16[0][~occupied] == 0)
     assert torch.any(cells16[0][occupied] != 0)

@@ -1,4 +1,4 @@
-"""Stray points left out before encoding (``surfr.outliers``): far points and floating clumps go,
+"""Stray points left out before encoding (``surfr.prepare.outliers``): far points and floating clumps go,
 every point of a genuine scan stays (noisy, sparse, thin, in several parts, repeated)."""
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 import trimesh
 
 from conftest import holed_box_mesh, sample_cloud, sphere_mesh, unit_frame
-from surfr import outliers
-from surfr.encoding import Encoding
+from surfr.prepare import outliers
+from surfr.model.encoding import Encoding
 from surfr.errors import InputError
 
 

@@ -9,7 +9,7 @@ from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.cli import main as cli_main
 from surfr.errors import InputError
-from surfr.postprocess import PostProcess, drop_small_components
+from surfr.cleanup import PostProcess, drop_small_components
 from tests.api_support import ply_bytes, sphere_cloud
 from tests.conftest import chamfer_distance
 

@@ -6,8 +6,8 @@ pytest.importorskip("open3d")
 pytest.importorskip("manifold3d")
 import trimesh  # noqa: E402
 
-from surfr.features import InCellKNN  # noqa: E402
-from surfr.contract import K, SCALES  # noqa: E402
+from surfr.core.features import InCellKNN  # noqa: E402
+from surfr.core.contract import K, SCALES  # noqa: E402
 from training.dataset import CUBE_SYMMETRIES, ShardSet, symmetry_transform  # noqa: E402
 from training.organic import FAMILIES  # noqa: E402
 from training.samples import SampleConfig, make_sample, write_shard  # noqa: E402

@@ -1,4 +1,4 @@
-"""Lines of sight to the grid border (``surfr.visibility``) and the webs they remove from a
+"""Lines of sight to the grid border (``surfr.mesh.visibility``) and the webs they remove from a
 mesh (``meshing.seen_empty``), with a stand-in decoder that fills the gap between two parts."""
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 import trimesh
 from conftest import chamfer_distance, sample_cloud
 
-from surfr import meshing
-from surfr.features import Normalisation
+from surfr.mesh import meshing
+from surfr.core.features import Normalisation
 from surfr.timing import StageTimer
-from surfr.visibility import DIRECTIONS, blocked_ahead, open_directions
+from surfr.mesh.visibility import DIRECTIONS, blocked_ahead, open_directions
 
 
 def test_there_are_the_26_directions_of_a_box():

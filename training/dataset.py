@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from surfr.contract import K, SCALES
+from surfr.core.contract import K, SCALES
 
 ARRAYS = ("points", "queries", "sdf", "query_kind", "knn_index", "knn_weight")
 

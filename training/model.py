@@ -1,8 +1,8 @@
 """The SurfR network (paper §3, §4.2), readable in one file.
 
 Shapes use B (clouds in a batch), P (points per cloud), Q (queries per cloud), K (neighbours) and
-s (a scale). All coordinates are in the model frame of ``surfr.features``. Cell coordinates come
-from ``surfr.features`` too, so serving assembles exactly the features the network was trained on.
+s (a scale). All coordinates are in the model frame of ``surfr.core.features``. Cell coordinates come
+from ``surfr.core.features`` too, so serving assembles exactly the features the network was trained on.
 
 The forward pass is split in two halves that the ONNX export wraps one to one:
 ``SurfR.encode`` (once per cloud: per-point and per-cell features at each scale) and
@@ -18,8 +18,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from surfr.contract import K, SCALES, SIGN_TEMPERATURE
-from surfr.features import MODEL_EXTENT, cell_index, cell_local, flat_cell_id
+from surfr.core.contract import K, SCALES, SIGN_TEMPERATURE
+from surfr.core.features import MODEL_EXTENT, cell_index, cell_local, flat_cell_id
 
 
 @dataclass
@@ -146,7 +146,7 @@ def cell_max(features: torch.Tensor, cell: torch.Tensor, num_cells: int) -> torc
     """Channel-wise max of non-negative ``features`` [N, C] per cell id [N]; empty cells give 0.
 
     ``include_self`` on zeros is exact after a ReLU. Training only: the encoder graph leaves the
-    max to the engine (``surfr.encoding``).
+    max to the engine (``surfr.model.encoding``).
     """
     return _CellMax.apply(features, cell, num_cells)
 
@@ -243,7 +243,7 @@ class SurfR(nn.Module):
         """Signed distance and sign logit of queries [B, Q, 3] → ([B, Q], [B, Q]).
 
         ``knn_index[i]``/``knn_weight[i]`` [B, Q, K] are the in-cell neighbours at scale i from
-        ``surfr.features.InCellKNN`` (indices into each cloud's own points).
+        ``surfr.core.features.InCellKNN`` (indices into each cloud's own points).
         """
         b, q, _ = queries.shape
         p = points.shape[1]
@@ -325,7 +325,7 @@ def surfr_loss(model: SurfR, sign_logit: torch.Tensor, magnitude: torch.Tensor,
 
     The last term is ours: the paper's magnitude alone learns the typical |d| where the
     surface's place is uncertain, so it stays ~0.4 of a 128-voxel where the sign flips and the
-    SDF jumps there; an L1 on the expected SDF (the field ``surfr.contract.served_sdf``
+    SDF jumps there; an L1 on the expected SDF (the field ``surfr.core.contract.served_sdf``
     meshes, without its floor) asks for a signed field that crosses 0 continuously.
     Per-query terms are averaged (optionally weighted by ``query_weight``). Sign convention:
     negative inside, so the logit predicts "outside".

@@ -3,7 +3,7 @@
     python -m training.samples --samples 12000 --out data/train
 
 One sample = a virtual scan of one randomly rotated shape (``training.scanner``), normalised to
-the model frame exactly as serving normalises a cloud (``surfr.features.Normalisation``), with
+the model frame exactly as serving normalises a cloud (``surfr.core.features.Normalisation``), with
 queries, their ground-truth signed distances (model-frame units, negative inside) and the in-cell
 kNN of every query at every scale. Shapes come from every family of ``SampleConfig.family_weights``;
 point counts and scan set-ups vary per shard and sample. Shard i of a seed is a pure function of (seed, i): generation is
@@ -22,8 +22,8 @@ import open3d as o3d
 import trimesh
 from tqdm import tqdm
 
-from surfr.contract import K, SCALES
-from surfr.features import InCellKNN, Normalisation
+from surfr.core.contract import K, SCALES
+from surfr.core.features import InCellKNN, Normalisation
 from training.scanner import scan
 from training.organic import FAMILIES
 from training.shapes import list_mesh_files, load_mesh, procedural_solid, rotate_and_normalise

@@ -47,6 +47,9 @@ OUTDOOR_CLEARANCE: float = 0.6
 INDOOR_CLEARANCE: float = 0.25
 """Least gap between two pieces of furniture, and between furniture and a wall (m)."""
 PLACEMENT_TRIES: int = 400
+"""Random spots tried for one object before giving up on it."""
+LAYOUT_ATTEMPTS: int = 20
+"""Fresh layouts tried when a required object finds no spot."""
 CIRCLE_SEGMENTS: int = 32
 BOUNDARY_TOLERANCE: float = 1e-4
 """A face with all three vertices within this of an outer plane of the slab or shell is hidden."""
@@ -426,38 +429,54 @@ def facade(rng: np.random.Generator, max_length: float) -> ObjectSpec:
 
 # --- placement and assembly --------------------------------------------------------------------
 
+def _layout(specs: list[ObjectSpec], propose: Callable[[ObjectSpec], _Footprint],
+            inside: Callable[[ObjectSpec, _Footprint], bool], gap: float, rng: np.random.Generator,
+            where: str) -> list[tuple[ObjectSpec, _Footprint]]:
+    """A footprint for each spec, from ``propose``, ``inside`` the scene and at least ``gap``
+    from the others; required specs first, larger first. An optional spec that finds no spot is
+    left out; when a required one finds none the whole layout starts again (RuntimeError after
+    ``LAYOUT_ATTEMPTS``)."""
+    order = sorted(specs, key=lambda s: (not s.required, -s.half[0] * s.half[1]))
+    for _ in range(LAYOUT_ATTEMPTS):
+        placed: list[tuple[ObjectSpec, _Footprint]] = []
+        for spec in order:
+            for _ in range(PLACEMENT_TRIES):
+                footprint = propose(spec)
+                if inside(spec, footprint) and not any(footprint.overlaps(other, gap)
+                                                 for _, other in placed):
+                    placed.append((spec, footprint))
+                    break
+            else:
+                if spec.required:
+                    break
+        else:
+            return placed
+    raise RuntimeError(f"no room for the {spec.family} in {where}")
+
+
 def _place(specs: list[ObjectSpec], ground: Heightfield, region: tuple[float, float, float, float],
            gap: float, rng: np.random.Generator) -> list[tuple[str, m3.Manifold]]:
     """Each spec at a random free spot and heading inside ``region`` (at least ``gap`` from the
-    others), raised to the highest ground under it, its footing below the lowest. A required
-    spec that finds no spot raises RuntimeError; an optional one is left out."""
+    others), raised to the highest ground under it, its footing below the lowest."""
     xmin, ymin, xmax, ymax = region
-    placed: list[_Footprint] = []
+
+    def propose(spec: ObjectSpec) -> _Footprint:
+        return _Footprint(rng.uniform([xmin, ymin], [xmax, ymax]),
+                          np.asarray(spec.half, dtype=np.float64), float(rng.uniform(0, 2 * math.pi)))
+
+    def inside(spec: ObjectSpec, footprint: _Footprint) -> bool:
+        corners = footprint.corners()
+        return bool((corners.min(axis=0) >= [xmin, ymin]).all()
+                    and (corners.max(axis=0) <= [xmax, ymax]).all())
+
     solids = []
-    for spec in specs:
-        half = np.asarray(spec.half, dtype=np.float64)
-        for _ in range(PLACEMENT_TRIES):
-            yaw = float(rng.uniform(0, 2 * math.pi))
-            centre = rng.uniform([xmin, ymin], [xmax, ymax])
-            footprint = _Footprint(centre, half, yaw)
-            corners = footprint.corners()
-            if (corners.min(axis=0) < [xmin, ymin]).any() or (corners.max(axis=0)
-                                                             > [xmax, ymax]).any():
-                continue
-            if any(footprint.overlaps(other, gap) for other in placed):
-                continue
-            break
-        else:
-            if spec.required:
-                raise RuntimeError(f"no room for a {spec.family} in a scene of "
-                                   f"{xmax - xmin:.1f} x {ymax - ymin:.1f} m")
-            continue
-        placed.append(footprint)
+    for spec, footprint in _layout(specs, propose, inside, gap, rng,
+                                   f"a scene of {xmax - xmin:.1f} x {ymax - ymin:.1f} m"):
         heights = ground.height(footprint.samples())
         base = float(heights.max())
         solid = spec.build(base - float(heights.min()) + EMBED_DEPTH)
-        solids.append((spec.family, solid.rotate((0.0, 0.0, math.degrees(yaw))).translate(
-            (float(centre[0]), float(centre[1]), base))))
+        solids.append((spec.family, solid.rotate((0.0, 0.0, math.degrees(footprint.yaw)))
+                       .translate((float(footprint.centre[0]), float(footprint.centre[1]), base))))
     return solids
 
 
@@ -466,42 +485,30 @@ def _place_indoors(specs: list[ObjectSpec], interior: tuple[float, float], rng: 
     """Furniture on a flat floor at z = 0 inside [0, lx] × [0, ly]: pieces that go against a
     wall stand with their back 1 cm into it; the others a clearance from walls and each other."""
     lx, ly = interior
-    placed: list[_Footprint] = []
-    solids = []
-    for spec in specs:
+
+    def propose(spec: ObjectSpec) -> _Footprint:
         half = np.asarray(spec.half, dtype=np.float64)
-        for _ in range(PLACEMENT_TRIES):
-            if spec.against_wall:
-                wall = int(rng.integers(0, 4))
-                yaw = (0.0, math.pi / 2, math.pi, 1.5 * math.pi)[wall]  # local +y to the wall
-                along = float(rng.uniform(half[0] + INDOOR_CLEARANCE,
-                                          (lx if wall % 2 == 0 else ly) - half[0]
-                                          - INDOOR_CLEARANCE))
-                depth = half[1] - 0.01
-                centre = np.array([(along, ly - depth), (depth, along), (along, depth),
-                                   (lx - depth, along)][wall])
-                margin = 0.0
-            else:
-                yaw = float(rng.integers(0, 4) * math.pi / 2 + rng.normal(0, 0.15))
-                centre = rng.uniform([0, 0], [lx, ly])
-                margin = INDOOR_CLEARANCE
-            footprint = _Footprint(centre, half, yaw)
-            corners = footprint.corners()
-            if (corners.min(axis=0) < -0.011 + margin).any() or (
-                    corners.max(axis=0) > np.array([lx, ly]) + 0.011 - margin).any():
-                continue
-            if any(footprint.overlaps(other, INDOOR_CLEARANCE) for other in placed):
-                continue
-            break
-        else:
-            if spec.required:
-                raise RuntimeError(f"no room for a {spec.family} in a room of {lx:.1f} x {ly:.1f} m")
-            continue
-        placed.append(footprint)
-        solids.append((spec.family, spec.build(EMBED_DEPTH).rotate(
-            (0.0, 0.0, math.degrees(footprint.yaw))).translate((float(centre[0]),
-                                                                 float(centre[1]), 0.0))))
-    return solids
+        if not spec.against_wall:
+            return _Footprint(rng.uniform([0, 0], [lx, ly]), half,
+                              float(rng.integers(0, 4) * math.pi / 2 + rng.normal(0, 0.15)))
+        wall = int(rng.integers(0, 4))
+        yaw = (0.0, math.pi / 2, math.pi, 1.5 * math.pi)[wall]  # turns local +y to that wall
+        along = float(rng.uniform(0, lx if wall % 2 == 0 else ly))
+        depth = half[1] - 0.01
+        centre = [(along, ly - depth), (depth, along), (along, depth), (lx - depth, along)][wall]
+        return _Footprint(np.array(centre), half, yaw)
+
+    def inside(spec: ObjectSpec, footprint: _Footprint) -> bool:
+        corners = footprint.corners()
+        # a piece against a wall reaches 1 cm into it; the others keep the clearance
+        wall_gap = -0.011 if spec.against_wall else INDOOR_CLEARANCE
+        return bool((corners.min(axis=0) >= wall_gap).all()
+                    and (corners.max(axis=0) <= np.array([lx, ly]) - wall_gap).all())
+
+    return [(spec.family, spec.build(EMBED_DEPTH).rotate((0.0, 0.0, math.degrees(footprint.yaw)))
+             .translate((float(footprint.centre[0]), float(footprint.centre[1]), 0.0)))
+            for spec, footprint in _layout(specs, propose, inside, INDOOR_CLEARANCE, rng,
+                                           f"a room of {lx:.1f} x {ly:.1f} m")]
 
 
 def _visible(union: trimesh.Trimesh, planes: list[tuple[int, float]]) -> trimesh.Trimesh:
@@ -578,7 +585,7 @@ def _stairs_kind(rng: np.random.Generator, seed: int, size: float) -> Scene:
 
 
 def _kerb_kind(rng: np.random.Generator, seed: int, size: float) -> Scene:
-    length = size - 2 * PLACEMENT_MARGIN - 0.5
+    length = 0.7 * (size - 2 * PLACEMENT_MARGIN)
     specs = [kerb(rng, length)]
     if rng.random() < 0.5:
         specs += _optional([kerb(rng, length)])
@@ -623,11 +630,11 @@ class SceneKind:
 
 
 KINDS: dict[str, SceneKind] = {
-    "yard": SceneKind(_yard, 30.0, 10.0),
+    "yard": SceneKind(_yard, 30.0, 12.0),
     "room": SceneKind(_room, 7.0, 4.0),
     "facade": SceneKind(_facade_kind, 12.0, 6.0),
     "stairs": SceneKind(_stairs_kind, 8.0, 6.0),
-    "kerb": SceneKind(_kerb_kind, 8.0, 5.0),
+    "kerb": SceneKind(_kerb_kind, 8.0, 6.0),
     "poles_and_rails": SceneKind(_poles_and_rails_kind, 10.0, 6.0),
 }
 

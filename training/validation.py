@@ -6,7 +6,7 @@ fixed set of procedural organic, perforated, thin and narrow-gap shapes drawn wi
 Each is scanned twice with the benchmark's scanner, clean and σ = 0.01 (unit frame, largest side
 1). Sign accuracy (``../shared/data/README.md``): queries s ± d·n at surface samples s with face
 normals n, for d in ``OFFSETS``; the truth is outside for +d and inside for −d. The mesh CD×100
-(at ``MESH_RESOLUTION``) uses ``bench.metrics``, in the unit frame of the shape.
+(at ``MESH_RESOLUTION``) uses ``training.metrics``, in the unit frame of the shape.
 """
 from __future__ import annotations
 
@@ -18,10 +18,14 @@ import torch
 import trimesh
 from tqdm import tqdm
 
-from bench.metrics import SurfaceSamples, score_mesh
-from surfr import meshing
-from surfr.contract import served_sdf
-from surfr.features import InCellKNN, Normalisation
+from training.metrics import SurfaceSamples, score_mesh
+from surfr.mesh.extract import extract_surface
+from surfr.mesh.grid import at_positions, cloud_levels
+from surfr.mesh.refine import coarse_to_fine_grid
+from surfr.mesh.surface_level import relative_to_level, surface_level, surface_level_sample
+from surfr.options import DEFAULT_MESH
+from surfr.core.contract import served_sdf
+from surfr.core.features import InCellKNN, Normalisation
 from surfr.timing import StageTimer
 from training.model import SurfR
 from training.organic import FAMILIES
@@ -134,11 +138,12 @@ class TorchSDF:
 def mesh_cloud(sdf: TorchSDF, points: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Model-frame vertices and faces through the serving meshing code (the cloud's surface
     level included)."""
-    levels = meshing.cloud_levels(points, resolution)
-    level = meshing.surface_level(sdf(points[meshing.surface_level_sample(points)]))
-    vertices, faces, _ = meshing.mesh_near_points(levels, points, meshing.at_positions(sdf),
-                                                  border_outside=True, timer=StageTimer(),
-                                                  level=level)
+    options = DEFAULT_MESH
+    levels = cloud_levels(points, resolution, options)
+    level = surface_level(sdf(points[surface_level_sample(points, options)]), options)
+    values, _ = coarse_to_fine_grid(levels, points, relative_to_level(at_positions(sdf), level),
+                                    True, StageTimer(), options)
+    vertices, faces = extract_surface(levels[0], values, points, True, options)
     return vertices, faces
 
 

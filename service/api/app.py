@@ -23,7 +23,7 @@ from surfr.api.routers import clouds, health, reconstruct, web
 from surfr.api.settings import Settings
 from surfr.api.uploads import BodyBudget
 from surfr.cache import EncodingCache, MemoryCache, RedisCache
-from surfr.engine import Engine
+from surfr.model.engine import Engine
 from surfr.singleflight import SingleFlight
 
 log = logging.getLogger("surfr.api")

@@ -14,7 +14,7 @@ from surfr.api.ownership import Ownership
 from surfr.api.settings import Settings
 from surfr.api.uploads import BodyBudget
 from surfr.cache import EncodingCache
-from surfr.engine import Engine
+from surfr.model.engine import Engine
 from surfr.singleflight import SingleFlight
 
 

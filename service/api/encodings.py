@@ -15,7 +15,7 @@ from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import encode
 from surfr.api.metrics import Metrics
 from surfr.cache import EncodingCache
-from surfr.engine import Encoding, Engine
+from surfr.model.engine import Encoding, Engine
 from surfr.singleflight import SingleFlight
 
 log = logging.getLogger("surfr.api")

@@ -16,14 +16,14 @@ from surfr.api.errors import UnknownCloud, UnsupportedFormat
 from surfr.api.jobs import JobRunner
 from surfr.api.metrics import Metrics
 from surfr.cache import EncodingCache
-from surfr.encoding import Encoding
-from surfr.features import bounds
-from surfr.engine import DEFAULT_POSTPROCESS, MAX_ENSEMBLE, Engine
-from surfr.postprocess import PostProcess
-from surfr.formats import MESH_MEDIA_TYPES, write_mesh
-from surfr import meshing
-from surfr.meshing import MAX_RESOLUTION, MIN_RESOLUTION
-from surfr.region import Region as MeshRegion
+from surfr.model.encoding import Encoding
+from surfr.core.features import bounds
+from surfr.io.formats import MESH_MEDIA_TYPES, write_mesh
+from surfr.mesh.grid import MAX_RESOLUTION, MIN_RESOLUTION
+from surfr.model.engine import Engine
+from surfr.model.ensemble import MAX_ENSEMBLE
+from surfr.options import DEFAULT_CLEANUP, DEFAULT_MESH, CleanupOptions, MeshOptions
+from surfr.mesh.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
 
@@ -58,17 +58,26 @@ def parse_region(text: str | None) -> MeshRegion | None:
     return None if text is None else MeshRegion.parse(text)
 
 
+SERVED_MESH_OPTIONS = DEFAULT_MESH
+"""The meshing settings the service meshes with (the library's defaults)."""
+
+
+def cleanup_options(raw: bool) -> CleanupOptions:
+    """The clean-up of a mesh request: none for ``raw``, the defaults otherwise."""
+    return CleanupOptions.none() if raw else DEFAULT_CLEANUP
+
+
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
-              region: MeshRegion | None, ensemble: int = 1, raw: bool = False) -> str:
+              region: MeshRegion | None, ensemble: int, meshing: MeshOptions,
+              cleanup: CleanupOptions) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
-    ``values_id`` names the model version, the precision and the field read from the decoder,
-    ``meshing.rules_id`` the meshing rules). Weak (``W/``): values cached
-    by an earlier region request may differ from fresh ones in their last float bit (the
-    decoder is not bitwise batch-invariant), so two responses are the same mesh, not always the
-    same bytes."""
-    named = json.dumps([cloud_id, engine.values_id, meshing.rules_id(), resolution,
-                        fmt, None if region is None else str(region), ensemble,
-                        "raw" if raw else repr(DEFAULT_POSTPROCESS)])
+    ``values_id`` names the model version, the precision, the preparation and the field read
+    from the decoder; the option objects name every meshing and clean-up setting). Weak
+    (``W/``): values cached by an earlier region request may differ from fresh ones in their
+    last float bit (the int8 decoder quantises per batch), so two responses are the same mesh,
+    not always the same bytes."""
+    named = json.dumps([cloud_id, engine.values_id, meshing.identity(), cleanup.identity(),
+                        resolution, fmt, None if region is None else str(region), ensemble])
     return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'
 
 
@@ -145,9 +154,11 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
     values (and levels built) are stored in ``cache`` beside the encoding."""
 
+    meshing, cleanup = SERVED_MESH_OPTIONS, cleanup_options(raw)
+
     def job():
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
-                             postprocess=PostProcess.none() if raw else DEFAULT_POSTPROCESS)
+                             meshing=meshing, cleanup=cleanup)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start
@@ -165,7 +176,7 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         "X-Mesh-Vertices": str(len(result.vertices)),
         "X-Mesh-Faces": str(len(result.faces)),
         "X-Decoder-Queries": str(result.decoder_queries),
-        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region, ensemble, raw),
+        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region, ensemble, meshing, cleanup),
         "Cache-Control": MESH_CACHE_CONTROL,
         "Server-Timing": ", ".join(f"{stage};dur={seconds * 1000:.1f}"
                                    for stage, seconds in timings.items()),

@@ -10,7 +10,7 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from surfr.artifacts import DEFAULT_PRECISION
+from surfr.model.artifacts import DEFAULT_PRECISION
 
 
 class Settings(BaseSettings):
@@ -26,7 +26,7 @@ class Settings(BaseSettings):
         "call, one thread each; None: all cores.")
     precision: Literal["fp32", "int8"] = Field(
         DEFAULT_PRECISION,
-        description="Encoder and decoder graphs: int8 (faster), or fp32 (see bench/NOTES.md).")
+        description="Encoder and decoder graphs: int8 (faster), or fp32 (docs/results.md).")
     warm_up: bool = Field(
         True, description="At start-up, encode and mesh a sphere once (Engine.warm_up): the "
                           "first request does not pay the graphs' first-run costs, and a model "
@@ -68,7 +68,7 @@ class Settings(BaseSettings):
                                  "lasts; the others wait for its encoding that long at most.")
     trim_memory: bool = Field(
         True, description="After each engine job, ask glibc (malloc_trim) to return freed "
-                          "heap pages to the system (bench/NOTES.md: what it gives back).")
+                          "heap pages to the system (docs/results.md, \"Memory\").")
     api_keys: str | None = Field(
         None, description="Comma-separated API keys; set: every /v1 request needs one "
                           "(Authorization: Bearer <key> or X-API-Key: <key>), else 401, and a "

@@ -28,9 +28,9 @@ from surfr.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
 from surfr.api.multipart import form_file
 from surfr.api.schemas import SdfRequest
 from surfr.api.settings import Settings
-from surfr.engine import check_points
+from surfr.prepare.checks import check_points
 from surfr.errors import InputError
-from surfr.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
+from surfr.io.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
                              declared_point_count, format_from_name, read_cloud)
 
 UPLOAD_FIELD = "file"

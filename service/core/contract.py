@@ -1,14 +1,14 @@
 """The model contract, defined once (torch-free): scales, K and the three graphs' tensor names.
 
-Training (``training/``), the export (``export/``) and the engine (``service/engine.py``) all
+Training (``training/``), the export (``export/``) and the engine (``surfr.model.engine``) all
 import these; the engine reads the scales and K of the graphs it loads from their model card
 (no fallback values) and checks the graphs' inputs and outputs against these names.
 
-The graphs (DESIGN §4, with the exact algebra of issue 8 across the split):
+The graphs (the split keeps the network's algebra exact):
 
 - ``encoder``: ``points`` [P, 3] → per scale s ``point_features_s`` [P, 64] and
   ``cell_point_features_s`` [P, 128], each point's input to its cell's channel-wise max (the
-  engine takes that max per occupied cell, in chunks of points; see ``surfr.encoding``).
+  engine takes that max per occupied cell, in chunks of points; see ``surfr.model.encoding``).
 - ``cells``: per scale ``cell_features_s`` [C_s, 128] (occupied cells) →
   ``cell_projections_s`` [C_s, 594]: the cell feature's share of the decoder's token
   projections (q, k and the fused value·output projection), once per occupied cell.
@@ -37,7 +37,7 @@ SIGN_TEMPERATURE = 2.0
 MIN_SIGN_WEIGHT = 0.25
 """``served_sdf``'s logit scale (tanh(logit / 2) = 2·P(outside) − 1, the expected sign) and the
 least weight it gives a magnitude (below 0.25 the synthetic torus and holed box of
-``tests/test_engine.py`` gain a handle; bench/NOTES.md, session 8)."""
+``tests/test_engine.py`` gain a handle)."""
 
 FIELD_ID = f"sdf x max(|tanh(logit/{SIGN_TEMPERATURE:g})|, {MIN_SIGN_WEIGHT:g})"
 """Names the field the service reads from the decoder's two outputs: decoded values are cached,

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from surfr.contract import K as DEFAULT_K  # the model contract's K, under its old name
-from surfr.contract import SCALES  # noqa: F401  (re-exported for training/)
+from surfr.core.contract import K as DEFAULT_K  # the model contract's K, under its old name
+from surfr.core.contract import SCALES  # noqa: F401  (re-exported for training/)
 
 MODEL_EXTENT: float = 1.8
 """Largest side of the cloud's bounding box in the model frame."""
@@ -117,8 +117,7 @@ class InCellKNN:
     next scale has those very neighbours there: the next cell's points are among the previous
     cell's, and no nearer one can be missing. Its weights are the same too (1/d² normalised does
     not change when every distance is scaled by the same s). Only the other queries search the
-    next tree: at 128 about 75 % of a mesh's queries skip the second tree and 37 % the third
-    (bench/NOTES.md, session 13).
+    next tree: at 128 about 75 % of a mesh's queries skip the second tree and 37 % the third.
     """
 
     def __init__(self, points: np.ndarray, k: int = DEFAULT_K, scales: tuple[int, ...] = SCALES):

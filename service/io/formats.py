@@ -25,7 +25,7 @@ import numpy as np
 from surfr.errors import InputError
 
 if TYPE_CHECKING:
-    from surfr.engine import MeshResult
+    from surfr.result import Mesh
 
 CLOUD_FORMATS: tuple[str, ...] = ("ply", "xyz", "pts", "npy")
 MESH_FORMATS: tuple[str, ...] = ("glb", "ply", "obj", "stl")
@@ -353,7 +353,7 @@ def _first_data_line(data: bytes, bounds: np.ndarray) -> tuple[int, bytes] | Non
     return None
 
 
-def write_mesh(mesh: MeshResult, fmt: str) -> bytes:
+def write_mesh(mesh: Mesh, fmt: str) -> bytes:
     """The mesh as a file's bytes in ``fmt`` (glb, ply, obj or stl)."""
     if fmt not in MESH_FORMATS:
         raise InputError(f"cannot write meshes as {fmt!r}: use one of {', '.join(MESH_FORMATS)}")

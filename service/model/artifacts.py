@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from importlib.resources.abc import Traversable
 from pathlib import Path
 
-from surfr import contract
+from surfr.core import contract
 
 CARD_FILE = "model.json"
 EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoint.pt "
@@ -23,8 +23,8 @@ export.quantize``); the cells graph is float32 at both."""
 
 DEFAULT_PRECISION = "int8"
 """What the engine, the CLI and the server run unless told otherwise; chosen by measurement with
-each new model (issue 8: int8 only if it moves famous@128 CD by at most 0.05 on every variant;
-figures in bench/NOTES.md). fp32 stays one option away (``--precision fp32``,
+each new model (int8 only if it moves famous@128 CD by at most 0.05 on every variant;
+docs/results.md, "int8 and fp32"). fp32 stays one option away (``--precision fp32``,
 ``SURFR_PRECISION=fp32``); its values do not depend on their batch-mates (int8 quantises
 activations per graph run)."""
 
@@ -35,7 +35,7 @@ class ModelIntegrityError(RuntimeError):
 
 @dataclass(frozen=True)
 class ModelContract:
-    """What the graphs were exported for: the scales and K of ``surfr.contract``'s names."""
+    """What the graphs were exported for: the scales and K of ``surfr.core.contract``'s names."""
 
     scales: tuple[int, ...]
     k: int
@@ -62,7 +62,7 @@ def model_contract(card: dict) -> ModelContract:
 def check_graph_interface(role: str, inputs: list[str], outputs: list[str],
                           scales: tuple[int, ...]) -> None:
     """ModelIntegrityError unless graph ``role`` ("encoder", "cells", "decoder") has the input
-    and output names ``surfr.contract`` gives for ``scales``."""
+    and output names ``surfr.core.contract`` gives for ``scales``."""
     expected_in = contract.GRAPH_INPUTS[role](scales)
     expected_out = contract.GRAPH_OUTPUTS[role](scales)
     if set(inputs) != set(expected_in) or set(outputs) != set(expected_out):

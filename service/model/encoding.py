@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from surfr.errors import InputError
-from surfr.features import Normalisation
-from surfr.lattice import ValueLattice
+from surfr.core.features import Normalisation
+from surfr.model.lattice import ValueLattice
 
 ENCODING_FORMAT = 4
 """Version of the ``Encoding.to_bytes`` layout; ``from_bytes`` refuses any other (format 3:
@@ -59,7 +59,7 @@ class CellMaxima:
         # max is vectorised where its float max (NaN-aware) is not: 3-5x faster, same bits.
         features = np.ascontiguousarray(features, dtype=np.float32).view(np.int32)[order]
         # One max per cell's run of rows: np.maximum.reduceat along axis 0 measured 4-20x
-        # slower than these contiguous reductions (bench/NOTES.md, session 4).
+        # slower than these contiguous reductions.
         ends = np.r_[starts[1:], len(sorted_ids)]
         chunk_max = np.empty((len(starts), features.shape[1]), dtype=np.int32)
         for row, (start, end) in enumerate(zip(starts.tolist(), ends.tolist())):
@@ -91,9 +91,9 @@ class Encoding:
     ``point_features[i]`` [P, 64]; ``cell_rows[i]`` [s³] int64, each cell's row in the compact
     per-cell arrays (0: an empty cell, whose row is zeros); ``cell_features[i]`` [1 + C, 128] and
     ``cell_projections[i]`` [1 + C, 594] (the cell share of the decoder's token projections).
-    ``outliers`` counts the uploaded points left out as strays (``surfr.outliers``): the
+    ``outliers`` counts the uploaded points left out as strays (``surfr.prepare.outliers``): the
     cloud as uploaded had ``len(points) + outliers`` points.
-    ``values`` are the SDF values decoded so far on the meshing lattice (``surfr.lattice``),
+    ``values`` are the SDF values decoded so far on the meshing lattice (``surfr.model.lattice``),
     stored beside the encoding by the caches. ``timings`` is informative, not serialised.
     """
 

@@ -1,7 +1,7 @@
 """Where the network's signed distance is a distance, and a lower bound beyond it.
 
 The decoder was trained on queries inside the model cube [-1, 1]^3 (the cloud's bounding box,
-centred, largest side 1.8, grown by 1/0.9 per side: ``surfr.features.MODEL_EXTENT``). Outside
+centred, largest side 1.8, grown by 1/0.9 per side: ``surfr.core.features.MODEL_EXTENT``). Outside
 it the network answers numbers that are not distances (0.3–0.45 model units whatever the
 distance), and far enough out the float32 model frame overflows. So queries outside the cube
 are not sent to the decoder: they get the distance to the cloud's bounding box, in input units,
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from surfr.features import Normalisation
+from surfr.core.features import Normalisation
 
 MODEL_CUBE_HALF_SIDE = 1.0
 """Half side of the cube (model frame) inside which the decoder's SDF is used."""

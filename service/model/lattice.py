@@ -1,6 +1,6 @@
 """The decoded-value cache of one cloud: SDF values the decoder returned, keyed by lattice point.
 
-Every meshing grid (``surfr.meshing``) lies on a lattice of the model frame: voxel ``i`` of a
+Every meshing grid (``surfr.mesh.grid``) lies on a lattice of the model frame: voxel ``i`` of a
 grid for resolution N sits at ``i · MODEL_EXTENT / N`` exactly, and coarse-to-fine levels halve
 N, so resolution 2N's lattice holds every point of N's (and N/2's …). A lattice point is named
 by integer coordinates in units of ``MODEL_EXTENT / key_resolution``, where ``key_resolution``
@@ -9,7 +9,7 @@ part): every grid of that family and every coarser level has integer coordinates
 
 A :class:`ValueLattice` keeps, per decoder (model version and precision) and family, sorted keys
 and their float32 values (family ``POINTS_FAMILY`` holds the SDF at the cloud's own points, keyed
-by point index: what ``surfr.meshing.surface_level`` reads); :class:`CachedEvaluator` answers
+by point index: what ``surfr.mesh.surface_level`` reads); :class:`CachedEvaluator` answers
 a grid's voxels from it and asks the decoder only about the rest. The same voxel gets the same
 value whichever request evaluated it, so a mesh from cached values is byte-identical to the one
 computed afresh.
@@ -106,7 +106,7 @@ class ValueLattice:
         return None if held is None else held[0]
 
     def remember_level(self, key: tuple, level: object, nbytes: int) -> None:
-        """Keep a level built from this lattice's values (``surfr.meshing.BuiltLevels``: a
+        """Keep a level built from this lattice's values (``surfr.mesh.level_store.BuiltLevels``: a
         pure function of them and of ``key``) for the next mesh of the cloud; ``nbytes`` counts
         in ``nbytes``, and the least recently used levels go beyond ``MAX_LEVEL_BYTES``. Kept in
         memory only: ``to_bytes`` leaves levels out, since any replica rebuilds one from the

@@ -2,20 +2,20 @@
 
 Scanners, photogrammetry and depth sensors return points that belong to no surface: a far
 glitch, a speck of dust, a reflection. One such point moves the bounding box the model frame is
-fitted to (``surfr.features.Normalisation``), so the whole object shrinks in the grid, and a
+fitted to (``surfr.core.features.Normalisation``), so the whole object shrinks in the grid, and a
 floating clump meshes as a blob.
 
-The rule, in units of the cloud's own spacing ``s`` (the median distance from a point to its
-``SPACING_NEIGHBOUR``-th nearest one, on a ``meshing.hashed_sample`` of at most
-``OUTLIER_SAMPLE`` distinct points): sample points whose neighbour lies farther than
-``ISOLATION_SPACINGS``·s are isolated; the others are linked to those of their
-``SPACING_NEIGHBOUR`` nearest within ``LINK_SPACINGS``·s, and the linked pieces holding at least
-``MIN_BODY_SHARE`` of them (and always the largest) are the body. A point is kept when it lies
-within ``KEEP_SPACINGS``·s of a body sample point (duplicates of a body point, points between
+The rule (``PrepareOptions``), in units of the cloud's own spacing ``s`` (the median distance
+from a point to its ``spacing_neighbour``-th nearest one, on a ``hashed_sample`` of at most
+``outlier_sample`` distinct points): sample points whose neighbour lies farther than
+``isolation_spacings``·s are isolated; the others are linked to those of their
+``spacing_neighbour`` nearest within ``link_spacings``·s, and the linked pieces holding at least
+``min_body_share`` of them (and always the largest) are the body. A point is kept when it lies
+within ``keep_spacings``·s of a body sample point (duplicates of a body point, points between
 the samples of a large cloud, the sparse tip of a part). The thresholds are far above what
 genuine scans show, because removing even a few genuine points of a sparse scan can cost a thin
-part; so strays within ~``LINK_SPACINGS`` spacings of the surface stay (they mesh as bumps, or
-as small pieces ``PostProcess`` drops). Measured in bench/NOTES.md, session 12.
+part; so strays near the surface stay (they mesh as bumps, or as small pieces the clean-up
+drops). Measured in docs/results.md, "Stray points".
 """
 from __future__ import annotations
 
@@ -24,44 +24,29 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from surfr.features import bounds
-from surfr.meshing import hashed_sample
+from surfr.core.features import bounds
+from surfr.core.sampling import hashed_sample
+from surfr.options import DEFAULT_PREPARE, PrepareOptions
 
-REMOVE_OUTLIERS = True
-"""The rule's switch."""
-OUTLIER_SAMPLE = 20_000
-"""Points the body is found on: bounds the neighbour search (~0.05 s), whatever the cloud's size."""
-SPACING_NEIGHBOUR = 8
-ISOLATION_SPACINGS = 10.0
-LINK_SPACINGS = 10.0
-MIN_BODY_SHARE = 0.01
-KEEP_SPACINGS = 2.0
 MAX_CUBE_TABLE = 2 ** 24
 """Cubes in ``within``'s table (16 MB): a body spread over more of them (no real scan's: ~10⁵ at
 20k samples) has every point searched instead."""
 
 
-def rule_id() -> str:
-    """The rule as a short string, for the names of the encodings it makes (``engine.graphs_id``)."""
-    if not REMOVE_OUTLIERS:
-        return "all-points"
-    return (f"body{SPACING_NEIGHBOUR}-{ISOLATION_SPACINGS:g}-{LINK_SPACINGS:g}-"
-            f"{MIN_BODY_SHARE:g}-{KEEP_SPACINGS:g}-{OUTLIER_SAMPLE}")
-
-
-def find_outliers(points: np.ndarray, workers: int = 1) -> np.ndarray:
+def find_outliers(points: np.ndarray, options: PrepareOptions = DEFAULT_PREPARE,
+                  workers: int = 1) -> np.ndarray:
     """Boolean [P]: the points of ``points`` [P, 3] (any frame) far from the cloud's main body
-    (module docstring); all False with the rule off. ``workers``: threads of the neighbour
-    searches."""
+    (module docstring); all False with ``options.remove_outliers`` off. ``workers``: threads of
+    the neighbour searches."""
     points = np.asarray(points, dtype=np.float64)
     none = np.zeros(len(points), dtype=bool)
-    if not REMOVE_OUTLIERS:
+    if not options.remove_outliers:
         return none
-    sample = np.unique(points[hashed_sample(points, OUTLIER_SAMPLE)], axis=0)
-    if len(sample) <= SPACING_NEIGHBOUR + 1:
+    sample = np.unique(points[hashed_sample(points, options.outlier_sample)], axis=0)
+    if len(sample) <= options.spacing_neighbour + 1:
         return none  # (nearly) all points repeat a few: no spacing to measure
-    body, spacing = body_of_sample(sample, workers)
-    return ~within(points, sample[body], KEEP_SPACINGS * spacing, workers)
+    body, spacing = body_of_sample(sample, options, workers)
+    return ~within(points, sample[body], options.keep_spacings * spacing, workers)
 
 
 def within(points: np.ndarray, near: np.ndarray, reach: float, workers: int = 1) -> np.ndarray:
@@ -102,20 +87,21 @@ def cube_of(points: np.ndarray, lo: np.ndarray, side: float,
     return flat, in_box
 
 
-def body_of_sample(sample: np.ndarray, workers: int = 1) -> tuple[np.ndarray, float]:
+def body_of_sample(sample: np.ndarray, options: PrepareOptions = DEFAULT_PREPARE,
+                   workers: int = 1) -> tuple[np.ndarray, float]:
     """Boolean [S]: which of the distinct ``sample`` points [S, 3] form the body, and their
     spacing (in the points' units)."""
-    k = SPACING_NEIGHBOUR
+    k = options.spacing_neighbour
     distance, index = cKDTree(sample).query(sample, k + 1, workers=workers)
     spacing = float(np.median(distance[:, k]))
-    linked = distance[:, k] <= ISOLATION_SPACINGS * spacing
+    linked = distance[:, k] <= options.isolation_spacings * spacing
     rows = np.repeat(np.arange(len(sample)), k)
     cols = index[:, 1:].reshape(-1)
-    edge = ((distance[:, 1:].reshape(-1) <= LINK_SPACINGS * spacing)
+    edge = ((distance[:, 1:].reshape(-1) <= options.link_spacings * spacing)
             & linked[rows] & linked[cols])
     graph = coo_matrix((np.ones(int(edge.sum()), dtype=np.int8), (rows[edge], cols[edge])),
                        shape=(len(sample), len(sample)))
     _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels[linked], minlength=labels.max() + 1)
-    pieces = (sizes >= MIN_BODY_SHARE * linked.sum()) | (sizes == sizes.max())
+    pieces = (sizes >= options.min_body_share * linked.sum()) | (sizes == sizes.max())
     return pieces[labels] & linked, spacing

@@ -16,6 +16,7 @@ from surfr.api.errors import UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
                                         Region, Resolution, cached_encoding,
+                                        SERVED_MESH_OPTIONS, cleanup_options,
                                         encoding_bounds, mesh_etag, mesh_format,
                                         mesh_response, not_modified, parse_region)
 from surfr.api.metrics import Metrics
@@ -26,8 +27,8 @@ from surfr.api.settings import Settings
 from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud_upload,
                                  read_sdf_queries)
 from surfr.cache import EncodingCache
-from surfr.engine import Engine
-from surfr.far_field import box_distance, in_model_cube, model_cube_bounds
+from surfr.model.engine import Engine
+from surfr.model.far_field import in_model_cube, model_cube_bounds
 from surfr.singleflight import SingleFlight
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
@@ -139,7 +140,7 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     await check_owner(ownership, owner, cloud_id)
     unchanged = await not_modified(request, cache, cloud_id,
                                    mesh_etag(engine, cloud_id, resolution, fmt, box, ensemble,
-                                             raw))
+                                             SERVED_MESH_OPTIONS, cleanup_options(raw)))
     if unchanged is not None:
         return unchanged
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
@@ -175,14 +176,8 @@ async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engi
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "sdf")
     normalisation = encoding.normalisation
-    inside = in_model_cube(normalisation, queries)
-    sdf = np.empty(len(queries), dtype=np.float64)
-    if inside.any():
-        sdf[inside] = await jobs.run(engine.sdf, encoding, queries[inside], ensemble)
-    if not inside.all():
-        points = encoding.points
-        lo, hi = normalisation.to_input(np.stack([points.min(axis=0), points.max(axis=0)]))
-        sdf[~inside] = box_distance(lo, hi, queries[~inside])
+    sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, SERVED_MESH_OPTIONS)
+    lower_bounds = int((~in_model_cube(normalisation, queries)).sum())
     cube_lo, cube_hi = model_cube_bounds(normalisation)
-    return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=int((~inside).sum()),
+    return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=lower_bounds,
                        distance_box=Bounds(min=cube_lo.tolist(), max=cube_hi.tolist()))

@@ -1,0 +1,132 @@
+"""A reconstruction, step by step: prepare → encode → levels → decode → sign and sight → refine
+→ extract → clean up → write.
+
+``reconstruct`` is the whole of it for one cloud; ``mesh_encoding`` is every step after the
+encoder, which a cached encoding repeats for each mesh. Each step lives in its own module:
+``surfr.prepare`` (checks, strays, denoising), ``surfr.model`` (the graphs, the value cache,
+ensembles), ``surfr.mesh`` (grids, signs, lines of sight, coarse to fine, extraction),
+``surfr.cleanup`` and ``surfr.io``.
+"""
+from __future__ import annotations
+
+import functools
+import logging
+import os
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+from surfr.cleanup import clean_up
+from surfr.errors import NoSurfaceError
+from surfr.mesh.extract import extract_surface
+from surfr.mesh.grid import check_resolution, lattice_resolution, mesh_levels
+from surfr.mesh.level_store import BuiltLevels
+from surfr.mesh.refine import coarse_to_fine_grid
+from surfr.mesh.region import Region
+from surfr.mesh.surface_level import relative_to_level, surface_level_of
+from surfr.model.artifacts import DEFAULT_PRECISION
+from surfr.model.ensemble import check_ensemble
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
+                           MeshOptions, PrepareOptions)
+from surfr.prepare.checks import COLLINEAR_RATIO, principal_spread
+from surfr.result import Mesh
+from surfr.timing import StageTimer
+
+if TYPE_CHECKING:
+    from surfr.model.encoding import Encoding
+    from surfr.model.engine import Engine
+
+log = logging.getLogger("surfr.pipeline")
+
+
+def reconstruct(points: object, resolution: int = 128, *,
+                region: Region | Sequence[float] | None = None, ensemble: int = 1,
+                prepare: PrepareOptions = DEFAULT_PREPARE, meshing: MeshOptions = DEFAULT_MESH,
+                cleanup: CleanupOptions = DEFAULT_CLEANUP, precision: str | None = None,
+                threads: int | None = None, output: str | os.PathLike | None = None) -> Mesh:
+    """A mesh of the point cloud ``points`` ([N, 3], any units; input frame), ``resolution``
+    voxels along the largest side of its bounding box (32..512).
+
+    ``region`` (xmin,ymin,zmin,xmax,ymax,zmax) meshes one box alone; ``ensemble`` > 1 averages
+    that many rotated encodings; ``prepare``, ``meshing`` and ``cleanup`` are the settings of
+    the steps (``surfr.options``); ``precision`` "int8" (the default) or "fp32"; ``threads``
+    the cores to use (None: all); ``output`` a file to write (format from its suffix). The
+    graphs load once per (precision, threads, prepare) and stay loaded for later calls.
+
+    >>> import numpy as np, surfr
+    >>> angle = np.random.default_rng(1).uniform(0, 2 * np.pi, (2, 3000))
+    >>> points = np.stack([np.sin(angle[0]) * np.cos(angle[1]),
+    ...                    np.sin(angle[0]) * np.sin(angle[1]), np.cos(angle[0])], axis=1)
+    >>> mesh = surfr.reconstruct(points, resolution=48, threads=1)
+    >>> mesh.to_trimesh().is_watertight
+    True
+    """
+    engine = shared_engine(precision, threads, prepare)
+    encoding = engine.encode(points)                                   # prepare → encode
+    mesh = engine.mesh(encoding, resolution, region, ensemble, meshing, cleanup)
+    if output is not None:
+        mesh.save(output)                                              # write
+    return mesh
+
+
+def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
+                  region: Region | Sequence[float] | None, ensemble: int,
+                  meshing: MeshOptions, cleanup: CleanupOptions, use_cache: bool) -> Mesh:
+    """Every step after the encoder, in order; the seconds of each go to ``Mesh.timings``."""
+    resolution, region = check_mesh_request(encoding, resolution, region, ensemble)
+    whole = region is None  # a whole cloud's grid border is outside; a region's may cut a solid
+    timer = StageTimer()
+    with timer.stage("grid"):                                          # levels
+        levels = mesh_levels(encoding.points, encoding.normalisation, resolution, region,
+                             meshing)
+    field = engine.field(encoding, ensemble, encoding.values if use_cache else None,
+                         timer)                                        # decode (lazily, cached)
+    level = surface_level_of(encoding.points, field, meshing)
+    # a whole cloud's levels are few (one per resolution family); a region's would pile up
+    store = (BuiltLevels(encoding.values, (field.field_id, level, meshing.identity()))
+             if use_cache and whole else None)
+    values, _ = coarse_to_fine_grid(levels, encoding.points, relative_to_level(field, level),
+                                    whole, timer, meshing, store)      # sign and sight → refine
+    with timer.stage("marching_cubes"):                                # extract
+        vertices, faces = extract_surface(levels[0], values, encoding.points, whole, meshing)
+    field.commit()
+    if len(faces) == 0:
+        raise NoSurfaceError(
+            "no surface found: the mesh has no faces. The points must sample a closed "
+            "surface (not a plane, a line or a few scattered points); for a region, choose a "
+            "box that the cloud's surface crosses")
+    with timer.stage("postprocess"):                                   # clean up
+        vertices, faces = clean_up(vertices, faces, lattice_resolution(levels[0]), cleanup)
+    with timer.stage("marching_cubes"):
+        vertices = encoding.normalisation.to_input(vertices)
+    timings = timer.as_dict()
+    timings["total"] = sum(timings.values())
+    log.debug("meshed at %d: %d voxels, %d decoded, %d faces, %s", resolution, field.voxels,
+              field.decoded, len(faces), {k: round(v, 3) for k, v in timings.items()})
+    return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=field.voxels,
+                decoder_queries=field.decoded,
+                surface_level=level / encoding.normalisation.scale)
+
+
+def check_mesh_request(encoding: Encoding, resolution: object,
+                       region: Region | Sequence[float] | None,
+                       ensemble: object) -> tuple[int, Region | None]:
+    """The checked resolution and region (InputError if bad); NoSurfaceError for a flat cloud,
+    which bounds no solid."""
+    resolution = check_resolution(resolution)
+    spread = principal_spread(encoding.points)
+    if spread[0] <= COLLINEAR_RATIO * spread[2]:
+        raise NoSurfaceError("no surface found: the points are coplanar, and a plane "
+                             "bounds no solid; scan the object from more sides")
+    check_ensemble(ensemble)
+    if region is not None and not isinstance(region, Region):
+        region = Region.parse(region)
+    return resolution, region
+
+
+@functools.lru_cache(maxsize=4)
+def shared_engine(precision: str | None, threads: int | None,
+                  prepare: PrepareOptions) -> Engine:
+    """An engine per (precision, threads, prepare), loaded on first use and kept."""
+    from surfr.model.engine import Engine  # the engine imports this module
+
+    return Engine(threads=threads, precision=precision or DEFAULT_PRECISION, prepare=prepare)
