@@ -191,8 +191,12 @@ def test_drone_sees_the_ground_from_above():
                                    oblique=False))
     assert len(scan.points) > 2 * len(nadir.points)
     wall = scene.solids["facade_0"]
-    _, distance, _ = trimesh.proximity.closest_point(wall, scan.points[::20])
-    assert (distance < 0.02).sum() > 20
+
+    def on_wall_below_its_top(points: np.ndarray) -> int:
+        near = scene_metrics.surface_distance(wall.vertices, wall.faces, points) < 0.05
+        above_ground = points[:, 2] > scene.ground.height(points[:, :2]) + 0.1
+        return int((near & above_ground & (points[:, 2] < wall.bounds[1, 2] - 0.1)).sum())
+    assert on_wall_below_its_top(scan.points) > 4 * max(1, on_wall_below_its_top(nadir.points))
 
 
 # --- metrics -----------------------------------------------------------------------------------
@@ -224,13 +228,14 @@ def test_only_the_box_and_the_seen_truth_are_judged():
                                   np.zeros(20_000)])
     truth = SceneTruth.from_scan(square(), half_cloud, METRIC_SAMPLES)
     assert (truth.seen[:, 0] > -scene_metrics.SEEN_RADIUS - 1e-6).all()
-    seen_half = trimesh.Trimesh([[0, -2, 0], [2, -2, 0], [2, 2, 0], [0, 2, 0]],
+    edge = -scene_metrics.SEEN_RADIUS   # the truth seen reaches SEEN_RADIUS past the scan
+    seen_half = trimesh.Trimesh([[edge, -2, 0], [2, -2, 0], [2, 2, 0], [edge, 2, 0]],
                                 [[0, 1, 2], [0, 2, 3]])
     far = trimesh.Trimesh([[50, 50, 0], [60, 50, 0], [50, 60, 0]], [[0, 1, 2]])
     both = trimesh.util.concatenate([seen_half, far])
     scores = score_scene(both.vertices, both.faces, truth)
-    assert scores.completeness_cm < 0.05    # the unseen half of the truth is not missed
-    assert scores.accuracy_cm < 0.05        # the triangle far outside the scan is not judged
+    assert scores.completeness_cm < 0.01    # the unseen half of the truth is not missed
+    assert scores.accuracy_cm < 0.01        # the triangle far outside the scan is not judged
     assert scores.f_score["2cm"] > 0.99
 
 

@@ -9,9 +9,9 @@ point, the index of the station (sensor position) that measured it.
   a full turn in azimuth and ``elevation_min_deg``..90° in elevation at one fixed angular step,
   so the density on a surface falls with the square of its range by construction. Hits nearer
   than ``min_range`` or farther than ``max_range`` are dropped.
-- **Drone**: waypoints on a grid at ``altitude`` above the ground's mean; at each one a square
-  pinhole pattern looks straight down (nadir) and, optionally, tilted towards the four compass
-  directions (oblique views see walls).
+- **Drone**: square pinhole views from ``altitude`` above the ground's mean, over a grid of
+  ground points: one straight down (nadir) above each point and, optionally, four tilted ones
+  aimed at it from the four compass directions (oblique views see walls).
 """
 from __future__ import annotations
 
@@ -73,9 +73,9 @@ class TerrestrialConfig:
 @dataclass(frozen=True)
 class DroneConfig:
     altitude: float = 25.0
-    """Height of the waypoints above the ground's mean (m)."""
+    """Height of the drone above the ground's mean (m)."""
     waypoint_spacing: float = 8.0
-    """Grid step of the waypoints (m)."""
+    """Grid step of the ground points the views aim at (m)."""
     fov_deg: float = 60.0
     rays_across: int = 200
     """Rays per side of each view's square pattern."""
@@ -216,28 +216,34 @@ def _view_directions(forward: np.ndarray, fov_deg: float, across: int) -> np.nda
 
 def drone_scan(scene: Scene, rng: np.random.Generator, config: DroneConfig = DroneConfig()
                ) -> Scan:
-    """A drone survey: nadir (and oblique) views from a grid of waypoints over the scene."""
+    """A drone survey over a grid of ground points: a nadir view straight above each one and,
+    if ``config.oblique``, four tilted views aimed at it from the four compass directions (each
+    view's position is its station)."""
     xmin, ymin, xmax, ymax = scene.walkable
     xs = np.arange(xmin, xmax + 1e-9, config.waypoint_spacing)
     ys = np.arange(ymin, ymax + 1e-9, config.waypoint_spacing)
     xs += (xmax - xs[-1]) / 2
     ys += (ymax - ys[-1]) / 2
     altitude = float(scene.ground.heights.mean()) + config.altitude
-    waypoints = np.array([(x, y, altitude) for x in xs for y in ys], dtype=np.float64)
-    views = [np.array([0.0, 0.0, -1.0])]
+    targets = np.array([(x, y, altitude) for x in xs for y in ys], dtype=np.float64)
+    views = [(np.array([0.0, 0.0, -1.0]), np.zeros(3))]
     if config.oblique:
         tilt = math.radians(config.oblique_tilt_deg)
-        views += [np.array([math.sin(tilt) * math.cos(a), math.sin(tilt) * math.sin(a),
-                            -math.cos(tilt)]) for a in np.arange(4) * math.pi / 2]
-    directions = np.concatenate([_view_directions(v, config.fov_deg, config.rays_across)
-                                 for v in views])
+        for a in np.arange(4) * math.pi / 2:
+            heading = np.array([math.cos(a), math.sin(a), 0.0])
+            views.append((np.array([*(math.sin(tilt) * heading[:2]), -math.cos(tilt)]),
+                          -config.altitude * math.tan(tilt) * heading))
     caster = raycasting_scene(scene)
-    points, index = [], []
-    for s, origin in enumerate(waypoints):
-        t_hit = _first_hits(caster, origin, directions)
-        keep = np.isfinite(t_hit) & (t_hit <= config.max_range)
-        points.append(_noisy_points(origin, directions[keep], t_hit[keep], config.range_noise,
-                                    rng))
-        index.append(np.full(int(keep.sum()), s, dtype=np.int64))
+    stations, points, index = [], [], []
+    for forward, offset in views:
+        directions = _view_directions(forward, config.fov_deg, config.rays_across)
+        for target in targets:
+            origin = target + offset
+            t_hit = _first_hits(caster, origin, directions)
+            keep = np.isfinite(t_hit) & (t_hit <= config.max_range)
+            points.append(_noisy_points(origin, directions[keep], t_hit[keep],
+                                        config.range_noise, rng))
+            index.append(np.full(int(keep.sum()), len(stations), dtype=np.int64))
+            stations.append(origin)
     return Scan(points=np.concatenate(points), station_index=np.concatenate(index),
-                stations=waypoints)
+                stations=np.array(stations))
