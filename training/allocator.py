@@ -2,12 +2,12 @@
 
 A training step allocates and frees tensors of 20–60 MB many times over, and every page the
 kernel hands out afresh is faulted in and zeroed again (on this VM ~0.6 ms a MB: a 49 MB output
-costs 30 ms more than writing it in place). glibc's defaults give blocks back at once; DESIGN
-§3's settings (``tune_glibc_malloc``) keep the heap, but glibc still maps every block above
-32 MB on its own and unmaps it when freed. jemalloc (Debian: ``libjemalloc2``; PyTorch's CPU
-tuning guide recommends the swap) keeps those too. It is chosen when a process starts, so it
-reaches the data-parallel processes ``training.train`` spawns (they inherit the environment),
-not the process that spawns them.
+costs 30 ms more than writing it in place). glibc's defaults give blocks back at once; the
+settings the first model trained with (``tune_glibc_malloc``) keep the heap, but glibc still
+maps every block above 32 MB on its own and unmaps it when freed. jemalloc (Debian:
+``libjemalloc2``; PyTorch's CPU tuning guide recommends the swap) keeps those too. It is chosen
+when a process starts, so it reaches the data-parallel processes ``training.train`` spawns
+(they inherit the environment), not the process that spawns them.
 """
 from __future__ import annotations
 
@@ -22,8 +22,9 @@ log = logging.getLogger("surfr.train")
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3  # glibc's mallopt parameters
 GLIBC_MALLOC_SETTINGS = {_M_MMAP_THRESHOLD: 32 << 20, _M_TRIM_THRESHOLD: (1 << 31) - 1,
                          _M_TOP_PAD: 1 << 30}
-"""DESIGN §3's ``MALLOC_MMAP_THRESHOLD_=33554432 MALLOC_TRIM_THRESHOLD_=68719476736
-MALLOC_TOP_PAD_=1073741824`` as ``mallopt`` takes them (an int: the trim threshold at 2 GB)."""
+"""The environment settings the first model trained with, ``MALLOC_MMAP_THRESHOLD_=33554432
+MALLOC_TRIM_THRESHOLD_=68719476736 MALLOC_TOP_PAD_=1073741824``, as ``mallopt`` takes them (an
+int: the trim threshold at 2 GB)."""
 
 
 def tune_glibc_malloc() -> bool:
@@ -40,7 +41,7 @@ def tune_glibc_malloc() -> bool:
 JEMALLOC_CONF = "dirty_decay_ms:-1,muzzy_decay_ms:-1"
 """Freed pages are never handed back: each step reuses the last one's (a process holds its
 peak). jemalloc's default purges them gradually, and with a 30 s decay a step still faulted
-650k pages and took 1.9× as long (``bench/NOTES.md``, session 15)."""
+650k pages and took 1.9× as long (docs/design.md, *Training*)."""
 
 
 @functools.cache

@@ -1,4 +1,4 @@
-"""Surface-reconstruction metrics exactly as ``../shared/data/README.md`` defines them.
+"""Surface-reconstruction metrics exactly as the benchmark data set's README defines them.
 
 Both meshes are sampled with 10,000 area-weighted points; each sample carries the normal of the
 face it lies on. Nearest neighbours come from scipy's cKDTree. Distances are in the units of the

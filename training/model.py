@@ -48,7 +48,8 @@ class SurfRConfig:
 
 GEMM_ALIGN = 8
 """MKL's float32 GEMM on AVX2 runs at ~55 GFLOP/s a core when the output's row length is not a
-multiple of 8 floats, ~85 when it is (the 198-wide tokens, ``bench/NOTES.md``, session 15)."""
+multiple of 8 floats, ~85 when it is (the 198- and 594-wide outputs of the attention and the
+head; docs/design.md, *Training*)."""
 
 
 def _aligned(n: int) -> int:

@@ -3,7 +3,7 @@
 Two single-threaded processes on half the batch each, started with jemalloc
 (``training.allocator``), are the fastest way found to run a step on 2 cores: 5–7 % ahead of
 one process on both (whose allocator is chosen before it starts), which they match on glibc
-(bench/NOTES.md, sessions 4 and 15). Every process holds the same weights: they start from rank 0's, and each step
+(docs/design.md, *Training*). Every process holds the same weights: they start from rank 0's, and each step
 averages the gradients (one all-reduce of one flat buffer, gloo), so the identical optimizer
 steps keep them identical.
 """

@@ -42,7 +42,7 @@ class SampleConfig:
     """Points per cloud: one count per shard (a batch needs one P), drawn with these weights, so
     sparse and dense clouds are in distribution (mean ≈ 8k; the paper's 6k). 32k since the model
     trained up to 16k did worse on dense 20k–50k scans than on the same scans subsampled to 16k
-    (bench/NOTES.md, session 3)."""
+    (docs/design.md, *Training data*)."""
     num_queries: int = 1000
     surface_fraction: float = 0.5      # on the surface, offset along the normal
     near_points_fraction: float = 0.3  # around input points: where meshing evaluates
@@ -173,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--meshes", type=Path, default=DEFAULT_TRAIN_MESHES,
-                        help="training mesh folder (default: ../shared/data/meshes/train-cad)")
+                        help="training mesh folder (default: meshes/train-cad in DATA_ROOT)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args(argv)
     cfg = SampleConfig()

@@ -1,4 +1,5 @@
-"""A virtual time-of-flight scanner (the benchmark clouds' protocol, ../shared/data/README.md).
+"""A virtual time-of-flight scanner (the benchmark clouds' protocol, as their data set's README
+describes it).
 
 The shape is normalised to largest side 1. Each view is a pinhole camera at distance 4 from the
 origin looking at it, 176 × 144 rays over a 43.6° × 34.6° field of view; hits get Gaussian noise

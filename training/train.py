@@ -55,7 +55,7 @@ class TrainConfig:
     min_lr: float = 2e-5
     warmup_steps: int = 100
     bf16: bool = True                 # autocast matmuls to bfloat16 (AMX on this CPU)
-    compile: bool = False             # torch.compile (inductor); dynamic shapes gave NaN losses (bench/NOTES.md)
+    compile: bool = False             # torch.compile (inductor); dynamic shapes gave NaN losses (docs/design.md)
     augment: bool = True              # random cube symmetries (training.dataset)
     threads: int = 2
     processes: int = 2                # data-parallel processes (training.parallel), threads split
@@ -110,7 +110,7 @@ def plot_curves(log_path: Path, png_path: Path) -> None:
     ax2.legend(fontsize=7)
     ax3.plot(seen, [r["val_mesh_cd"] for r in val], "s-", color="C3")
     ax3.set(xlabel="samples seen", ylabel="CD×100 (mesh at 64)", title="validation meshes")
-    # each session resumes with the learning rate back at its peak: mark where it jumps
+    # each resumed run starts with the learning rate back at its peak: mark where it jumps
     lr = [r.get("lr", np.nan) for r in train]
     restarts = [train[i]["samples_seen"] for i in range(1, len(lr) - 1)
                 if lr[i - 1] >= lr[i] < lr[i + 1]]

@@ -4,9 +4,10 @@ Chamfer distance of meshes made through the serving meshing code.
 The validation shapes are held apart from training: the val-abc meshes (never trained on) and a
 fixed set of procedural organic, perforated, thin and narrow-gap shapes drawn with their own seed.
 Each is scanned twice with the benchmark's scanner, clean and σ = 0.01 (unit frame, largest side
-1). Sign accuracy (``../shared/data/README.md``): queries s ± d·n at surface samples s with face
-normals n, for d in ``OFFSETS``; the truth is outside for +d and inside for −d. The mesh CD×100
-(at ``MESH_RESOLUTION``) uses ``training.metrics``, in the unit frame of the shape.
+1). Sign accuracy (as the benchmark data set's README defines it): queries s ± d·n at surface
+samples s with face normals n, for d in ``OFFSETS``; the truth is outside for +d and inside for
+−d. The mesh CD×100 (at ``MESH_RESOLUTION``) uses ``training.metrics``, in the unit frame of the
+shape.
 """
 from __future__ import annotations
 
