@@ -1,4 +1,4 @@
-"""Fault and hostile-client runs against real uvicorn replicas (issue 9).
+"""Fault and hostile-client runs against real uvicorn replicas.
 
     python -m bench.chaos redis [--seconds 60] [--clients 4] [--out bench/results/chaos.json]
     python -m bench.chaos oversize [--uploads 3] [--out bench/results/oversize.json]

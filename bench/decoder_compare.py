@@ -1,10 +1,10 @@
 """The decoder graph alone, a baseline export against the shipped one, in the same process.
 
-    git show c3f0e37:model_artifacts/decoder.onnx > /tmp/decoder_before_issue8.onnx
-    python -m bench.decoder_compare --baseline /tmp/decoder_before_issue8.onnx [--runs 15]
+    git show c3f0e37:model_artifacts/decoder.onnx > decoder_two_graphs.onnx
+    python -m bench.decoder_compare --baseline decoder_two_graphs.onnx [--runs 15]
 
-The baseline is a decoder of the two-graph contract before issue 8 (dense ``cell_features_s``
-inputs, no cell projections); both graphs get the same 4096 queries near the first famous
+The baseline is a decoder of the earlier two-graph contract (commit c3f0e37: dense
+``cell_features_s`` inputs, no cell projections); both graphs get the same 4096 queries near the first famous
 no-noise cloud, encoded by the shipped engine, and run alternately. Prints the max SDF
 difference and the median and best seconds per batch of each.
 """

@@ -1,11 +1,11 @@
-"""Peak and kept memory of one service process for one large upload (issue 9, item 4).
+"""Peak and kept memory of one service process for one large upload.
 
     python -m bench.memory [--points 500000] [--format ply] [--trim both|on|off]
                            [--out bench/results/memory.json]
 
 For each malloc_trim setting (``SURFR_TRIM_MEMORY``) it starts ``uvicorn surfr.api.app:app``
 on a free loopback port (one job slot, in-process cache), uploads ``--points`` uniform random
-points in a box (binary PLY: the cloud of the issue's repro), then DELETEs it, and reads the
+points in a box (binary PLY), then DELETEs it, and reads the
 server's ``/proc/<pid>/status`` at each step: VmRSS (resident now) and VmHWM (the peak resident
 size since start). Linux only. Another job on the machine (training) does not change these
 figures, only the times printed beside them.

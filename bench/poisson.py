@@ -1,4 +1,5 @@
-"""Open3D screened Poisson, the baseline of ``../shared/data/README.md``, with exactly its parameters.
+"""Open3D screened Poisson, the baseline of the benchmark data set's README, with exactly its
+parameters.
 
 Normals from the 16 nearest neighbours, oriented by Open3D's tangent-plane MST (k = 10), screened
 Poisson at octree depth 8, then the 2 % of vertices with the lowest density (the least supported by

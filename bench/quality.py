@@ -1,6 +1,6 @@
 """Reconstruction quality of SurfR and Open3D screened Poisson on the canonical test sets.
 
-    python -m bench.quality [--data ../shared/data] [--sets famous,abc] [--variants ...]
+    python -m bench.quality [--data DATA] [--sets famous,abc] [--variants ...]
                             [--resolutions 64,128,256] [--methods surfr,poisson] [--limit N]
                             [--out bench/results/quality.json]
 

@@ -1,6 +1,6 @@
 """Where SurfR's time goes, cold and from the caches, against Poisson on the same clouds.
 
-    python -m bench.speed [--data ../shared/data] [--resolutions 64,128,256] [--limit 4]
+    python -m bench.speed [--data DATA] [--resolutions 64,128,256] [--limit 4]
                           [--repeats 3] [--precisions fp32,int8] [--big-clouds 200000,500000]
                           [--peak-resolutions 512] [--ensemble 2] [--out bench/results/speed.json]
 
@@ -50,7 +50,8 @@ STAGES: tuple[str, ...] = ("knn", "decode", "sign_propagation", "marching_cubes"
 
 TARGETS: dict[str, float] = {"remesh / cold": 0.15, "after half / cold": 0.6,
                              "cold 128 / poisson": 0.8}
-"""Issue 8 / DESIGN.md §7: same-run ratios on 2 CPU cores."""
+"""The speed targets, as same-run ratios on 2 CPU cores: the same resolution again at most 0.15×
+the cold mesh, R after R/2 at most 0.6×, a cold mesh at 128 at most 0.8× Poisson's time."""
 
 
 def timed_mesh(engine, encoding, resolution: int, ensemble: int = 1) -> dict:

@@ -1,6 +1,6 @@
 """Meshes of clouds with stray points added, with the outlier rule (``surfr.prepare.outliers``) on and off.
 
-    python -m bench.strays [--data ../shared/data] [--sets famous] [--variant no-noise]
+    python -m bench.strays [--data DATA] [--sets famous] [--variant no-noise]
                            [--cases none,far,clump,uniform1,uniform5] [--limit N]
                            [--resolution 128] [--out bench/results/strays.json]
 

@@ -1,5 +1,5 @@
-"""The canonical benchmark inputs of ``../shared/data/testsets`` (see its README): where they are
-and how to read them. Clouds and ground truths share one frame (unit cube), so no normalisation
+"""The canonical benchmark inputs (``testsets/`` in the data folder, see its README): where they
+are and how to read them. Clouds and ground truths share one frame (unit cube), so no normalisation
 happens here."""
 from __future__ import annotations
 

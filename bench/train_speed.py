@@ -12,8 +12,9 @@ with. *current*: today's ``training.model``, eager, fused Adam: ``training.train
 it (``training.parallel``: N single-threaded processes on B/N clouds each, gradients averaged),
 timed after the others in the same run; with ``--compile`` also compiled in each process;
 where the machine has jemalloc, once more with it preloaded (``training.allocator``: what
-``training.train`` runs). Every other variant uses glibc's malloc with DESIGN §3's settings, as
-the first model trained (without them the reference step ran 1.5–1.7× slower here: session 15).
+``training.train`` runs). Every other variant uses glibc's malloc with the settings the first
+model trained with (``training.allocator.GLIBC_MALLOC_SETTINGS``; without them the reference
+step ran 1.5–1.7× slower on a 2-core AVX2 machine).
 All in bf16 autocast, or all in float32 with ``--no-bf16`` (what ``training.train --no-bf16``
 trains in on CPUs without native bf16).
 Warm-up steps (and compilation) are not timed. Prints a table, writes
