@@ -52,6 +52,14 @@ def checkpoint_validation(ckpt: dict) -> dict | None:
     return {"set": VALIDATION_SET, **rows[-1]} if rows else None
 
 
+def portable_config(config: dict | None) -> dict | None:
+    """The training configuration as the card publishes it: the validation meshes by their data
+    set's name (the folder's), not by a path of the machine that trained the model."""
+    if not config or not config.get("val_meshes"):
+        return config
+    return {**config, "val_meshes": Path(config["val_meshes"]).name}
+
+
 def write_model_card(out: Path, architecture: dict, parameters: int, ckpt: dict,
                      paths: dict[str, Path], opset: int, extra: dict | None = None) -> Path:
     """model.json: what the graphs are (the architecture holds the scales and K the engine
@@ -67,7 +75,7 @@ def write_model_card(out: Path, architecture: dict, parameters: int, ckpt: dict,
         "opset": opset,
         "training": {"samples_seen": state.get("samples_seen"),
                      "minutes": round(state.get("elapsed_s", 0.0) / 60, 1),
-                     "config": ckpt.get("train_config")},
+                     "config": portable_config(ckpt.get("train_config"))},
         "graphs": {name: graph_entry(path) for name, path in paths.items()},
     }
     card["validation"] = checkpoint_validation(ckpt)
@@ -100,7 +108,8 @@ def benchmark_summary(*runs: dict) -> dict:
                         | {key: round(row[key], 4) for key in FIGURES if row.get(key) is not None})
     latest = max(runs, key=lambda quality: quality["meta"]["date"])
     return {"date": latest["meta"]["date"], "machine": latest["meta"]["machine"],
-            "metrics": "CD×100, NC, F1@0.01 as ../shared/data/README.md defines them",
+            "metrics": "CD×100, NC, F1@0.01 as the benchmark data set's README defines them "
+                       "(training.metrics)",
             "means": rows}
 
 

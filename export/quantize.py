@@ -6,7 +6,7 @@ quantised per run.
 Writes ``encoder.int8.onnx`` and ``decoder.int8.onnx`` beside the float32 graphs and records them
 on the model card as the ``encoder_int8`` and ``decoder_int8`` graphs (file and sha256), which
 ``Engine(precision="int8")`` loads. ``python -m export`` makes them too, with the other graphs.
-DESIGN §4: onnxruntime's ``quantize_dynamic`` quantises MatMul but not Gemm, so every Gemm is
+onnxruntime's ``quantize_dynamic`` quantises MatMul but not Gemm, so every Gemm is
 first rewritten as MatMul + Add; the layers of ``INT8_GRAPHS``' ``keep_float`` (chosen by
 ``bench.int8_layers``) and layers of fewer than ``FLOAT_MIN_OUTPUTS`` outputs stay float32.
 """

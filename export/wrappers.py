@@ -2,7 +2,8 @@
 
 As segment-anything does for its image encoder and mask decoder: no control flow, no batch
 dimension, the inputs and outputs of ``surfr.core.contract``, BatchNorm folded into the preceding
-Linear. The split moves exact algebra out of the per-query path (DESIGN §4, issue 8):
+Linear. The split moves exact algebra out of the per-query path (docs/design.md, *The export
+contract*):
 
 - the per-cell max is not in a graph: the encoder graph is per point, so the engine can run it
   on chunks of points and take the max per occupied cell itself;

@@ -185,3 +185,19 @@ def test_card_fit_gap_keeps_each_checkpoints_figures(tmp_path):
          "unscanned_abc": 0.7}]
     with pytest.raises(SystemExit):
         card_main(["--card", str(card)])
+
+
+def test_card_names_the_validation_data_not_a_path(tmp_path):
+    """The card records the validation meshes of the training configuration by their data set's
+    name: a path of the machine that trained the model means nothing where the card is read."""
+    from export.card import write_model_card
+
+    graph = tmp_path / "decoder.onnx"
+    graph.write_bytes(b"graph")
+    ckpt = {"state": {"samples_seen": 5},
+            "train_config": {"val_meshes": "/somewhere/data/meshes/val-abc", "lr": 1e-4}}
+    path = write_model_card(tmp_path, {}, 1, ckpt, {"decoder": graph}, OPSET)
+    assert json.loads(path.read_text())["training"]["config"] == {"val_meshes": "val-abc",
+                                                                  "lr": 1e-4}
+    shipped = json.loads((ARTIFACTS / "model.json").read_text())
+    assert shipped["training"]["config"]["val_meshes"] == "val-abc"
