@@ -1,7 +1,7 @@
 """Shared fixtures: synthetic shapes with their clouds, one engine per session, Chamfer distance.
 
 Every shape is made here (trimesh primitives, manifold3d booleans) in a unit frame (largest side
-1, centred at the origin, like the benchmark test sets), so tests never read ../shared/data.
+1, centred at the origin, like the benchmark test sets), so tests never read the benchmark data.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Clouds are small synthetic spheres meshed at low resolution so the suite stays quick on two
 shared cores; assertions compare the API's answers with the engine's on the same encoding (so
-they hold whatever the model's quality) and check every error case of the issue.
+they hold whatever the model's quality) and check every documented error case.
 """
 from __future__ import annotations
 

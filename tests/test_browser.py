@@ -242,7 +242,7 @@ def test_deep_link_opens_a_cloud_the_service_holds(service, browser):
     assert browser.find_element(By.ID, "cloud-id").get_attribute("title") == cloud_id
     assert "hit" in browser.find_element(By.ID, "cloud-cache").text
     assert browser.find_element(By.ID, "resolution-value").text == "64"
-    # Issue 8's header, where this service sends it, is shown.
+    # The decoder-queries header, where this service sends it, is shown.
     headers = httpx.get(f"{service.url}/v1/clouds/{cloud_id}/mesh?resolution=64",
                         timeout=WAIT_S).headers
     queries = browser.find_element(By.ID, "mesh-queries")

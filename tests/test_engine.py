@@ -44,7 +44,7 @@ def sphere_mesh_32(engine, sphere_encoding):
 
 @pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
 def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, request):
-    """The holed box passes since session 7's line-of-sight rules (``meshing.hidden_cavities``
+    """The holed box passes thanks to the line-of-sight rules (``meshing.hidden_cavities``
     fills the decoder's bubbles under its flat faces; CD 0.042 → 0.021 at 64)."""
     shape = request.getfixturevalue(shape_name)
     result = engine.mesh(engine.encode(shape.points), QUALITY_RESOLUTION)
@@ -77,7 +77,7 @@ HOLED_BOX_SEEDS = tuple(range(3, 11))
 MAX_EXTRA_HANDLES_PER_CLOUD = 1.5
 """The holed box's extra handles (small tunnels by the hole's wall and under the flat faces),
 mean over ``HOLED_BOX_SEEDS``: 0.5 with model 442960, 1.1 with 421168 before it; 1.25 and 2.9
-with the rejected 461568 and 456336 (bench/NOTES.md, session 16). One cloud's count is a
+with the rejected 461568 and 456336 (docs/results.md, *Topology*). One cloud's count is a
 lottery (3 of 8 clouds came out exact with 421168, 6 of 8 with 442960), so the bar is on the
 mean."""
 
@@ -110,7 +110,7 @@ def test_holed_box_extra_handles_stay_few(holed_box, holed_box_meshes):
 
 
 @pytest.mark.xfail(strict=True, reason="small extra handles by the hole's wall and under the flat "
-                   "faces on some clouds of the box (bench/NOTES.md, session 16: Euler 0, -6, "
+                   "faces on some clouds of the box (docs/results.md, Topology: Euler 0, -6, "
                    "-2, 0, 0, 0, 0, 0 for cloud seeds 3..10)")
 def test_holed_box_has_exactly_its_one_handle_on_every_cloud(holed_box, holed_box_meshes):
     for mesh in holed_box_meshes:
@@ -118,7 +118,7 @@ def test_holed_box_has_exactly_its_one_handle_on_every_cloud(holed_box, holed_bo
 
 
 @pytest.mark.xfail(strict=True, reason="the model webs a through hole that is oblique to its "
-                   "cell grids (bench/NOTES.md, session 10): Euler -34 ... -74 in five poses")
+                   "cell grids (docs/results.md, Topology): Euler -34 ... -74 in five poses")
 def test_turned_holed_box_keeps_its_hole(fp32_engine, holed_box):
     """The holed box of the test above, turned off the grid axes: a CAD part as scanned in an
     arbitrary pose. The hole fills with webs (all the area off the truth lies in it), which

@@ -1,5 +1,5 @@
-"""Issue 9's repros against the real app (in-process, no Redis): each failed before the
-hardening and must pass now, and none may answer 500.
+"""Hostile requests against the real app (in-process, no Redis): oversized, malformed, slow,
+stalled and vanishing clients each get their documented answer, and none may answer 500.
 
 Requests that need a slow, stalled or vanishing client are driven through the ASGI interface
 directly (:func:`asgi_request`), on the TestClient's event loop, so the test controls every

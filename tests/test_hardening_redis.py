@@ -1,4 +1,4 @@
-"""Issue 9's Redis repros: wrong entries repair themselves, outage writes reach Redis when it
+"""Redis faults: wrong entries repair themselves, outage writes reach Redis when it
 returns, a DELETE reaches every replica's memory, and replicas sharing Redis encode a cloud
 once. Two in-process apps on one throwaway redis-server stand in for two replicas.
 """

@@ -1,4 +1,4 @@
-"""Meshing (DESIGN §5) with exact signed distances in place of the network: the grid, the voxels
+"""Meshing with exact signed distances in place of the network: the grid, the voxels
 near the points, sign propagation against Points2Surf's own filter, marching cubes, regions."""
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""Issue 9 item 11, a public deployment: optional API keys (401, Bearer or X-API-Key, open
-health checks, /metrics and /docs per setting), clouds owned by the keys that uploaded them,
+"""A public deployment: optional API keys (401, Bearer or X-API-Key, open health checks, /metrics and /docs per setting), clouds owned by the keys that uploaded them,
 CORS origins, and the per-key rate limit (429 + Retry-After)."""
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Thin parts never come back empty: a blade (1 × 0.1 × 0.01) and a rod (radius 0.01, length 1),
-sparsely sampled, mesh to a surface near the truth (model issue, item 6)."""
+sparsely sampled, mesh to a surface near the truth."""
 import numpy as np
 import pytest
 import trimesh
