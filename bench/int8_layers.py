@@ -27,11 +27,12 @@ from surfr.model.artifacts import load_artifacts
 from surfr.model.engine import Engine, session_options
 from surfr.mesh.grid import check_resolution
 from training.organic import FAMILIES
+from training.samples import DEFAULT_TRAIN_MESHES
 from training.scanner import scan
 from training.shapes import list_mesh_files, load_mesh, rotate_and_normalise
 
 CALIBRATION_SEED = 20261215
-TRAIN_CAD = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "train-cad"
+TRAIN_CAD = DEFAULT_TRAIN_MESHES
 
 
 def calibration_meshes(count: int, rng: np.random.Generator) -> list:

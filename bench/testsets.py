@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from training.samples import DATA_ROOT
+
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DATA = PROJECT_ROOT.parent / "shared" / "data"
+DEFAULT_DATA = DATA_ROOT
 RESULTS = PROJECT_ROOT / "bench" / "results"
 
 SETS: tuple[str, ...] = ("famous", "abc")

@@ -15,10 +15,12 @@ import os
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from surfr.cleanup import clean_up
 from surfr.errors import NoSurfaceError
 from surfr.mesh.extract import extract_surface
-from surfr.mesh.grid import check_resolution, lattice_resolution, mesh_levels
+from surfr.mesh.grid import Evaluate, Grid, check_resolution, lattice_resolution, mesh_levels
 from surfr.mesh.level_store import BuiltLevels
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
@@ -84,10 +86,8 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
     # a whole cloud's levels are few (one per resolution family); a region's would pile up
     store = (BuiltLevels(encoding.values, (field.field_id, level, meshing.identity()))
              if use_cache and whole else None)
-    values, _ = coarse_to_fine_grid(levels, encoding.points, relative_to_level(field, level),
-                                    whole, timer, meshing, store)      # sign and sight → refine
-    with timer.stage("marching_cubes"):                                # extract
-        vertices, faces = extract_surface(levels[0], values, encoding.points, whole, meshing)
+    vertices, faces = mesh_field(levels, encoding.points, field, level, whole, timer, meshing,
+                                 store)                 # sign and sight → refine → extract
     field.commit()
     if len(faces) == 0:
         raise NoSurfaceError(
@@ -105,6 +105,18 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=field.voxels,
                 decoder_queries=field.decoded,
                 surface_level=level / encoding.normalisation.scale)
+
+
+def mesh_field(levels: list[Grid], points: np.ndarray, evaluate: Evaluate, level: float,
+               whole: bool, timer: StageTimer, meshing: MeshOptions,
+               store: BuiltLevels | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Sign and sight → refine → extract on any field ``evaluate`` (model frame; e.g. a torch
+    model in validation, an exact SDF in tests): model-frame vertices and faces of its
+    ``level`` set on ``levels`` (finest first), before clean-up."""
+    values, _ = coarse_to_fine_grid(levels, points, relative_to_level(evaluate, level), whole,
+                                    timer, meshing, store)
+    with timer.stage("marching_cubes"):
+        return extract_surface(levels[0], values, points, whole, meshing)
 
 
 def check_mesh_request(encoding: Encoding, resolution: object,

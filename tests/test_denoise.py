@@ -6,6 +6,7 @@ from scipy.spatial import cKDTree
 
 from conftest import sample_cloud, sphere_mesh
 from surfr.prepare import denoise
+from surfr.options import DEFAULT_PREPARE
 from surfr.core.features import Normalisation
 
 RADIUS = 0.5   # the unit-frame sphere's
@@ -53,19 +54,19 @@ def test_the_share_grows_with_the_density_between_the_two_spacings():
     assert shares == sorted(shares) and 0.0 < max(shares[1:3]) and min(shares[1:3]) < 1.0
 
 
-def test_clouds_beyond_the_measured_sizes_are_left_as_they_came(monkeypatch):
+def test_clouds_beyond_the_measured_sizes_are_left_as_they_came():
     cloud = model_frame(sample_cloud(sphere_mesh(), 80000, noise=0.01, seed=10))
-    monkeypatch.setattr(denoise, "PROJECTION_MAX_POINTS", 50000)
-    assert denoise.projection_share(cloud, cKDTree(cloud)) == 0.0
-    np.testing.assert_array_equal(denoise.project_dense_cloud(cloud), cloud)
+    smaller = DEFAULT_PREPARE.replace(projection_max_points=50000)
+    assert denoise.projection_share(cloud, cKDTree(cloud), DEFAULT_PREPARE) > 0.0
+    assert denoise.projection_share(cloud, cKDTree(cloud), smaller) == 0.0
+    np.testing.assert_array_equal(denoise.project_dense_cloud(cloud, smaller), cloud)
 
 
-def test_the_switch_turns_it_off_and_is_named(monkeypatch):
+def test_the_switch_turns_it_off_and_is_named():
     cloud = model_frame(sample_cloud(sphere_mesh(), 80000, noise=0.01, seed=7))
-    on = denoise.rule_id()
-    monkeypatch.setattr(denoise, "PROJECT_DENSE_CLOUDS", False)
-    np.testing.assert_array_equal(denoise.project_dense_cloud(cloud), cloud)
-    assert denoise.rule_id() != on
+    off = DEFAULT_PREPARE.replace(project_dense_clouds=False)
+    np.testing.assert_array_equal(denoise.project_dense_cloud(cloud, off), cloud)
+    assert off.identity() != DEFAULT_PREPARE.identity()
 
 
 def test_upload_order_does_not_change_the_moved_points():
@@ -82,4 +83,4 @@ def test_the_engine_encodes_the_moved_points_and_names_the_rule(engine):
     error = np.abs(radial_error(encoding.points, encoding.normalisation))
     raw = np.abs(np.linalg.norm(cloud, axis=1) - RADIUS)
     assert error.mean() < 0.5 * raw.mean()
-    assert denoise.rule_id() in engine.graphs_id
+    assert DEFAULT_PREPARE.digest() in engine.graphs_id

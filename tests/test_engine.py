@@ -13,7 +13,10 @@ from scipy.spatial.transform import Rotation
 from conftest import REPO, chamfer_distance, largest_component, sample_cloud
 
 from surfr.model import engine as engine_module
-from surfr.mesh import meshing
+from surfr.mesh.sight import hidden_cavities
+from surfr.mesh.level_store import BuiltLevels
+from surfr.mesh.surface_level import surface_level_sample
+from surfr.options import DEFAULT_MESH
 from surfr.model.artifacts import DEFAULT_PRECISION, ModelIntegrityError
 from surfr.model.encoding import Encoding
 from surfr.model.engine import Engine
@@ -44,7 +47,7 @@ def sphere_mesh_32(engine, sphere_encoding):
 
 @pytest.mark.parametrize("shape_name", ["sphere", "torus", "holed_box"])
 def test_synthetic_shapes_reconstruct_watertight_and_close(engine, shape_name, request):
-    """The holed box passes thanks to the line-of-sight rules (``meshing.hidden_cavities``
+    """The holed box passes thanks to the line-of-sight rules (``hidden_cavities``
     fills the decoder's bubbles under its flat faces; CD 0.042 → 0.021 at 64)."""
     shape = request.getfixturevalue(shape_name)
     result = engine.mesh(engine.encode(shape.points), QUALITY_RESOLUTION)
@@ -435,14 +438,14 @@ def fresh_encoding(engine, sphere) -> Encoding:
 
 def test_same_mesh_again_runs_no_decoder_query(engine, fresh_encoding):
     """Again at 64: no decoder query, and no voxel even read from the values but the cloud's
-    surface-level points (the lattice kept the 32 and 64 levels built, ``meshing.BuiltLevels``):
+    surface-level points (the lattice kept the 32 and 64 levels built, ``BuiltLevels``):
     the same bytes. A lattice that went through bytes (Redis) holds the values but no built
     level: it reads them all, the same mesh again."""
     first = engine.mesh(fresh_encoding, 64)
     again = engine.mesh(fresh_encoding, 64)
     assert first.decoder_queries == first.num_queries > 0
     assert again.decoder_queries == 0
-    assert again.num_queries == len(meshing.surface_level_sample(fresh_encoding.points))
+    assert again.num_queries == len(surface_level_sample(fresh_encoding.points, options=DEFAULT_MESH))
     np.testing.assert_array_equal(again.vertices, first.vertices)
     np.testing.assert_array_equal(again.faces, first.faces)
     assert len(fresh_encoding.values) == first.num_queries
@@ -485,7 +488,7 @@ def test_finer_mesh_decodes_only_new_voxels_and_equals_a_cold_one(engine, fresh_
     assert cold.decoder_queries == cold.num_queries
     assert fine.decoder_queries == cold.num_queries - coarse.num_queries > 0
     # and the cloud's surface-level points, whose values the 32 mesh decoded
-    points_asked = len(meshing.surface_level_sample(fresh_encoding.points))
+    points_asked = len(surface_level_sample(fresh_encoding.points, options=DEFAULT_MESH))
     assert fine.num_queries == fine.decoder_queries + points_asked
     np.testing.assert_array_equal(fine.vertices, cold.vertices)
     np.testing.assert_array_equal(fine.faces, cold.faces)

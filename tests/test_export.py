@@ -16,7 +16,7 @@ from export.__main__ import (GRAPH_FILES, OPSET, decoder_feed, example_inputs,  
 from export.card import sha256  # noqa: E402
 from export.wrappers import DecoderGraph, fold_batchnorm  # noqa: E402
 from surfr.core import contract  # noqa: E402
-from surfr.mesh import meshing  # noqa: E402
+from surfr.options import DEFAULT_MESH  # noqa: E402
 from surfr.model.encoding import CellMaxima  # noqa: E402
 from surfr.core.features import cell_ids  # noqa: E402
 from surfr.model.engine import Engine  # noqa: E402
@@ -58,7 +58,6 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     """The engine (chunked encoder graph, per-cell max in numpy, cells graph, decoder graph) on
     the shipped artifacts against PyTorch: max |Δsdf| ≤ 1e-4, no sign flips. The decoder's own
     SDF: without the cloud's surface level, which ``Engine.sdf`` subtracts."""
-    monkeypatch.setattr(meshing, "MESH_SURFACE_LEVEL", False)
     if cloud == "random":
         points, queries, _ = example_inputs(model, 4000, 3000, seed=7)
     else:
@@ -66,8 +65,9 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     engine = Engine(threads=2, precision="fp32")  # the checkpoint's own arithmetic
     encoding = engine.encode(points)
     model_queries = encoding.normalisation.to_model(queries)
-    sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries))
-           * encoding.normalisation.scale)
+    zero_level = DEFAULT_MESH.replace(mesh_surface_level=False)
+    sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries),
+                      meshing=zero_level) * encoding.normalisation.scale)
     ref_sdf, ref_logit = torch_sdf(model, encoding.points, model_queries)
     ref_sdf = contract.served_sdf(ref_sdf, ref_logit)  # the field Engine.sdf answers
     assert np.abs(sdf - ref_sdf).max() <= 1e-4

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from surfr.model.engine import MeshResult
+from surfr.result import Mesh
 from surfr.errors import InputError
 from surfr.io.formats import (CLOUD_FORMATS, MESH_FORMATS, MESH_MEDIA_TYPES, format_from_name,
                              read_cloud, write_mesh)
@@ -102,7 +102,7 @@ def test_every_mesh_format_has_a_media_type():
 @pytest.mark.parametrize("fmt", MESH_FORMATS)
 def test_meshes_are_written_and_read_back(fmt):
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=3.0)
-    result = MeshResult(vertices=sphere.vertices + [1.0, 2.0, 3.0],
+    result = Mesh(vertices=sphere.vertices + [1.0, 2.0, 3.0],
                         faces=sphere.faces.astype(np.int64), timings={})
     loaded = trimesh.load(io.BytesIO(write_mesh(result, fmt)), file_type=fmt, force="mesh")
     loaded.merge_vertices()
@@ -113,7 +113,7 @@ def test_meshes_are_written_and_read_back(fmt):
 
 
 def test_unknown_mesh_format_is_refused():
-    result = MeshResult(np.zeros((3, 3)), np.array([[0, 1, 2]]), {})
+    result = Mesh(np.zeros((3, 3)), np.array([[0, 1, 2]]), {})
     with pytest.raises(InputError):
         write_mesh(result, "fbx")
 

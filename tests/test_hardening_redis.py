@@ -16,6 +16,7 @@ from api_support import RedisServer, npy_bytes, sphere_cloud
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.model.engine import Encoding, graphs_id
+from surfr.options import DEFAULT_PREPARE
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")
@@ -50,7 +51,7 @@ def upload(client: TestClient, cloud: np.ndarray, **headers) -> dict:
 
 
 def redis_key(body: dict) -> str:
-    return f"surfr:encoding:{graphs_id(body['model_version'], body['precision'])}:{body['id']}"
+    return f"surfr:encoding:{graphs_id(body['model_version'], body['precision'], DEFAULT_PREPARE)}:{body['id']}"
 
 
 def tampered(data: bytes, damage: str) -> bytes:

@@ -95,9 +95,10 @@ def test_etag_answers_if_none_match_with_304(client, cloud_id):
 
 def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
     """The same cloud, model and parameters meshed under other rules is another mesh."""
-    from surfr.mesh import meshing
+    from surfr.api import mesh_endpoints
     etag = mesh(client, cloud_id, format="glb").headers["etag"]
-    monkeypatch.setattr(meshing, "MIN_OPEN_DIRECTIONS", meshing.MIN_OPEN_DIRECTIONS + 1)
+    other = mesh_endpoints.SERVED_MESH_OPTIONS.replace(min_open_directions=7)
+    monkeypatch.setattr(mesh_endpoints, "SERVED_MESH_OPTIONS", other)
     changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
                          headers={"If-None-Match": etag})
     assert changed.status_code == 200 and changed.headers["etag"] != etag

@@ -10,7 +10,15 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 from skimage import measure
 
-from surfr.mesh import meshing
+from surfr.mesh.grid import Grid, at_positions, border_mask, check_resolution, cloud_grid, cloud_levels, coarse_offset, grid_neighbours, lattice_grid, region_grid, region_lattice_resolution
+from surfr.mesh.band import VoxelSet, near_voxel_index, near_voxels
+from surfr.mesh.codes import QUANTISED_SHARES, as_model_units, is_below, one_voxel_code, quantise
+from surfr.mesh.signs import fill_by_nearest_front, sign_grid
+from surfr.mesh.refine import CubicFromCoarse, FinestValues, coarse_to_fine_grid, finest_values_kind, unevaluated_ends_of_sign_changes, upsample
+from surfr.mesh.extract import covering_level, crossed_cubes, marching_cubes, point_coverage
+from surfr.mesh.surface_level import surface_level, surface_level_sample
+from surfr.options import DEFAULT_MESH, MeshOptions
+from surfr.pipeline import mesh_field
 from surfr.errors import InputError
 from surfr.core.features import MODEL_EXTENT, Normalisation
 from surfr.model.lattice import CachedEvaluator, ValueLattice
@@ -42,12 +50,12 @@ def model_frame_sdf(unit_sdf, points: np.ndarray):
     return norm, norm.to_model(points), evaluate
 
 
-def analytic_mesh(unit_sdf, points: np.ndarray, resolution: int):
+def analytic_mesh(unit_sdf, points: np.ndarray, resolution: int,
+                  options: MeshOptions = DEFAULT_MESH):
     norm, model_points, evaluate = model_frame_sdf(unit_sdf, points)
-    levels = meshing.cloud_levels(model_points, resolution)
-    vertices, faces, _ = meshing.mesh_near_points(levels, model_points,
-                                                  meshing.at_positions(evaluate), True,
-                                                  StageTimer())
+    levels = cloud_levels(model_points, resolution, options)
+    vertices, faces = mesh_field(levels, model_points, at_positions(evaluate), 0.0, True,
+                                 StageTimer(), options)
     return trimesh.Trimesh(norm.to_input(vertices), faces, process=False), levels[0], norm
 
 
@@ -66,8 +74,8 @@ def points2surf_signs(known: np.ndarray, known_sign: np.ndarray) -> np.ndarray:
         sign[new] = np.sign(total[new])
 
 
-def band(grid: meshing.Grid, model_points: np.ndarray, evaluate):
-    known = meshing.near_voxels(grid, model_points)
+def band(grid: Grid, model_points: np.ndarray, evaluate):
+    known = near_voxels(grid, model_points)
     known_sign = np.zeros(grid.shape, dtype=np.int8)
     known_sign[known] = np.where(evaluate(grid.positions(np.flatnonzero(known))) < 0, -1, 1)
     return known, known_sign
@@ -78,42 +86,42 @@ def test_cloud_grid_has_resolution_voxels_along_largest_side_plus_padding(resolu
     rng = np.random.default_rng(0)
     raw = rng.uniform(-1, 1, (500, 3)) * [0.9, 0.4, 0.2] + 5.0
     points = Normalisation.fit(raw).to_model(raw)
-    grid = meshing.cloud_grid(points, resolution)
+    grid = cloud_grid(points, resolution, options=DEFAULT_MESH)
     assert grid.voxel == pytest.approx(np.ptp(points, axis=0).max() / resolution, rel=1e-6)
     assert grid.voxel == MODEL_EXTENT / resolution
     # On the lattice through the model frame's origin: every sample at an integer × voxel.
     np.testing.assert_allclose(grid.origin / grid.voxel, np.rint(grid.origin / grid.voxel),
                                atol=1e-9)
-    assert grid.shape[0] == resolution + 1 + 2 * meshing.PADDING
+    assert grid.shape[0] == resolution + 1 + 2 * DEFAULT_MESH.padding
     lo = grid.origin
     hi = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
-    assert np.all(lo <= points.min(0) - (meshing.PADDING - 0.01) * grid.voxel)
-    assert np.all(hi >= points.max(0) + (meshing.PADDING - 0.01) * grid.voxel)
-    known = meshing.near_voxels(grid, points)
+    assert np.all(lo <= points.min(0) - (DEFAULT_MESH.padding - 0.01) * grid.voxel)
+    assert np.all(hi >= points.max(0) + (DEFAULT_MESH.padding - 0.01) * grid.voxel)
+    known = near_voxels(grid, points)
     assert not known[[0, -1]].any() and not known[:, [0, -1]].any() and not known[..., [0, -1]].any()
 
 
 @pytest.mark.parametrize("resolution", [31, 513, 0, -64, 64.0, True, "128", None])
 def test_resolution_outside_32_to_512_or_not_an_integer_is_refused(resolution):
     with pytest.raises(InputError, match="resolution"):
-        meshing.check_resolution(resolution)
+        check_resolution(resolution)
 
 
 @pytest.mark.parametrize("resolution", [32, 512, np.int64(100)])
 def test_resolution_limits_are_inclusive(resolution):
-    assert meshing.check_resolution(resolution) == int(resolution)
+    assert check_resolution(resolution) == int(resolution)
 
 
 def test_near_voxels_are_each_points_voxel_dilated_by_a_3_box():
-    grid = meshing.Grid(origin=np.zeros(3), voxel=0.1, shape=(10, 10, 10))
+    grid = Grid(origin=np.zeros(3), voxel=0.1, shape=(10, 10, 10))
     inside = np.array([[0.5, 0.5, 0.5]])
-    known = meshing.near_voxels(grid, inside + 0.04)  # nearest voxel (5, 5, 5)
+    known = near_voxels(grid, inside + 0.04)  # nearest voxel (5, 5, 5)
     assert known.sum() == 27 and known[4:7, 4:7, 4:7].all()
-    corner = meshing.near_voxels(grid, np.array([[0.0, 0.0, 0.0]]))
+    corner = near_voxels(grid, np.array([[0.0, 0.0, 0.0]]))
     assert corner.sum() == 8 and corner[:2, :2, :2].all()
-    just_outside = meshing.near_voxels(grid, np.array([[-0.1, 0.5, 0.5]]))  # voxel -1: rim only
+    just_outside = near_voxels(grid, np.array([[-0.1, 0.5, 0.5]]))  # voxel -1: rim only
     assert just_outside.sum() == 9 and just_outside[0, 4:7, 4:7].all()
-    assert not meshing.near_voxels(grid, np.array([[-0.2, 0.5, 0.5]])).any()
+    assert not near_voxels(grid, np.array([[-0.2, 0.5, 0.5]])).any()
 
 
 @pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
@@ -123,11 +131,11 @@ def test_signs_equal_points2surf_box_filter(make_mesh, unit_sdf, genus):
     (counting the voxels it never assigns as wrong)."""
     points = sample_cloud(make_mesh(), 4000, seed=5)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
-    grid = meshing.cloud_grid(model_points, 48)
+    grid = cloud_grid(model_points, 48, options=DEFAULT_MESH)
     known, known_sign = band(grid, model_points, evaluate)
     reference = points2surf_signs(known, known_sign)
-    values, _ = meshing.sign_grid(grid, model_points, meshing.at_positions(evaluate), True,
-                                  StageTimer())
+    values, _ = sign_grid(grid, model_points, at_positions(evaluate), True,
+                                  StageTimer(), options=DEFAULT_MESH)
     ours = np.where(values < 0, -1, 1)
     truth = np.where(evaluate(grid.positions(np.arange(grid.size))) < 0, -1, 1).reshape(grid.shape)
     assigned = reference != 0
@@ -142,14 +150,14 @@ def test_signs_survive_a_hole_in_the_band():
     The interior must stay inside but for a dent under the hole, where the inside and outside
     fronts meet (connected components of the unknown region would join the interior to the
     outside and turn all of it outside). Lines of sight enter the interior through the hole too;
-    ``meshing.MAX_FAR_CUT`` keeps them from cutting it open (without it this fails)."""
+    ``DEFAULT_MESH.max_far_cut`` keeps them from cutting it open (without it this fails)."""
     mesh = sphere_mesh()
     points = sample_cloud(mesh, 6000, seed=6)
     points = points[points[:, 2] < 0.4]
     norm, model_points, evaluate = model_frame_sdf(sphere_sdf, points)
-    grid = meshing.cloud_grid(model_points, 48)
-    values, _ = meshing.sign_grid(grid, model_points, meshing.at_positions(evaluate), True,
-                                  StageTimer())
+    grid = cloud_grid(model_points, 48, options=DEFAULT_MESH)
+    values, _ = sign_grid(grid, model_points, at_positions(evaluate), True,
+                                  StageTimer(), options=DEFAULT_MESH)
     radius = np.linalg.norm(norm.to_input(grid.positions(np.arange(grid.size))), axis=1)
     inside = values.reshape(-1) < 0
     margin = 1.5 * grid.voxel / norm.scale
@@ -159,7 +167,7 @@ def test_signs_survive_a_hole_in_the_band():
 
 
 def test_without_any_assigned_voxel_everything_is_outside():
-    sign = meshing.fill_by_nearest_front(np.zeros((12, 12, 12), dtype=np.int8))
+    sign = fill_by_nearest_front(np.zeros((12, 12, 12), dtype=np.int8), factor=DEFAULT_MESH.far_field_factor)
     assert (sign == 1).all()
 
 
@@ -167,7 +175,7 @@ def test_far_field_takes_the_sign_of_the_nearest_front():
     sign = np.zeros((40, 10, 10), dtype=np.int8)
     sign[5] = -1
     sign[30] = 1
-    filled = meshing.fill_by_nearest_front(sign)
+    filled = fill_by_nearest_front(sign, factor=DEFAULT_MESH.far_field_factor)
     assert (filled[:16] == -1).all() and (filled[20:] == 1).all()
 
 
@@ -187,8 +195,8 @@ def test_exact_sdf_meshes_watertight_outward_and_close(make_mesh, unit_sdf, genu
 
 
 def test_marching_cubes_without_a_sign_change_is_empty():
-    grid = meshing.Grid(origin=np.zeros(3), voxel=0.1, shape=(5, 5, 5))
-    vertices, faces = meshing.marching_cubes(grid, np.ones(grid.shape, np.float32))
+    grid = Grid(origin=np.zeros(3), voxel=0.1, shape=(5, 5, 5))
+    vertices, faces = marching_cubes(grid, np.ones(grid.shape, np.float32), level=0.0, options=DEFAULT_MESH)
     assert vertices.shape == (0, 3) and faces.shape == (0, 3) and faces.dtype == np.int64
 
 
@@ -196,10 +204,10 @@ def test_region_grid_stays_inside_the_region():
     rng = np.random.default_rng(1)
     points = rng.uniform(-0.9, 0.9, (2000, 3))
     lo, hi = np.array([-0.5, -0.2, 0.0]), np.array([0.3, 0.4, 0.2])
-    grid = meshing.region_grid(points, lo, hi, 40)
+    grid = region_grid(points, lo, hi, 40, options=DEFAULT_MESH)
     # Snapped to the cloud's lattice for 40: 40 · 2^k voxels over the model extent, the member
     # nearest to 40 voxels along the region's largest side (0.8), here 80.
-    assert meshing.region_lattice_resolution(0.8, 40) == 80
+    assert region_lattice_resolution(0.8, 40) == 80
     assert grid.voxel == pytest.approx(MODEL_EXTENT / 80)
     assert 0.8 / 40 / np.sqrt(2) <= grid.voxel <= 0.8 / 40 * np.sqrt(2)
     top = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
@@ -209,21 +217,21 @@ def test_region_grid_stays_inside_the_region():
 def test_region_is_clipped_to_the_cloud():
     rng = np.random.default_rng(1)
     points = rng.uniform(-0.9, 0.9, (2000, 3))
-    grid = meshing.region_grid(points, np.array([0.0, 0.0, 0.0]), np.array([50.0, 50.0, 50.0]), 40)
+    grid = region_grid(points, np.array([0.0, 0.0, 0.0]), np.array([50.0, 50.0, 50.0]), 40, options=DEFAULT_MESH)
     top = grid.origin + (np.array(grid.shape) - 1) * grid.voxel
-    assert np.all(top <= 0.9 + meshing.REGION_MARGIN * 1.8 + 1e-6)
-    clipped = 0.9 + meshing.REGION_MARGIN * np.ptp(points, axis=0).max()
+    assert np.all(top <= 0.9 + DEFAULT_MESH.region_margin * 1.8 + 1e-6)
+    clipped = 0.9 + DEFAULT_MESH.region_margin * np.ptp(points, axis=0).max()
     assert grid.voxel == pytest.approx(
-        MODEL_EXTENT / meshing.region_lattice_resolution(clipped, 40))
+        MODEL_EXTENT / region_lattice_resolution(clipped, 40))
 
 
 def test_region_outside_the_cloud_or_without_points_is_refused():
     points = np.random.default_rng(2).uniform(-0.9, 0.9, (500, 3))
     points = points[np.linalg.norm(points, axis=1) > 0.3]
     with pytest.raises(InputError, match="outside"):
-        meshing.region_grid(points, np.array([2.0, 2.0, 2.0]), np.array([3.0, 3.0, 3.0]), 32)
+        region_grid(points, np.array([2.0, 2.0, 2.0]), np.array([3.0, 3.0, 3.0]), 32, options=DEFAULT_MESH)
     with pytest.raises(InputError, match="none of the cloud's points"):
-        meshing.region_grid(points, np.full(3, -0.1), np.full(3, 0.1), 32)
+        region_grid(points, np.full(3, -0.1), np.full(3, 0.1), 32, options=DEFAULT_MESH)
 
 
 @pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
@@ -234,34 +242,34 @@ def test_coarse_to_fine_gives_the_band_signs_with_fewer_queries(make_mesh, unit_
     every edge marching cubes puts a vertex on within the band."""
     points = sample_cloud(make_mesh(), 8000, seed=8)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
-    levels = meshing.cloud_levels(model_points, 96)
+    levels = cloud_levels(model_points, 96, options=DEFAULT_MESH)
     grid = levels[0]
-    band_values, band_evaluated = meshing.sign_grid(grid, model_points,
-                                                    meshing.at_positions(evaluate), True,
-                                                    StageTimer())
-    values, evaluated = meshing.coarse_to_fine_grid(levels, model_points,
-                                                    meshing.at_positions(evaluate), True,
-                                                    StageTimer())
+    band_values, band_evaluated = sign_grid(grid, model_points,
+                                                    at_positions(evaluate), True,
+                                                    StageTimer(), options=DEFAULT_MESH)
+    values, evaluated = coarse_to_fine_grid(levels, model_points,
+                                                    at_positions(evaluate), True,
+                                                    StageTimer(), options=DEFAULT_MESH)
     truth = (evaluate(grid.positions(np.arange(grid.size))) < 0).reshape(grid.shape)
     assert np.mean((values < 0) == (band_values < 0)) > 0.9995
     assert np.sum((values < 0) != truth) <= np.sum((band_values < 0) != truth)
     assert evaluated.sum() < 0.55 * band_evaluated.sum()
-    guessed = meshing.unevaluated_ends_of_sign_changes(values, evaluated.dense())
-    assert not (guessed & meshing.near_voxels(grid, model_points, meshing.FINE_REACH)).any()
+    guessed = unevaluated_ends_of_sign_changes(values, evaluated.dense())
+    assert not (guessed & near_voxels(grid, model_points, DEFAULT_MESH.fine_reach)).any()
 
 
 @pytest.mark.parametrize("first", [(0, 0, 0), (3, -5, 1)])
 def test_upsample_interpolates_linear_fields_exactly(first):
     """Fine voxel 0 on a coarse sample (even lattice index) or between two (odd)."""
-    fine = meshing.lattice_grid(64, 1, np.array(first), np.array(first) + [8, 6, 10])
-    coarse = meshing.lattice_grid(64, 2, np.array(first) // 2, -(-(np.array(first) + [8, 6, 10]) // 2))
+    fine = lattice_grid(64, 1, np.array(first), np.array(first) + [8, 6, 10])
+    coarse = lattice_grid(64, 2, np.array(first) // 2, -(-(np.array(first) + [8, 6, 10]) // 2))
 
     def plane(grid):
         return (grid.positions(np.arange(grid.size)) @ [1.0, -2.0, 0.5]).reshape(grid.shape)
 
-    offset = meshing.coarse_offset(fine, coarse)
+    offset = coarse_offset(fine, coarse)
     assert list(offset) == [f % 2 for f in first]
-    np.testing.assert_allclose(meshing.upsample(plane(coarse), offset, fine.shape), plane(fine),
+    np.testing.assert_allclose(upsample(plane(coarse), offset, fine.shape), plane(fine),
                                atol=1e-5)
 
 
@@ -272,7 +280,7 @@ def test_exact_sdf_meshes_coarse_to_fine_watertight_and_close(make_mesh, unit_sd
     mesh = make_mesh()
     points = sample_cloud(mesh, 8000, seed=7)
     result, grid, norm = analytic_mesh(unit_sdf, points, 128)
-    assert max(grid.shape) >= meshing.COARSE_TO_FINE_SAMPLES
+    assert max(grid.shape) >= DEFAULT_MESH.coarse_to_fine_samples
     assert result.is_watertight
     assert result.euler_number == 2 - 2 * genus
     assert result.volume == pytest.approx(mesh.volume, rel=0.01)
@@ -282,7 +290,7 @@ def test_exact_sdf_meshes_coarse_to_fine_watertight_and_close(make_mesh, unit_sd
 
 # ------------------------------------------------------------------ the lattice shared by meshes
 
-def on_lattice_of(grid: meshing.Grid, other: meshing.Grid) -> bool:
+def on_lattice_of(grid: Grid, other: Grid) -> bool:
     """Whether every sample of ``grid`` is a lattice point of ``other``'s lattice."""
     return (grid.family == other.family and grid.step % other.step == 0
             and bool(np.all((np.asarray(grid.start) - other.start) % other.step == 0)))
@@ -294,7 +302,7 @@ def test_coarse_levels_of_2n_are_the_grids_of_n():
     2N's."""
     points = Normalisation.fit(sample_cloud(torus_mesh(), 3000, seed=3)).to_model(
         sample_cloud(torus_mesh(), 3000, seed=3))
-    fine, coarse = meshing.cloud_levels(points, 256), meshing.cloud_levels(points, 128)
+    fine, coarse = cloud_levels(points, 256, options=DEFAULT_MESH), cloud_levels(points, 128, options=DEFAULT_MESH)
     def identity(grid):
         return grid.family, grid.start, grid.step, grid.shape
 
@@ -313,13 +321,13 @@ def test_coarse_levels_of_2n_are_the_grids_of_n():
 def test_a_region_snaps_to_the_clouds_lattice():
     raw = sample_cloud(sphere_mesh(), 3000, seed=4)
     points = Normalisation.fit(raw).to_model(raw)
-    whole = meshing.cloud_grid(points, 128)
+    whole = cloud_grid(points, 128, options=DEFAULT_MESH)
     # Half the cloud's extent at 64: the lattice of 128, the whole cloud's voxels inside it.
-    region = meshing.region_grid(points, np.full(3, -0.9), np.zeros(3), 64)
+    region = region_grid(points, np.full(3, -0.9), np.zeros(3), 64, options=DEFAULT_MESH)
     assert region.voxel == whole.voxel and on_lattice_of(region, whole)
-    inside = meshing.region_grid(points, np.array([-0.2, -0.2, 0.1]), np.array([0.7, 0.7, 1.0]),
-                                 128)
-    finer = meshing.cloud_grid(points, 256)
+    inside = region_grid(points, np.array([-0.2, -0.2, 0.1]), np.array([0.7, 0.7, 1.0]),
+                                 128, options=DEFAULT_MESH)
+    finer = cloud_grid(points, 256, options=DEFAULT_MESH)
     assert inside.voxel == finer.voxel and on_lattice_of(inside, finer)
 
 
@@ -334,25 +342,25 @@ def test_cached_values_skip_the_decoder_and_give_the_same_mesh(make_mesh, unit_s
 
     def mesh(resolution, cached=True):
         evaluator = CachedEvaluator(values if cached else None, "exact", evaluate)
-        result = meshing.mesh_near_points(meshing.cloud_levels(model_points, resolution),
-                                          model_points, evaluator, True, StageTimer())
+        result = mesh_field(cloud_levels(model_points, resolution, options=DEFAULT_MESH),
+                            model_points, evaluator, 0.0, True, StageTimer(), DEFAULT_MESH)
         evaluator.commit()
         return result, evaluator
 
-    (v64, f64, _), first = mesh(64)
+    (v64, f64), first = mesh(64)
     assert first.decoded == first.voxels > 0 and len(values) == first.decoded
-    (v64b, f64b, _), again = mesh(64)
+    (v64b, f64b), again = mesh(64)
     assert again.decoded == 0 and again.voxels == first.voxels
     np.testing.assert_array_equal(v64b, v64)
     np.testing.assert_array_equal(f64b, f64)
-    (v128, f128, _), finer = mesh(128)
-    (v128_cold, f128_cold, _), cold = mesh(128, cached=False)
+    (v128, f128), finer = mesh(128)
+    (v128_cold, f128_cold), cold = mesh(128, cached=False)
     assert finer.voxels == cold.voxels
     assert finer.decoded == cold.decoded - first.voxels  # every value of 64 reused
     np.testing.assert_array_equal(v128, v128_cold)
     np.testing.assert_array_equal(f128, f128_cold)
-    (v256, f256, _), finest = mesh(256)
-    (v256_cold, f256_cold, _), cold = mesh(256, cached=False)
+    (v256, f256), finest = mesh(256)
+    (v256_cold, f256_cold), cold = mesh(256, cached=False)
     assert finest.voxels == cold.voxels == finer.voxels and finest.decoded == 0
     assert len(f256) > 3 * len(f128)                     # a finer mesh all the same
     np.testing.assert_array_equal(v256, v256_cold)
@@ -375,7 +383,7 @@ def test_finest_level_interpolation_is_exact_for_cubic_fields(offset):
     flat = np.arange(int(np.prod(fine_shape)))
     fine = np.stack(np.unravel_index(flat, fine_shape), axis=1) + offset
     inner = np.all((fine >= 2) & (fine <= 2 * (np.array(coarse_shape) - 1) - 3), axis=1)
-    sdf = meshing.CubicFromCoarse(coarse.astype(np.float32), np.float32(0.1), offset)(
+    sdf = CubicFromCoarse(coarse.astype(np.float32), np.float32(0.1), offset, quantised_range=DEFAULT_MESH.quantised_range)(
         fine_shape, flat[inner])
     np.testing.assert_allclose(sdf, field(fine[inner] / 2.0), rtol=1e-4, atol=1e-4)
     on_samples = inner & np.all(fine % 2 == 0, axis=1)
@@ -388,12 +396,12 @@ def test_each_level_finds_its_values_by_the_resolution_below_it():
     level, so a level is the same alone and inside a finer mesh."""
     raw = sample_cloud(sphere_mesh(), 2000, seed=2)
     points = Normalisation.fit(raw).to_model(raw)
-    kinds = {resolution: meshing.finest_values_kind(meshing.cloud_levels(points, resolution))
+    kinds = {resolution: finest_values_kind(cloud_levels(points, resolution, options=DEFAULT_MESH), options=DEFAULT_MESH)
              for resolution in (32, 64, 128, 256, 512)}
     assert kinds == {32: "decoded", 64: "decoded", 128: "partly", 256: "interpolated",
                      512: "interpolated"}
-    levels_512 = meshing.cloud_levels(points, 512)
-    assert [meshing.finest_values_kind(levels_512[i:]) for i in range(len(levels_512))] == [
+    levels_512 = cloud_levels(points, 512, options=DEFAULT_MESH)
+    assert [finest_values_kind(levels_512[i:], options=DEFAULT_MESH) for i in range(len(levels_512))] == [
         "interpolated", "interpolated", "partly", "decoded", "decoded"]
 
 
@@ -404,7 +412,7 @@ def test_a_partly_interpolated_level_decodes_near_the_surface_and_after_the_firs
     offset = np.zeros(3, dtype=np.int64)
     # a plane through the grid in coarse units, in model units of a coarse voxel 2 * voxel
     coarse = ((np.indices(coarse_shape)[0] - 3.04) * 2 * voxel).astype(np.float32)
-    grid = meshing.Grid(origin=np.zeros(3), voxel=float(voxel), shape=fine_shape)
+    grid = Grid(origin=np.zeros(3), voxel=float(voxel), shape=fine_shape)
     fine_x = np.indices(fine_shape)[0].reshape(-1)
     flat = np.flatnonzero((fine_x >= 2) & (fine_x <= 13))  # the cubic's taps inside the grid
 
@@ -415,21 +423,21 @@ def test_a_partly_interpolated_level_decodes_near_the_surface_and_after_the_firs
         return ((fine_x[index] / 2.0 - 3.04) * 2 * voxel + 0.05 * voxel).astype(np.float32)
 
     cubic = (fine_x[flat] / 2.0 - 3.04) * 2 * voxel
-    near = np.abs(cubic) < meshing.DECODED_NEAR_SURFACE * voxel
+    near = np.abs(cubic) < DEFAULT_MESH.decoded_near_surface * voxel
     assert 0 < near.sum() < len(flat)
     for kind, first, later in (("partly", np.where(near, cubic + 0.05 * voxel, cubic),
                                 cubic + 0.05 * voxel),
                                ("interpolated", cubic, cubic),
                                ("decoded", cubic + 0.05 * voxel, cubic + 0.05 * voxel)):
         asked.clear()
-        values = meshing.FinestValues(kind, grid, decoder, coarse, 2 * voxel, offset,
-                                      StageTimer())
+        values = FinestValues(kind, grid, decoder, coarse, 2 * voxel, offset,
+                                      StageTimer(), options=DEFAULT_MESH)
         np.testing.assert_allclose(values(flat, 0), first, atol=1e-5)
         np.testing.assert_allclose(values(flat, 1), later, atol=1e-5)
         assert sum(asked) == {"partly": near.sum() + len(flat), "interpolated": 0,
                               "decoded": 2 * len(flat)}[kind]
     with pytest.raises(ValueError, match="one of"):
-        meshing.FinestValues("guessed", grid, decoder, coarse, 2 * voxel, offset, StageTimer())
+        FinestValues("guessed", grid, decoder, coarse, 2 * voxel, offset, StageTimer(), options=DEFAULT_MESH)
 
 
 @pytest.mark.parametrize("make_mesh, unit_sdf, genus", SHAPES)
@@ -442,16 +450,16 @@ def test_a_partly_interpolated_128_is_the_decoded_mesh_with_fewer_queries(
     partly, grid, norm = analytic_mesh(unit_sdf, points, 128)
     _, model_points, evaluate = model_frame_sdf(unit_sdf, points)
 
-    def queries():
+    def queries(options):
         evaluator = CachedEvaluator(None, "exact", evaluate)
-        meshing.mesh_near_points(meshing.cloud_levels(model_points, 128), model_points,
-                                 evaluator, True, StageTimer())
+        mesh_field(cloud_levels(model_points, 128, options), model_points, evaluator, 0.0, True,
+                   StageTimer(), options)
         return evaluator.decoded
 
-    asked_partly = queries()
-    monkeypatch.setattr(meshing, "PARTLY_INTERPOLATED_FROM", 128)  # 128 decoded in full
-    decoded, _, _ = analytic_mesh(unit_sdf, points, 128)
-    asked_decoded = queries()
+    asked_partly = queries(DEFAULT_MESH)
+    decoded_in_full = DEFAULT_MESH.replace(partly_interpolated_from=128)  # 128 decoded in full
+    decoded, _, _ = analytic_mesh(unit_sdf, points, 128, decoded_in_full)
+    asked_decoded = queries(decoded_in_full)
     assert asked_partly < 0.7 * asked_decoded
     assert partly.is_watertight and decoded.is_watertight
     assert partly.euler_number == decoded.euler_number == 2 - 2 * genus
@@ -464,7 +472,7 @@ def test_a_partly_interpolated_128_is_the_decoded_mesh_with_fewer_queries(
 
 def test_voxel_set_holds_what_a_boolean_grid_does():
     mask = np.random.default_rng(3).random((7, 5, 9)) < 0.3
-    voxels = meshing.VoxelSet.from_dense(mask)
+    voxels = VoxelSet.from_dense(mask)
     np.testing.assert_array_equal(voxels.dense(), mask)
     flat = np.array([0, 17, 314, mask.size - 1])
     np.testing.assert_array_equal(voxels.contains(flat), mask.reshape(-1)[flat])
@@ -473,19 +481,19 @@ def test_voxel_set_holds_what_a_boolean_grid_does():
     np.testing.assert_array_equal(voxels.dense(), mask)
     assert voxels.sum() == mask.sum()
     np.testing.assert_array_equal(voxels.indices(), np.flatnonzero(mask))
-    assert meshing.VoxelSet((2, 3, 4)).indices().size == 0
+    assert VoxelSet((2, 3, 4)).indices().size == 0
 
 
 @pytest.mark.parametrize("skip_border", [False, True])
 @pytest.mark.parametrize("reach", [1, 2])
 def test_near_voxel_index_is_the_band_of_near_voxels(skip_border, reach):
     """The sorted flat indices equal the boolean band, with points outside the grid too."""
-    grid = meshing.Grid(origin=np.zeros(3), voxel=0.1, shape=(12, 9, 15))
+    grid = Grid(origin=np.zeros(3), voxel=0.1, shape=(12, 9, 15))
     points = np.random.default_rng(4).uniform(-0.3, 1.6, (300, 3))
-    band = meshing.near_voxels(grid, points, reach=reach)
+    band = near_voxels(grid, points, reach=reach)
     if skip_border:
-        band &= ~meshing.border_mask(grid.shape)
-    index = meshing.near_voxel_index(grid, points, reach=reach, skip_border=skip_border)
+        band &= ~border_mask(grid.shape)
+    index = near_voxel_index(grid, points, reach=reach, skip_border=skip_border)
     np.testing.assert_array_equal(index, np.flatnonzero(band))
     assert 0 < len(index) < grid.size
 
@@ -494,28 +502,28 @@ def test_quantised_values_keep_their_sign_and_are_finest_at_the_surface():
     voxel = 0.02
     sdf = np.array([-1e-9, 0.0, 1e-9, -0.5, 0.5, 0.013, -0.013, 0.039, -0.2, 1.0, -1.9],
                    np.float32) * voxel
-    steps = meshing.quantise(sdf, voxel)
+    steps = quantise(sdf, voxel, quantised_range=DEFAULT_MESH.quantised_range)
     assert steps.dtype == np.int8 and not (steps == 0).any()
     np.testing.assert_array_equal(steps < 0, sdf < 0)
-    error = np.abs(meshing.as_model_units(steps, voxel) - sdf) / voxel
+    error = np.abs(as_model_units(steps, voxel, quantised_range=DEFAULT_MESH.quantised_range) - sdf) / voxel
     near = np.abs(sdf) <= 0.05 * voxel
     assert error[near].max() < 0.004 and error.max() < 1 / 60
-    assert meshing.quantise(np.array([5 * voxel]), voxel)[0] == 127
-    assert meshing.as_model_units(np.array([meshing.ONE_VOXEL], np.int8), voxel)[0] == \
+    assert quantise(np.array([5 * voxel]), voxel, quantised_range=DEFAULT_MESH.quantised_range)[0] == 127
+    assert as_model_units(np.array([one_voxel_code(DEFAULT_MESH.quantised_range)], np.int8), voxel, quantised_range=DEFAULT_MESH.quantised_range)[0] == \
         pytest.approx(voxel, rel=0.01)
 
 
 def test_blockwise_marching_cubes_is_one_mesh_like_a_single_call():
     """A sphere on a grid of 3 x 2 x 3 blocks: the same vertices and faces as scikit-image on
     the whole grid, closed across the block seams, for float32 and int8 values."""
-    n = 2 * meshing.MARCHING_BLOCK + 10
-    grid = meshing.Grid(origin=np.zeros(3), voxel=1.0, shape=(n, meshing.MARCHING_BLOCK + 20, n))
+    n = 2 * DEFAULT_MESH.marching_block + 10
+    grid = Grid(origin=np.zeros(3), voxel=1.0, shape=(n, DEFAULT_MESH.marching_block + 20, n))
     ijk = np.stack(np.meshgrid(*[np.arange(k) for k in grid.shape], indexing="ij"), -1)
     centre = np.array(grid.shape) / 2 - 0.3
     sdf = (np.linalg.norm(ijk - centre, axis=-1) - 0.4 * min(grid.shape)).astype(np.float32)
     reference, reference_faces, _, _ = measure.marching_cubes(sdf, 0.0, allow_degenerate=False)
-    for values in (sdf, meshing.quantise(sdf, grid.voxel)):
-        vertices, faces = meshing.marching_cubes(grid, values)
+    for values in (sdf, quantise(sdf, grid.voxel, quantised_range=DEFAULT_MESH.quantised_range)):
+        vertices, faces = marching_cubes(grid, values, level=0.0, options=DEFAULT_MESH)
         mesh = trimesh.Trimesh(vertices, faces, process=False)
         assert mesh.is_watertight and mesh.volume > 0
         assert len(vertices) == len(reference) and len(faces) == len(reference_faces)
@@ -527,7 +535,7 @@ def test_meshing_takes_a_level_that_covers_the_points_when_zero_misses_them():
     """A rod whose decoded SDF stays slightly positive along its axis (as the model's did on a
     2500-point rod): the zero level is a small bubble, the one-voxel level the whole rod. A
     sphere keeps level 0."""
-    grid = meshing.Grid(origin=np.full(3, -0.6), voxel=0.02, shape=(61, 61, 61))
+    grid = Grid(origin=np.full(3, -0.6), voxel=0.02, shape=(61, 61, 61))
     positions = grid.positions(np.arange(grid.size))
     radial = np.linalg.norm(positions[:, 1:], axis=1)
     rod = (np.abs(radial - 0.005) + 0.004 + 0.01 * (np.abs(positions[:, 0]) > 0.05)
@@ -535,17 +543,17 @@ def test_meshing_takes_a_level_that_covers_the_points_when_zero_misses_them():
     rod -= 0.0045 * (np.abs(positions[:, 0]) < 0.02).reshape(grid.shape)   # one small inside spot
     axis = np.linspace(-0.45, 0.45, 400)
     points = np.stack([axis, 0.005 * np.cos(40 * axis), 0.005 * np.sin(40 * axis)], 1)
-    assert meshing.point_coverage(grid, rod, points, 0.0) < 0.2
-    level = meshing.covering_level(grid, rod, points)
-    assert level in meshing.COVERAGE_LEVELS
-    vertices, faces = meshing.marching_cubes(grid, rod, level=level * grid.voxel)
+    assert point_coverage(grid, rod, points, 0.0, options=DEFAULT_MESH) < 0.2
+    level = covering_level(grid, rod, points, options=DEFAULT_MESH)
+    assert level in DEFAULT_MESH.coverage_levels
+    vertices, faces = marching_cubes(grid, rod, level=level * grid.voxel, options=DEFAULT_MESH)
     assert np.ptp(vertices[:, 0]) > 0.85 and np.abs(vertices[:, 1:]).max() < 0.05
 
     sphere = (np.linalg.norm(positions, axis=1) - 0.4).reshape(grid.shape).astype(np.float32)
     directions = np.random.default_rng(0).normal(size=(500, 3))
     on_sphere = 0.4 * directions / np.linalg.norm(directions, axis=1, keepdims=True)
-    assert meshing.point_coverage(grid, sphere, on_sphere, 0.0) == 1.0
-    assert meshing.covering_level(grid, sphere, on_sphere) == 0.0
+    assert point_coverage(grid, sphere, on_sphere, 0.0, options=DEFAULT_MESH) == 1.0
+    assert covering_level(grid, sphere, on_sphere, options=DEFAULT_MESH) == 0.0
 
 
 @pytest.mark.parametrize("level_voxels", [0.0, 0.5, 1.0, -0.7, 2.5])
@@ -553,10 +561,10 @@ def test_is_below_on_int8_codes_agrees_with_their_model_units(level_voxels):
     voxel = 0.014
     codes = np.arange(-128, 128).astype(np.int8)
     level = np.float32(level_voxels * voxel)
-    np.testing.assert_array_equal(meshing.is_below(codes, level, voxel),
-                                  meshing.as_model_units(codes, voxel) < level)
-    floats = meshing.as_model_units(codes, voxel)
-    np.testing.assert_array_equal(meshing.is_below(floats, level, voxel), floats < level)
+    np.testing.assert_array_equal(is_below(codes, level, voxel, quantised_range=DEFAULT_MESH.quantised_range),
+                                  as_model_units(codes, voxel, quantised_range=DEFAULT_MESH.quantised_range) < level)
+    floats = as_model_units(codes, voxel, quantised_range=DEFAULT_MESH.quantised_range)
+    np.testing.assert_array_equal(is_below(floats, level, voxel, quantised_range=DEFAULT_MESH.quantised_range), floats < level)
 
 
 def test_grid_neighbours_are_the_six_face_neighbours_inside_the_grid():
@@ -572,7 +580,7 @@ def test_grid_neighbours_are_the_six_face_neighbours_inside_the_grid():
                 if 0 <= n[axis] < shape[axis]:
                     expected[v].add(int(np.ravel_multi_index(tuple(n), shape)))
     found = {v: set() for v in index}
-    for ok, flat in meshing.grid_neighbours(index, shape):
+    for ok, flat in grid_neighbours(index, shape):
         for v, n in zip(index[ok], flat):
             found[v].add(int(n))
     assert found == expected
@@ -580,11 +588,11 @@ def test_grid_neighbours_are_the_six_face_neighbours_inside_the_grid():
 
 def test_int8_codes_map_to_model_units_through_their_steps():
     codes = np.arange(-128, 128, dtype=np.int8).reshape(4, 8, 8)[:, 1:6, ::2]  # a strided view
-    units = meshing.as_model_units(codes, 0.25)
+    units = as_model_units(codes, 0.25, quantised_range=DEFAULT_MESH.quantised_range)
     assert units.dtype == np.float32 and units.shape == codes.shape
     np.testing.assert_array_equal(
-        units, meshing.QUANTISED_SHARES[codes.astype(np.int16) + 128] * np.float32(
-            meshing.QUANTISED_RANGE * 0.25))
+        units, QUANTISED_SHARES[codes.astype(np.int16) + 128] * np.float32(
+            DEFAULT_MESH.quantised_range * 0.25))
 
 
 def test_surface_level_takes_back_a_decoder_that_grows_the_shape():
@@ -595,29 +603,28 @@ def test_surface_level_takes_back_a_decoder_that_grows_the_shape():
     points = sample_cloud(sphere_mesh(), 6000, seed=4)
     grown = lambda x: sphere_sdf(x) - 0.01  # noqa: E731
     norm, model_points, evaluate = model_frame_sdf(grown, points)
-    sample = meshing.surface_level_sample(model_points)
-    assert len(sample) == meshing.SURFACE_LEVEL_POINTS and len(np.unique(sample)) == len(sample)
+    sample = surface_level_sample(model_points, options=DEFAULT_MESH)
+    assert len(sample) == DEFAULT_MESH.surface_level_points and len(np.unique(sample)) == len(sample)
     shuffle = np.random.default_rng(0).permutation(len(model_points))
     np.testing.assert_array_equal(  # the same points, in the same order, whatever the upload's
-        model_points[shuffle][meshing.surface_level_sample(model_points[shuffle])],
+        model_points[shuffle][surface_level_sample(model_points[shuffle], options=DEFAULT_MESH)],
         model_points[sample])
-    level = meshing.surface_level(evaluate(model_points[sample]))
+    level = surface_level(evaluate(model_points[sample]), options=DEFAULT_MESH)
     assert level == pytest.approx(-0.01 * norm.scale, rel=0.02)
-    levels = meshing.cloud_levels(model_points, 128)
+    levels = cloud_levels(model_points, 128, options=DEFAULT_MESH)
     radii = {}
     for name, at in (("zero", 0.0), ("surface", level)):
-        vertices, faces, _ = meshing.mesh_near_points(levels, model_points,
-                                                      meshing.at_positions(evaluate), True,
-                                                      StageTimer(), level=at)
+        vertices, faces = mesh_field(levels, model_points, at_positions(evaluate), at, True,
+                                     StageTimer(), DEFAULT_MESH)
         radii[name] = np.linalg.norm(norm.to_input(vertices), axis=1)
     assert abs(np.median(radii["zero"]) - (RADIUS + 0.01)) < 0.002
     assert abs(np.median(radii["surface"]) - RADIUS) < 0.002
     _, _, exact = model_frame_sdf(sphere_sdf, points)
-    assert abs(meshing.surface_level(exact(model_points[sample]))) < 1e-3 * norm.scale
-    assert meshing.surface_level(np.full(10, -1.0)) == -meshing.MAX_SURFACE_LEVEL
-    assert meshing.surface_level(np.array([])) == 0.0
+    assert abs(surface_level(exact(model_points[sample]), options=DEFAULT_MESH)) < 1e-3 * norm.scale
+    assert surface_level(np.full(10, -1.0), options=DEFAULT_MESH) == -DEFAULT_MESH.max_surface_level
+    assert surface_level(np.array([]), options=DEFAULT_MESH) == 0.0
     few = model_points[:5]
-    np.testing.assert_array_equal(np.sort(meshing.surface_level_sample(few)), np.arange(5))
+    np.testing.assert_array_equal(np.sort(surface_level_sample(few, options=DEFAULT_MESH)), np.arange(5))
 
 
 def test_points_values_are_cached_per_cloud():
@@ -626,7 +633,7 @@ def test_points_values_are_cached_per_cloud():
     points = sample_cloud(sphere_mesh(), 3000, seed=5)
     _, model_points, evaluate = model_frame_sdf(sphere_sdf, points)
     values = ValueLattice()
-    sample = meshing.surface_level_sample(model_points)
+    sample = surface_level_sample(model_points, options=DEFAULT_MESH)
     first = CachedEvaluator(values, "exact", evaluate)
     read = first.at_points(sample, model_points[sample])
     assert first.decoded == len(sample)
@@ -643,7 +650,7 @@ def test_marching_cubes_skips_only_cubes_without_a_sign_change():
     the unmasked triangles."""
     rng = np.random.default_rng(4)
     field = ndimage.gaussian_filter(rng.normal(size=(23, 19, 17)).astype(np.float32), 2.0)
-    mask = meshing.crossed_cubes(field)
+    mask = crossed_cubes(field)
     below = field < 0
     corners = np.stack([below[a:a + 22, b:b + 18, c:c + 16]
                         for a in (0, 1) for b in (0, 1) for c in (0, 1)])

@@ -8,6 +8,7 @@ import trimesh
 
 from conftest import holed_box_mesh, sample_cloud, sphere_mesh, unit_frame
 from surfr.prepare import outliers
+from surfr.options import DEFAULT_PREPARE
 from surfr.model.encoding import Encoding
 from surfr.errors import InputError
 
@@ -80,11 +81,12 @@ def test_within_agrees_with_a_plain_distance_check(monkeypatch, cube_table):
     np.testing.assert_array_equal(outliers.within(points, near, reach), distance <= reach)
 
 
-def test_the_rule_can_be_switched_off(monkeypatch):
+def test_the_rule_can_be_switched_off():
     cloud = np.vstack([sample_cloud(sphere_mesh(), 3000, seed=14), strays(5, seed=15)])
-    monkeypatch.setattr(outliers, "REMOVE_OUTLIERS", False)
-    assert not outliers.find_outliers(cloud).any()
-    assert outliers.rule_id() == "all-points"
+    off = DEFAULT_PREPARE.replace(remove_outliers=False)
+    assert outliers.find_outliers(cloud, DEFAULT_PREPARE).sum() == 5
+    assert not outliers.find_outliers(cloud, off).any()
+    assert off.identity() != DEFAULT_PREPARE.identity()
 
 
 def test_the_encoding_is_fitted_to_the_body_and_counts_the_strays(engine):

@@ -9,7 +9,8 @@ from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.cli import main as cli_main
 from surfr.errors import InputError
-from surfr.cleanup import PostProcess, drop_small_components
+from surfr.cleanup import clean_up, drop_small_components
+from surfr.options import CleanupOptions
 from tests.api_support import ply_bytes, sphere_cloud
 from tests.conftest import chamfer_distance
 
@@ -34,7 +35,7 @@ def test_tiny_components_are_dropped_and_the_shape_kept():
 def test_smoothing_operator_is_trimesh_equal_weight_laplacian():
     """On a closed mesh our lean operator smooths exactly as trimesh's own."""
     vertices, faces, big_faces = noisy_sphere_with_bubble()
-    ours, _ = PostProcess(min_component_share=0.0).apply(vertices, faces)
+    ours, _ = clean_up(vertices, faces, 128, CleanupOptions(min_component_share=0.0))
     theirs = trimesh.Trimesh(vertices, faces, process=False)
     trimesh.smoothing.filter_taubin(theirs, lamb=0.5, nu=0.53, iterations=10)
     np.testing.assert_allclose(ours, theirs.vertices, atol=1e-9)
@@ -43,7 +44,7 @@ def test_smoothing_operator_is_trimesh_equal_weight_laplacian():
 
 def test_taubin_smoothing_removes_noise_without_shrinking():
     vertices, faces, big_faces = noisy_sphere_with_bubble()
-    smoothed, kept = PostProcess().apply(vertices, faces)
+    smoothed, kept = clean_up(vertices, faces, 128, CleanupOptions())
     radius = np.linalg.norm(smoothed, axis=1)
     noisy_error = np.abs(np.linalg.norm(vertices[:len(radius)], axis=1) - 0.5).mean()
     assert np.abs(radius - 0.5).mean() < 0.6 * noisy_error
@@ -54,9 +55,9 @@ def test_taubin_smoothing_removes_noise_without_shrinking():
 def test_finer_grids_are_smoothed_over_the_same_distance_up_to_a_cap():
     """Iterations grow with the square of the resolution above 128 (the smoothed distance with
     their square root), at most 4×; coarser grids keep the configured count."""
-    post = PostProcess()
+    post = CleanupOptions()
     assert [post.taubin_steps(r) for r in (32, 64, 128, 256, 512)] == [10, 10, 10, 40, 40]
-    assert PostProcess.none().taubin_steps(512) == 0
+    assert CleanupOptions.none().taubin_steps(512) == 0
     vertices, faces, _ = noisy_sphere_with_bubble()
     at_128, _ = post.apply(vertices, faces, 128)
     at_256, _ = post.apply(vertices, faces, 256)
@@ -67,7 +68,7 @@ def test_finer_grids_are_smoothed_over_the_same_distance_up_to_a_cap():
 
 def test_no_postprocess_keeps_the_raw_mesh():
     vertices, faces, _ = noisy_sphere_with_bubble()
-    raw_vertices, raw_faces = PostProcess.none().apply(vertices, faces)
+    raw_vertices, raw_faces = clean_up(vertices, faces, 128, CleanupOptions.none())
     np.testing.assert_array_equal(raw_vertices, vertices)
     np.testing.assert_array_equal(raw_faces, faces)
 
@@ -109,7 +110,7 @@ def test_ensemble_sdf_is_the_field_of_ensemble_meshes(engine, sphere):
     ~0 at the raw mesh's vertices, negative inside, positive outside, and not the single
     model's field."""
     encoding = engine.encode(sphere.points)
-    mesh = engine.mesh(encoding, 48, ensemble=2, postprocess=PostProcess.none())
+    mesh = engine.mesh(encoding, 48, ensemble=2, cleanup=CleanupOptions.none())
     voxel = np.ptp(sphere.points, axis=0).max() / 48
     at_vertices = engine.sdf(encoding, mesh.vertices, ensemble=2)
     assert np.median(np.abs(at_vertices)) < 0.05 * voxel

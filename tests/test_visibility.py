@@ -1,5 +1,5 @@
 """Lines of sight to the grid border (``surfr.mesh.visibility``) and the webs they remove from a
-mesh (``meshing.seen_empty``), with a stand-in decoder that fills the gap between two parts."""
+mesh (``seen_empty``), with a stand-in decoder that fills the gap between two parts."""
 from __future__ import annotations
 
 import itertools
@@ -9,7 +9,10 @@ import pytest
 import trimesh
 from conftest import chamfer_distance, sample_cloud
 
-from surfr.mesh import meshing
+from surfr.mesh.grid import at_positions, cloud_levels
+from surfr.mesh.sight import hidden_cavities, seen_empty
+from surfr.options import DEFAULT_MESH
+from surfr.pipeline import mesh_field
 from surfr.core.features import Normalisation
 from surfr.timing import StageTimer
 from surfr.mesh.visibility import DIRECTIONS, blocked_ahead, open_directions
@@ -86,11 +89,11 @@ def test_a_web_between_two_legs_is_seen_through_and_removed(resolution):
 
     def meshed(web: bool) -> trimesh.Trimesh:
         unit_sdf = legs_sdf(web)
-        evaluate = meshing.at_positions(
+        evaluate = at_positions(
             lambda q: (unit_sdf(norm.to_input(q)) * norm.scale).astype(np.float32))
-        levels = meshing.cloud_levels(model_points, resolution)
-        vertices, faces, _ = meshing.mesh_near_points(levels, model_points, evaluate, True,
-                                                      StageTimer())
+        levels = cloud_levels(model_points, resolution, options=DEFAULT_MESH)
+        vertices, faces = mesh_field(levels, model_points, evaluate, 0.0, True, StageTimer(),
+                                     DEFAULT_MESH)
         return trimesh.Trimesh(norm.to_input(vertices), faces, process=False)
 
     clean, webbed = meshed(False), meshed(True)
@@ -115,7 +118,7 @@ def test_hidden_cavities_are_enclosed_outside_voxels_beyond_both_bands():
     band[4:6, 11:13, 11:13] = False             # and a hole through one of its walls
     counts = open_directions(band)
     values = np.ones(band.shape, dtype=np.float32)   # the decoder called everything outside
-    hidden = meshing.hidden_cavities(values, band, counts, band)
+    hidden = hidden_cavities(values, band, counts, band)
     np.testing.assert_array_equal(hidden, (counts == 0) & ~band)
     interior = np.zeros(band.shape, dtype=bool)
     interior[6:18, 6:18, 6:18] = True
@@ -124,4 +127,4 @@ def test_hidden_cavities_are_enclosed_outside_voxels_beyond_both_bands():
     assert not hidden[6:18, 11:13, 11:13].any()  # behind the hole, along its axis: seen
     assert not hidden[~interior].any()
     values[12, 14, 14] = -1.0
-    assert not meshing.hidden_cavities(values, band, counts, band)[12, 14, 14]  # already inside
+    assert not hidden_cavities(values, band, counts, band)[12, 14, 14]  # already inside

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -30,7 +31,9 @@ from training.shapes import list_mesh_files, load_mesh, procedural_solid, rotate
 
 QUERY_SURFACE, QUERY_NEAR_POINTS, QUERY_UNIFORM = 0, 1, 2
 
-DATA_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DATA_ROOT = Path(os.environ.get("SURFR_DATA", Path(__file__).resolve().parents[1] / "data"))
+"""The data folder (``meshes/``, ``testsets/``; its README has the layout): ``SURFR_DATA``, or
+``data/`` in the checkout (link the data set's two folders there)."""
 DEFAULT_TRAIN_MESHES = DATA_ROOT / "meshes" / "train-cad"
 DEFAULT_VAL_MESHES = DATA_ROOT / "meshes" / "val-abc"
 

@@ -20,10 +20,9 @@ import trimesh
 from tqdm import tqdm
 
 from training.metrics import SurfaceSamples, score_mesh
-from surfr.mesh.extract import extract_surface
 from surfr.mesh.grid import at_positions, cloud_levels
-from surfr.mesh.refine import coarse_to_fine_grid
-from surfr.mesh.surface_level import relative_to_level, surface_level, surface_level_sample
+from surfr.mesh.surface_level import surface_level, surface_level_sample
+from surfr.pipeline import mesh_field
 from surfr.options import DEFAULT_MESH
 from surfr.core.contract import served_sdf
 from surfr.core.features import InCellKNN, Normalisation
@@ -142,9 +141,8 @@ def mesh_cloud(sdf: TorchSDF, points: np.ndarray, resolution: int) -> tuple[np.n
     options = DEFAULT_MESH
     levels = cloud_levels(points, resolution, options)
     level = surface_level(sdf(points[surface_level_sample(points, options)]), options)
-    values, _ = coarse_to_fine_grid(levels, points, relative_to_level(at_positions(sdf), level),
-                                    True, StageTimer(), options)
-    vertices, faces = extract_surface(levels[0], values, points, True, options)
+    vertices, faces = mesh_field(levels, points, at_positions(sdf), level, True, StageTimer(),
+                                 options)
     return vertices, faces
 
 

@@ -62,6 +62,12 @@ WARM_UP_LEVEL_TOLERANCE = 0.01
 healthy model's is under 0.0001 on that clean sphere, and meshing the level hides a wrong one."""
 
 
+def graphs_id(model_version: str, precision: str, prepare: PrepareOptions) -> str:
+    """Names the graphs and the preparation in the caches (encodings, decoded values, ETags):
+    another model's, precision's or preparation's differ."""
+    return f"{model_version}/{precision}/{prepare.digest()}"
+
+
 class Engine:
     """The three graphs loaded once on the CPU, and the preparation every encoding gets.
 
@@ -101,9 +107,7 @@ class Engine:
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
         self.k: int = model.k
-        self.graphs_id = f"{self.model_version}/{precision}/{prepare.digest()}"
-        """Names the graphs and the preparation in the caches (encodings, decoded values,
-        ETags): another model's, precision's or preparation's differ."""
+        self.graphs_id = graphs_id(self.model_version, precision, prepare)
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
