@@ -72,7 +72,8 @@ def test_the_runtime_does_not_import_torch():
 
 def test_the_repository_speaks_to_its_users():
     """No numbered chapters of the project's history, no citations of files outside it."""
-    pattern = re.compile(r"session [0-9]|issue [0-9]|DESIGN §|\.\./shared", re.IGNORECASE)
+    # \u00a7 is the section sign, spelt so that this line does not match its own pattern
+    pattern = re.compile(r"session [0-9]|issue [0-9]|DESIGN \u00a7|\.\./shared", re.IGNORECASE)
     tracked = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True,
                              check=True).stdout.split()
     found = []
