@@ -1,7 +1,7 @@
 """Hashes of every dev-set mesh, to show that a change of the code leaves the meshes' bytes alone.
 
-    python -m bench.mesh_hashes --out /tmp/before.json            # on the old code
-    python -m bench.mesh_hashes --compare /tmp/before.json        # on the new code
+    python -m bench.mesh_hashes --out mesh_hashes_before.json        # on the old code
+    python -m bench.mesh_hashes --compare mesh_hashes_before.json    # on the new code
 
 Each cloud of the dev sets (every variant) is encoded once by the default engine and meshed at
 every ``--resolutions``; a mesh's hash is the sha256 of its float64 vertices and int64 faces.
