@@ -191,7 +191,7 @@ def scan_scene(name: str, quick: bool, points: int) -> tuple[scenes.Scene, scene
     return scene, scan, info
 
 
-def json_safe(value):
+def json_safe(value: object) -> object:
     """``value`` with NaN floats as null, so the JSON is standard (NaN marks a failure)."""
     if isinstance(value, dict):
         return {key: json_safe(item) for key, item in value.items()}

@@ -59,7 +59,7 @@ MIN_YARD_OBJECTS: int = 6
 @dataclass(frozen=True, eq=False)
 class Heightfield:
     """Ground height over a regular grid, piecewise linear over the same triangles as the mesh
-    (each cell split along its (i, j)–(i+1, j+1) diagonal), so ``height`` is exactly the mesh's."""
+    (each cell split along its (i, j)–(i+1, j+1) diagonal): ``height`` is exactly the mesh's."""
 
     origin: tuple[float, float]
     spacing: float
@@ -334,7 +334,8 @@ def pole(rng: np.random.Generator) -> ObjectSpec:
     """A thin pole (a lamp post, a sign post): round or square, 2.5–6 m tall."""
     radius, height = float(rng.uniform(0.04, 0.1)), float(rng.uniform(2.5, 6.0))
     if rng.random() < 0.7:
-        return ObjectSpec("pole", (radius, radius), lambda embed: _rod(0, 0, -embed, height, radius))
+        return ObjectSpec("pole", (radius, radius),
+                          lambda embed: _rod(0, 0, -embed, height, radius))
     return ObjectSpec("pole", (radius, radius),
                       lambda embed: _box((-radius, -radius, -embed), (radius, radius, height)))
 
@@ -462,7 +463,8 @@ def _place(specs: list[ObjectSpec], ground: Heightfield, region: tuple[float, fl
 
     def propose(spec: ObjectSpec) -> _Footprint:
         return _Footprint(rng.uniform([xmin, ymin], [xmax, ymax]),
-                          np.asarray(spec.half, dtype=np.float64), float(rng.uniform(0, 2 * math.pi)))
+                          np.asarray(spec.half, dtype=np.float64),
+                          float(rng.uniform(0, 2 * math.pi)))
 
     def inside(spec: ObjectSpec, footprint: _Footprint) -> bool:
         corners = footprint.corners()
@@ -567,7 +569,8 @@ def _yard(rng: np.random.Generator, seed: int, size: float) -> Scene:
     longest = 0.4 * size
     specs = [facade(rng, longest), kerb(rng, float(rng.uniform(0.35, 0.6)) * size), stairs(rng),
              fence(rng, longest), table(rng, bench=bool(rng.random() < 0.5)), pole(rng), crate(rng)]
-    specs += _optional([table(rng, bench=True)] + [pole(rng) for _ in range(int(rng.integers(1, 4)))]
+    specs += _optional([table(rng, bench=True)]
+                       + [pole(rng) for _ in range(int(rng.integers(1, 4)))]
                        + [crate(rng) for _ in range(int(rng.integers(1, 4)))])
     return outdoor_scene("yard", seed, size, specs, rng, relief=float(rng.uniform(0.2, 0.5)))
 
