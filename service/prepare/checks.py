@@ -12,6 +12,17 @@ COLLINEAR_RATIO = 1e-6
 """A cloud whose second principal standard deviation is below this share of the first is a line;
 one whose third is below this share of the first is a plane (no closed surface: no_surface)."""
 
+FLOAT32 = np.finfo(np.float32)
+MIN_EXTENT = float(FLOAT32.tiny / FLOAT32.eps)
+"""Smallest largest side of a cloud's bounding box (about 1e-31 units): below it the cloud's
+coordinates, and its mesh's vertices (float32 in every mesh format), leave float32's normal
+range, and squared distances between its points underflow even float64 (neighbour searches
+then see every spacing as 0)."""
+
+MAX_COORDINATE = float(FLOAT32.max)
+"""Largest coordinate magnitude (about 3.4e38): beyond it a point, and a mesh vertex, is not a
+float32 number, and squared distances overflow."""
+
 
 def as_xyz(values: object, what: str) -> np.ndarray:
     """``values`` as float64 [N, 3], or InputError naming ``what`` ("points", "queries")."""
@@ -50,6 +61,12 @@ def check_points(points: object) -> np.ndarray:
         raise InputError("the cloud has zero extent: all points are equal")
     if not np.isfinite(largest):
         raise InputError("the cloud's extent overflows float64: rescale its coordinates")
+    if largest < MIN_EXTENT:
+        raise InputError(f"the cloud's extent ({largest:.3g}) is below what float32 can mesh "
+                         f"(at least {MIN_EXTENT:.3g}): rescale its coordinates, e.g. to metres")
+    if max(float(np.abs(lo).max()), float(np.abs(hi).max())) > MAX_COORDINATE:
+        raise InputError(f"the cloud has coordinates beyond float32's range ({MAX_COORDINATE:.3g}"
+                         "), where no mesh can be written: rescale or shift its coordinates")
     spread = principal_spread(points)
     if spread[1] <= COLLINEAR_RATIO * spread[2]:
         raise InputError("the points are collinear: a line has no surface to reconstruct")
