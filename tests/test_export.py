@@ -65,6 +65,9 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     engine = Engine(threads=2, precision="fp32")  # the checkpoint's own arithmetic
     encoding = engine.encode(points)
     model_queries = encoding.normalisation.to_model(queries)
+    # outside the model cube the engine answers a distance bound, not the network
+    model_queries = model_queries[np.abs(model_queries).max(axis=1) <= 1.0]
+    assert len(model_queries) > 1000
     zero_level = DEFAULT_MESH.replace(mesh_surface_level=False)
     sdf = (engine.sdf(encoding, encoding.normalisation.to_input(model_queries),
                       meshing=zero_level) * encoding.normalisation.scale)

@@ -95,10 +95,10 @@ def test_etag_answers_if_none_match_with_304(client, cloud_id):
 
 def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
     """The same cloud, model and parameters meshed under other rules is another mesh."""
-    from surfr.api import mesh_endpoints
     etag = mesh(client, cloud_id, format="glb").headers["etag"]
-    other = mesh_endpoints.SERVED_MESH_OPTIONS.replace(min_open_directions=7)
-    monkeypatch.setattr(mesh_endpoints, "SERVED_MESH_OPTIONS", other)
+    app_state = client.app.state
+    monkeypatch.setattr(app_state, "mesh_options",
+                        app_state.mesh_options.replace(min_open_directions=7))
     changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
                          headers={"If-None-Match": etag})
     assert changed.status_code == 200 and changed.headers["etag"] != etag

@@ -59,9 +59,9 @@ def test_finer_grids_are_smoothed_over_the_same_distance_up_to_a_cap():
     assert [post.taubin_steps(r) for r in (32, 64, 128, 256, 512)] == [10, 10, 10, 40, 40]
     assert CleanupOptions.none().taubin_steps(512) == 0
     vertices, faces, _ = noisy_sphere_with_bubble()
-    at_128, _ = post.apply(vertices, faces, 128)
-    at_256, _ = post.apply(vertices, faces, 256)
-    np.testing.assert_array_equal(at_128, post.apply(vertices, faces)[0])
+    at_128, _ = clean_up(vertices, faces, 128, post)
+    at_256, _ = clean_up(vertices, faces, 256, post)
+    np.testing.assert_array_equal(at_128, clean_up(vertices, faces, 64, post)[0])
     spread = [np.linalg.norm(v, axis=1).std() for v in (at_128, at_256)]
     assert spread[1] < 0.8 * spread[0]                 # the same noise, smoothed further
 

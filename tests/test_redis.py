@@ -18,6 +18,7 @@ from api_support import RedisServer, ServiceProcess, npy_bytes, ply_bytes, spher
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.model.engine import Encoding, graphs_id
+from surfr.options import DEFAULT_PREPARE
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None,
                                 reason="redis-server is not installed (.ci/run installs it)")
@@ -90,7 +91,8 @@ def test_redis_holds_the_encoding_under_a_versioned_key_with_ttl(replicas, redis
     cloud = sphere_cloud(300, seed=22)
     body = upload(first.url, npy_bytes(cloud), "npy").json()
     client = redis_server.client()
-    key = f"surfr:encoding:{graphs_id(body['model_version'], body['precision'])}:{body['id']}"
+    graphs = graphs_id(body["model_version"], body["precision"], DEFAULT_PREPARE)
+    key = f"surfr:encoding:{graphs}:{body['id']}"
     assert 0 < client.ttl(key) <= 600
     encoding = Encoding.from_bytes(client.get(key))
     assert encoding.points.shape == (300, 3)

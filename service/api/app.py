@@ -13,6 +13,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from starlette.middleware.cors import CORSMiddleware
 
+from surfr.options import DEFAULT_MESH
 from surfr.api.auth import ApiKeyMiddleware, cors_options
 from surfr.api.errors import install_error_handlers
 from surfr.api.jobs import JobRunner
@@ -77,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="SurfR", version="1", description=DESCRIPTION, lifespan=lifespan,
                   docs_url=None, redoc_url=None)
     app.state.settings, app.state.metrics = settings, metrics
+    app.state.mesh_options = DEFAULT_MESH  # the library's defaults (docs/operations.md)
     app.state.body_budget = BodyBudget(settings.max_body_bytes_in_flight)
     app.state.encode_flights = SingleFlight()
 

@@ -15,6 +15,7 @@ from surfr.api.settings import Settings
 from surfr.api.uploads import BodyBudget
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
+from surfr.options import MeshOptions
 from surfr.singleflight import SingleFlight
 
 
@@ -28,6 +29,11 @@ def get_metrics(request: Request) -> Metrics:
 
 def get_engine(request: Request) -> Engine:
     return request.app.state.engine
+
+
+def get_mesh_options(request: Request) -> MeshOptions:
+    """The meshing settings this service meshes and answers signed distances with."""
+    return request.app.state.mesh_options
 
 
 def get_cache(request: Request) -> EncodingCache:

@@ -22,7 +22,7 @@ from surfr.io.formats import MESH_MEDIA_TYPES, write_mesh
 from surfr.mesh.grid import MAX_RESOLUTION, MIN_RESOLUTION
 from surfr.model.engine import Engine
 from surfr.model.ensemble import MAX_ENSEMBLE
-from surfr.options import DEFAULT_CLEANUP, DEFAULT_MESH, CleanupOptions, MeshOptions
+from surfr.options import DEFAULT_CLEANUP, CleanupOptions, MeshOptions
 from surfr.mesh.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
@@ -56,10 +56,6 @@ def parse_region(text: str | None) -> MeshRegion | None:
     """The ``region`` parameter as a Region; InputError (422) when it is not a box. Whether it
     overlaps the cloud is the engine's check, when it meshes."""
     return None if text is None else MeshRegion.parse(text)
-
-
-SERVED_MESH_OPTIONS = DEFAULT_MESH
-"""The meshing settings the service meshes with (the library's defaults)."""
 
 
 def cleanup_options(raw: bool) -> CleanupOptions:
@@ -147,14 +143,14 @@ async def encode(jobs: JobRunner, engine: Engine, metrics: Metrics, points: np.n
 
 async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encoding: Encoding,
                         cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
-                        cache: EncodingCache | None = None, ensemble: int = 1,
-                        raw: bool = False) -> Response:
+                        meshing: MeshOptions, cache: EncodingCache | None = None,
+                        ensemble: int = 1, raw: bool = False) -> Response:
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
     ``Server-Timing`` header (milliseconds), the decoder queries that ran to
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
     values (and levels built) are stored in ``cache`` beside the encoding."""
 
-    meshing, cleanup = SERVED_MESH_OPTIONS, cleanup_options(raw)
+    cleanup = cleanup_options(raw)
 
     def job():
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,

@@ -9,6 +9,7 @@ from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
 from surfr.api.dependencies import (get_body_budget, get_cache, get_engine, get_flights,
+                                    get_mesh_options,
                                       get_jobs, get_metrics, get_owner, get_ownership,
                                       get_settings)
 from surfr.api.encodings import encoding_for
@@ -16,7 +17,7 @@ from surfr.api.errors import UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
                                         Region, Resolution, cached_encoding,
-                                        SERVED_MESH_OPTIONS, cleanup_options,
+                                        cleanup_options,
                                         encoding_bounds, mesh_etag, mesh_format,
                                         mesh_response, not_modified, parse_region)
 from surfr.api.metrics import Metrics
@@ -28,6 +29,7 @@ from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud
                                  read_sdf_queries)
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
+from surfr.options import MeshOptions
 from surfr.model.far_field import in_model_cube, model_cube_bounds
 from surfr.singleflight import SingleFlight
 
@@ -42,6 +44,7 @@ BudgetDep = Annotated[BodyBudget, Depends(get_body_budget)]
 FlightsDep = Annotated[SingleFlight, Depends(get_flights)]
 OwnershipDep = Annotated[Ownership, Depends(get_ownership)]
 OwnerDep = Annotated[str | None, Depends(get_owner)]
+MeshOptionsDep = Annotated[MeshOptions, Depends(get_mesh_options)]
 
 
 async def check_owner(ownership: Ownership, owner: str | None, cloud_id: str) -> None:
@@ -123,7 +126,7 @@ async def delete_cloud(cloud_id: str, cache: CacheDep, ownership: OwnershipDep,
 @router.get("/{cloud_id}/mesh", response_class=Response, responses={
     **MESH_RESPONSES, **error_responses(401, 404, 415, 422, 429, 503)})
 async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: CacheDep,
-                     jobs: JobsDep,
+                     jobs: JobsDep, meshing: MeshOptionsDep,
                      metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
                      resolution: Resolution = 128, format: MeshFormat = "glb",
                      region: Region = None, ensemble: Ensemble = 1,
@@ -140,12 +143,12 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     await check_owner(ownership, owner, cloud_id)
     unchanged = await not_modified(request, cache, cloud_id,
                                    mesh_etag(engine, cloud_id, resolution, fmt, box, ensemble,
-                                             SERVED_MESH_OPTIONS, cleanup_options(raw)))
+                                             meshing, cleanup_options(raw)))
     if unchanged is not None:
         return unchanged
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               cache=cache, ensemble=ensemble, raw=raw)
+                               meshing, cache=cache, ensemble=ensemble, raw=raw)
 
 
 SDF_BODY = {
@@ -163,7 +166,7 @@ SDF_BODY = {
              responses=error_responses(400, 401, 404, 408, 413, 415, 422, 429, 503))
 async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engine: EngineDep,
                     cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
-                    ownership: OwnershipDep, owner: OwnerDep,
+                    ownership: OwnershipDep, owner: OwnerDep, meshing: MeshOptionsDep,
                     ensemble: Ensemble = 1) -> SdfResponse:
     """Signed distances (upload units, negative inside) at the posted query points.
 
@@ -176,7 +179,7 @@ async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engi
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "sdf")
     normalisation = encoding.normalisation
-    sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, SERVED_MESH_OPTIONS)
+    sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, meshing)
     lower_bounds = int((~in_model_cube(normalisation, queries)).sum())
     cube_lo, cube_hi = model_cube_bounds(normalisation)
     return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=lower_bounds,

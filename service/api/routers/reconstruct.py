@@ -9,8 +9,8 @@ from surfr.api.encodings import encoding_for
 from surfr.api.mesh_endpoints import (MESH_RESPONSES, Ensemble, MeshFormat, Raw, Region,
                                         Resolution, mesh_format, mesh_response, parse_region)
 from surfr.api.routers.clouds import (CLOUD_BODY, BudgetDep, CacheDep, EngineDep,
-                                        FlightsDep, JobsDep, MetricsDep, OwnerDep,
-                                        OwnershipDep, SettingsDep)
+                                        FlightsDep, JobsDep, MeshOptionsDep, MetricsDep,
+                                        OwnerDep, OwnershipDep, SettingsDep)
 from surfr.api.schemas import error_responses
 from surfr.api.uploads import CloudFormat, read_cloud_upload
 
@@ -23,7 +23,7 @@ router = APIRouter(prefix="/v1", tags=["reconstruct"])
 async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep,
                       cache: CacheDep, jobs: JobsDep, metrics: MetricsDep, budget: BudgetDep,
                       flights: FlightsDep, ownership: OwnershipDep, owner: OwnerDep,
-                      resolution: Resolution = 128, format: MeshFormat = "glb",
+                      meshing: MeshOptionsDep, resolution: Resolution = 128, format: MeshFormat = "glb",
                       region: Region = None, input_format: CloudFormat = None,
                       ensemble: Ensemble = 1, raw: Raw = False) -> Response:
     """One shot: upload a cloud and get its mesh. The encoding is cached as an upload's would
@@ -37,4 +37,4 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               cache=cache, ensemble=ensemble, raw=raw)
+                               meshing, cache=cache, ensemble=ensemble, raw=raw)
