@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+import tracemalloc
 
 import httpx
 import numpy as np
@@ -17,6 +18,9 @@ from fastapi.testclient import TestClient
 from api_support import npy_bytes, sphere_cloud
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
+from surfr.errors import InputError
+from surfr.io.formats import read_cloud
+from surfr.io.json_points import TooManyRows, read_points_json
 
 OCTET = {"content-type": "application/octet-stream"}
 
@@ -48,3 +52,114 @@ def test_a_tiny_or_huge_cloud_within_float32_meshes(client, scale):
                            content=npy_bytes(cloud), headers=OCTET)
     assert response.status_code == 200, response.text
     assert int(response.headers["x-mesh-faces"]) > 0
+
+
+# ------------------------------------------- a body's parse: bounded memory, bounded loop stalls
+
+def traced_peak_mb(parse) -> tuple[float, Exception | None]:
+    """Peak Python/numpy allocation (MB, tracemalloc) while ``parse()`` runs, and what it raised."""
+    tracemalloc.start()
+    try:
+        parse()
+        raised = None
+    except Exception as error:  # noqa: BLE001 (the caller checks which)
+        raised = error
+    finally:
+        peak = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+    return peak, raised
+
+
+ONE_LINE_XYZ = b"0.5 " * 15_000_000
+"""60 MB of text without a newline."""
+
+
+PLY_HEADER = (b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+              b"property float z\nend_header\n")
+HOSTILE_TEXT = {
+    "one 60 MB line": ("xyz", lambda: ONE_LINE_XYZ),
+    "one 60 MB line after a point": ("xyz", lambda: b"1 2 3\n" + ONE_LINE_XYZ),
+    "one 60 MB vertex line": ("ply", lambda: PLY_HEADER + ONE_LINE_XYZ),
+    "60M newlines": ("xyz", lambda: b"\n" * 60_000_000),
+    "2M points over a limit of 5000": ("xyz", lambda: b"0.1 0.2 0.3\n" * 2_000_000),
+}
+
+
+@pytest.mark.parametrize("name", list(HOSTILE_TEXT))
+def test_a_text_body_is_parsed_in_bounded_memory(name):
+    fmt, make = HOSTILE_TEXT[name]
+    data = make()
+    peak, raised = traced_peak_mb(lambda: read_cloud(data, fmt, 5000))
+    assert isinstance(raised, InputError), type(raised)
+    assert peak < 20, f"{name}: {peak:.0f} MB"
+
+
+def test_a_json_body_over_the_query_limit_stops_at_the_limit():
+    body = b'{"points": [' + b"[0,0,0]," * 2_000_000 + b"[0,0,0]]}"
+    peak, raised = traced_peak_mb(lambda: read_points_json(body, 20_000))
+    assert isinstance(raised, TooManyRows), type(raised)
+    assert peak < 20, f"{peak:.0f} MB"
+
+
+@pytest.mark.parametrize("body, status, words", [
+    (b'{"points": [[0, 0, 0]], "extra": 1}', 422, "unknown member"),
+    (b'{"points": [[0, 0]]}', 422, "three numbers"),
+    (b'{"points": [[0, "1", 0]]}', 422, "three numbers"),
+    (b'{"points": [[true, 0, 0]]}', 422, "three numbers"),
+    (b'{"points": 5}', 422, "array of points"),
+    (b'[[0, 0, 0]]', 422, "JSON object"),
+    (b'{"points": [[Infinity, 0, 0]]}', 422, "infinite"),
+    (b'{"points": [[1e999, 0, 0]]}', 422, "infinite"),
+    (b'{}', 422, "required"),
+    (b'{"points": [[0, 0, 0]]} trailing', 400, "not valid JSON"),
+])
+def test_json_queries_are_checked_as_they_stream(client, body, status, words):
+    cloud = client.post("/v1/clouds", params={"format": "npy"}, headers=OCTET,
+                        content=npy_bytes(sphere_cloud(300, seed=7))).json()["id"]
+    response = client.post(f"/v1/clouds/{cloud}/sdf", content=body,
+                           headers={"content-type": "application/json"})
+    assert response.status_code == status, response.text
+    assert words in response.json()["message"]
+
+
+def slowest_healthz_while(client, request) -> tuple[float, object]:
+    """(the slowest /healthz answer, in seconds, while ``request()`` runs in another thread,
+    and what it returned)."""
+    outcome, slowest, done = {}, 0.0, threading.Event()
+
+    def run() -> None:
+        outcome["response"] = request()
+        done.set()
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    while not done.is_set():
+        began = time.perf_counter()
+        assert client.get("/healthz").status_code == 200
+        slowest = max(slowest, time.perf_counter() - began)
+        time.sleep(0.02)
+    worker.join()
+    return slowest, outcome["response"]
+
+
+@pytest.mark.parametrize("what", ["one-line xyz", "8M-point json"])
+def test_healthz_answers_while_a_hostile_body_is_parsed(what):
+    settings = Settings(threads=1, max_points=500_000, max_queries=1_000_000)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        if what == "one-line xyz":
+            def request():
+                return client.post("/v1/clouds", params={"format": "xyz"}, content=ONE_LINE_XYZ,
+                                   headers=OCTET)
+            expected = 400
+        else:
+            cloud = client.post("/v1/clouds", params={"format": "npy"}, headers=OCTET,
+                                content=npy_bytes(sphere_cloud(300, seed=8))).json()["id"]
+            body = b'{"points": [' + b"[0,0,0]," * 7_999_999 + b"[0,0,0]]}"
+
+            def request():
+                return client.post(f"/v1/clouds/{cloud}/sdf", content=body,
+                                   headers={"content-type": "application/json"})
+            expected = 413
+        slowest, response = slowest_healthz_while(client, request)
+        assert response.status_code == expected, response.text
+        assert slowest < 1.0, f"/healthz waited {slowest:.2f} s"

@@ -19,19 +19,18 @@ from typing import Annotated
 
 import numpy as np
 from fastapi import Query, Request
-from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
 from surfr.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
                                 PayloadTooLarge, Saturated, UnsupportedFormat)
 from surfr.api.multipart import form_file
-from surfr.api.schemas import SdfRequest
 from surfr.api.settings import Settings
 from surfr.prepare.checks import check_points
 from surfr.errors import InputError
 from surfr.io.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
                              declared_point_count, format_from_name, read_cloud)
+from surfr.io.json_points import MalformedJson, TooManyRows, read_points_json
 
 UPLOAD_FIELD = "file"
 """Name of the multipart field that carries the cloud."""
@@ -45,8 +44,6 @@ NPY_MEDIA_TYPES = ("application/octet-stream", "application/x-npy")
 
 MULTIPART_HEADROOM = 4096
 """Bytes of multipart boundary and part headers allowed before the file's own header."""
-
-_SDF_REQUEST = TypeAdapter(SdfRequest)
 
 
 class BodyBudget:
@@ -203,13 +200,13 @@ def _parse_queries(body: bytearray, content_type: str, max_queries: int) -> np.n
             raise MalformedFile(f"not a readable NPY array of query points: {error}") from None
     else:
         try:
-            queries = np.asarray(_SDF_REQUEST.validate_json(body).points, dtype=np.float64)
-        except ValidationError as error:
-            problems = error.errors(include_input=False)
-            if any(problem["type"] == "json_invalid" for problem in problems):
-                raise MalformedFile(f"the body is not valid JSON: {problems[0]['msg']}") from None
-            raise InputError("; ".join(f"{'.'.join(str(p) for p in problem['loc'])}: "
-                                       f"{problem['msg']}" for problem in problems[:5])) from None
+            queries = read_points_json(body, max_queries)
+        except TooManyRows:
+            raise PayloadTooLarge(f"the body holds more than {max_queries} query points; the "
+                                  f"limit is {max_queries} (SURFR_MAX_QUERIES); the rest was "
+                                  "not read") from None
+        except MalformedJson as error:
+            raise MalformedFile(str(error)) from None
     if len(queries) == 0:
         raise InputError("no query points")
     if not np.isfinite(queries).all():

@@ -8,14 +8,13 @@ a PTS file may start with), NPY (a numeric [P, ≥3] array; never unpickled). Me
 Readers are written for hostile input: the size a header declares (PLY ``element vertex N``, an
 NPY shape) is checked against the bytes actually present and against ``max_points`` before any
 array is allocated, binary bodies are viewed in place (``np.frombuffer``), and text is parsed in
-slices of :data:`TEXT_CHUNK_LINES` lines into one preallocated array, so a parse never holds
-Python's GIL (and hence a server's event loop) for long. Parsing only checks that a file holds an
-array of points; the engine checks the points themselves.
+bounded windows (``surfr.io.text``), so a parse never holds Python's GIL (and hence a server's
+event loop) for long, nor allocates more than the points it returns, whatever the lines are.
+Parsing only checks that a file holds an array of points; the engine checks the points themselves.
 """
 from __future__ import annotations
 
 import io
-import re
 from dataclasses import dataclass
 from pathlib import PurePath
 from typing import TYPE_CHECKING
@@ -23,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from surfr.errors import InputError
+from surfr.io.text import MoreRowsThanAllowed, first_data_line, has_text_after, parse_rows
 
 if TYPE_CHECKING:
     from surfr.result import Mesh
@@ -42,13 +42,7 @@ MAX_HEADER_BYTES = 64 * 1024
 """A PLY header must end (``end_header``) within this many bytes; an NPY header is far shorter.
 It is also how much of an upload the API looks at to refuse an over-limit cloud early."""
 
-TEXT_CHUNK_LINES = 4096
-"""Lines of text parsed per ``np.loadtxt`` call: numpy holds the GIL during one call, so slices
-keep other threads (the event loop) answering. Measured on this (loaded) machine, 500k lines:
-another thread waited at most 14–16 ms with 4096 (38 ms with 16384), same total parse time."""
-
 NPY_MAGIC = b"\x93NUMPY"
-_NON_SPACE = re.compile(rb"\S")
 PLY_TYPES: dict[str, str] = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
@@ -64,10 +58,6 @@ class TooManyPoints(InputError):
         super().__init__(f"the file {'declares' if declared else 'holds'} {amount} points; "
                          f"the limit is {limit}")
         self.count, self.limit = count, limit
-
-
-class _MoreRowsThanRoom(InputError):
-    """A text file has more point lines than the array preallocated for it."""
 
 
 def format_from_name(name: str) -> str:
@@ -216,57 +206,18 @@ def _read_ply(data: bytes, max_points: int | None) -> np.ndarray:
     return points
 
 
-def _line_ends(data: bytes, start: int) -> np.ndarray:
-    """Offsets (into ``data``) of the newline ending each line from ``start`` on, plus the end
-    of a last line that has no newline."""
-    ends = np.flatnonzero(np.frombuffer(data, dtype=np.uint8, offset=start) == 10) + start
-    if ends.size == 0 or ends[-1] != len(data) - 1:
-        ends = np.append(ends, len(data))
-    return ends
-
-
 def _read_ply_ascii(data: bytes, header: PlyHeader, columns: list[int],
                     only_vertices: bool) -> np.ndarray:
     count = header.vertex.count
-    ends = _line_ends(data, header.body_offset)
-    if len(ends) < count:
-        raise InputError(f"the PLY file is truncated: its header declares {count} vertices, "
-                         f"the body has {len(ends)} lines")
-    points = np.empty((count, 3), dtype=np.float64)
-    written = _parse_lines(data, np.concatenate([[header.body_offset - 1], ends[:count]]),
-                           columns, points, "PLY vertex")
-    if written != count:
+    points, after_vertices = parse_rows(data, header.body_offset, columns, "PLY vertex",
+                                        lines=count)
+    if len(points) != count:
         raise InputError(f"the PLY file is truncated or has blank lines: its header declares "
-                         f"{count} vertices, {written} vertex lines were read")
-    after_vertices = int(ends[count - 1]) + 1 if count else header.body_offset
-    if only_vertices and _NON_SPACE.search(data, after_vertices):
+                         f"{count} vertices, {len(points)} vertex lines were read")
+    if only_vertices and has_text_after(data, after_vertices):
         raise InputError(f"the PLY body has more vertex lines than the {count} its header "
                          "declares: fix the vertex count")
     return points
-
-
-def _parse_lines(data: bytes, bounds: np.ndarray, columns: list[int], out: np.ndarray,
-                 what: str) -> int:
-    """Parse the lines between consecutive ``bounds`` (newline offsets; line i is
-    ``data[bounds[i] + 1 : bounds[i + 1]]``) into ``out`` rows, TEXT_CHUNK_LINES at a time.
-    Columns ``columns`` are x, y, z; commas count as spaces, ``#`` starts a comment and blank
-    lines are skipped. Returns the rows written; InputError for a line that is not numbers or a
-    file with more rows than ``out``."""
-    written = 0
-    for first in range(0, len(bounds) - 1, TEXT_CHUNK_LINES):
-        last = min(first + TEXT_CHUNK_LINES, len(bounds) - 1)
-        chunk = data[bounds[first] + 1:bounds[last]].replace(b",", b" ")
-        try:
-            rows = np.loadtxt(io.BytesIO(chunk), dtype=np.float64, usecols=columns, ndmin=2,
-                              comments="#")
-        except (ValueError, UnicodeDecodeError) as error:
-            raise InputError(f"{what} lines must hold numbers, x y z first: "
-                             f"{str(error)[:200]}") from None
-        if written + len(rows) > len(out):
-            raise _MoreRowsThanRoom(f"more {what} lines than the {len(out)} expected")
-        out[written:written + len(rows)] = rows
-        written += len(rows)
-    return written
 
 
 # --- NPY ------------------------------------------------------------------------------------
@@ -322,35 +273,20 @@ def _read_npy(data: bytes, max_points: int | None) -> np.ndarray:
 def _read_text(data: bytes, fmt: str, max_points: int | None) -> np.ndarray:
     if b"\x00" in data[:MAX_HEADER_BYTES]:
         raise InputError(f"the .{fmt} file is binary, not text")
-    ends = _line_ends(data, 0)
-    bounds = np.concatenate([[-1], ends])
-    first_data_line = _first_data_line(data, bounds)
-    if first_data_line is None:
+    first = first_data_line(data)
+    if first is None:
         raise InputError(f"the .{fmt} file holds no points")
-    start, line = first_data_line
+    start, line = first
     if len(line.replace(b",", b" ").split()) == 1:  # a PTS count line
-        start += 1
-    bounds = bounds[start:]
-    capacity = len(bounds) - 1
-    if max_points is not None:
-        capacity = min(capacity, max_points)
-    points = np.empty((capacity, 3), dtype=np.float64)
+        newline = data.find(b"\n", start)
+        start = len(data) if newline < 0 else newline + 1
     try:
-        written = _parse_lines(data, bounds, [0, 1, 2], points, f".{fmt}")
-    except _MoreRowsThanRoom:  # only possible when the capacity is max_points
+        points, _ = parse_rows(data, start, [0, 1, 2], f".{fmt}", max_points)
+    except MoreRowsThanAllowed:
         raise TooManyPoints(None, max_points) from None
-    if written == 0:
+    if len(points) == 0:
         raise InputError(f"the .{fmt} file holds no points")
-    return points[:written]
-
-
-def _first_data_line(data: bytes, bounds: np.ndarray) -> tuple[int, bytes] | None:
-    """(index, bytes) of the first line that is neither blank nor a comment."""
-    for index in range(min(len(bounds) - 1, 10_000)):
-        line = data[bounds[index] + 1:bounds[index + 1]].strip()
-        if line and not line.startswith(b"#"):
-            return index, line
-    return None
+    return points
 
 
 def write_mesh(mesh: Mesh, fmt: str) -> bytes:
