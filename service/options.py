@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 from surfr.core.features import MODEL_EXTENT
 
+SURFACES: tuple[str, ...] = ("auto", "closed", "open")
+
 
 class _Identified:
     """An option object whose ``identity()`` names every field and its value."""
@@ -92,7 +94,10 @@ class MeshOptions(_Identified):
     ``marching_block`` cubes; when the zero level passes within ``coverage_reach`` voxels of
     fewer than ``min_point_coverage`` of the points (read on ``coverage_max_points``), the level
     of ``coverage_levels`` (voxels) covering most is meshed if it gains ``min_coverage_gain``;
-    an empty whole-cloud mesh falls back to the ``thin_part_level`` shell."""
+    an empty whole-cloud mesh falls back to the ``thin_part_level`` shell. Surfaces: ``surface``
+    "closed" keeps the watertight mesh, "open" trims faces farther from every point than
+    ``trim_spacings`` local point spacings (and ``trim_voxels`` voxels), "auto" is closed for a
+    cloud meshed in one cube (an object) and open for one meshed in tiles (a scene)."""
 
     padding: int = 3
     region_margin: float = 0.05
@@ -121,13 +126,39 @@ class MeshOptions(_Identified):
     min_point_coverage: float = 0.9
     min_coverage_gain: float = 0.15
     thin_part_level: float = 0.5
+    surface: str = "auto"
+    trim_spacings: float = 4.0
+    trim_voxels: float = 2.0
 
     def __post_init__(self):
+        if self.surface not in SURFACES:
+            raise ValueError(f"surface must be one of {', '.join(SURFACES)}, got {self.surface!r}")
         if self.min_open_directions < 1:  # above 26 (of 26 directions) the rule never fires
             raise ValueError(f"min_open_directions must be positive, got "
                              f"{self.min_open_directions}")
         if self.coarse_to_fine_samples < self.base_samples:
             raise ValueError("coarse_to_fine_samples must be at least base_samples")
+
+
+@dataclass(frozen=True)
+class TileOptions(_Identified):
+    """When a cloud is reconstructed in tiles, and how big they are. A cloud of more than
+    ``tile_above_points`` points, or whose spacing in one cube's model frame is below
+    ``min_model_spacing`` (the median distance to the ``spacing_neighbour``-th nearest point, on
+    ``spacing_sample`` points), is cut into cubic tiles whose span puts that spacing at
+    ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
+    ``margin_share`` of the span on each side as context, and a tile keeps at most
+    ``max_tile_points`` points (an order-independent sample) where the scan is denser. Tiles
+    are kept encoded up to ``max_encoded_bytes`` (least recently used first out)."""
+
+    tile_above_points: int = 64_000
+    min_model_spacing: float = 0.0075
+    target_model_spacing: float = 0.03
+    spacing_neighbour: int = 8
+    spacing_sample: int = 20_000
+    margin_share: float = 0.125
+    max_tile_points: int = 32_768
+    max_encoded_bytes: int = 768 * 2 ** 20
 
 
 @dataclass(frozen=True)
@@ -161,3 +192,4 @@ class CleanupOptions(_Identified):
 DEFAULT_PREPARE = PrepareOptions()
 DEFAULT_MESH = MeshOptions()
 DEFAULT_CLEANUP = CleanupOptions()
+DEFAULT_TILES = TileOptions()

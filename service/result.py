@@ -26,6 +26,8 @@ class Mesh:
     """Of those, the ones the decoder ran on (the rest came from the value cache)."""
     surface_level: float = 0.0
     """The level of the decoder's SDF meshed (input units; ``surfr.mesh.surface_level``)."""
+    tiles: dict | None = None
+    """For a cloud meshed in tiles, the tile plan (``surfr.scene.plan.TilePlan.describe``)."""
 
     def to_trimesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False)

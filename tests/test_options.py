@@ -13,8 +13,8 @@ from surfr.mesh.grid import lattice_grid
 from surfr.mesh.level_store import BuiltLevels
 from surfr.model.engine import graphs_id
 from surfr.model.lattice import ValueLattice
-from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
-                           MeshOptions, PrepareOptions)
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAULT_TILES,
+                           SURFACES, CleanupOptions, MeshOptions, PrepareOptions)
 
 
 def changed(value):
@@ -27,6 +27,8 @@ def changed(value):
         return value * 1.5 + 0.01
     if isinstance(value, tuple):
         return (*value, 2.0)
+    if value in SURFACES:
+        return SURFACES[(SURFACES.index(value) + 1) % len(SURFACES)]
     raise TypeError(value)
 
 
@@ -65,6 +67,12 @@ def test_every_preparation_field_changes_the_encodings_name(name, options):
     assert graphs_id("v1", "int8", options) != graphs_id("v1", "int8", DEFAULT_PREPARE)
 
 
+@pytest.mark.parametrize("name, options", list(each_change(DEFAULT_TILES)))
+def test_every_tiling_field_changes_the_encodings_name(name, options):
+    assert (graphs_id("v1", "int8", DEFAULT_PREPARE, options)
+            != graphs_id("v1", "int8", DEFAULT_PREPARE, DEFAULT_TILES))
+
+
 def test_the_identity_is_stable_and_the_objects_frozen():
     assert MeshOptions().identity() == DEFAULT_MESH.identity()
     assert PrepareOptions().digest() == DEFAULT_PREPARE.digest()
@@ -74,7 +82,8 @@ def test_the_identity_is_stable_and_the_objects_frozen():
 
 
 def test_the_engine_names_its_preparation(engine):
-    assert engine.graphs_id == graphs_id(engine.model_version, engine.precision, engine.prepare)
+    assert engine.graphs_id == graphs_id(engine.model_version, engine.precision, engine.prepare,
+                                         engine.tiles)
     assert DEFAULT_PREPARE.digest() in engine.values_id
 
 

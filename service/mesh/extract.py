@@ -17,8 +17,15 @@ log = logging.getLogger("surfr.meshing")
 
 def marching_cubes(grid: Grid, values: np.ndarray, level: float, options: MeshOptions
                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``marching_cubes_indexed``'s mesh with model-frame vertices."""
+    positions, faces = marching_cubes_indexed(grid, values, level, options)
+    return positions * grid.voxel + grid.origin, faces
+
+
+def marching_cubes_indexed(grid: Grid, values: np.ndarray, level: float, options: MeshOptions
+                           ) -> tuple[np.ndarray, np.ndarray]:
     """Triangles of the ``level`` set (model units) of ``values`` (negative inside; float32 or
-    ``quantise``d int8): model-frame float64 vertices [V, 3] and int64 faces [F, 3] wound
+    int8 codes): float64 vertices [V, 3] in grid index coordinates and int64 faces [F, 3] wound
     counter-clockwise seen from outside (outward normals).
 
     scikit-image's default ``gradient_direction="descent"`` gives exactly that orientation for a
@@ -62,7 +69,7 @@ def marching_cubes(grid: Grid, values: np.ndarray, level: float, options: MeshOp
     kept = canonical == np.arange(len(positions))
     new_index = np.cumsum(kept) - 1
     faces = new_index[canonical][np.concatenate(face_parts)]
-    return positions[kept] * grid.voxel + grid.origin, faces
+    return positions[kept], faces
 
 
 def crossed_cubes(block: np.ndarray) -> np.ndarray:

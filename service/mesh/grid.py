@@ -260,3 +260,18 @@ def mesh_levels(points: np.ndarray, normalisation, resolution: int, region: Regi
         return cloud_levels(points, resolution, options)
     corners = normalisation.to_model(region.corners()).astype(np.float64)
     return region_levels(points, corners[0], corners[1], resolution, options)
+
+
+def tile_levels(resolution: int, first: np.ndarray, last: np.ndarray,
+                options: MeshOptions) -> list[Grid]:
+    """The levels (finest first) of a tile's grid: lattice indices ``first``..``last`` of the
+    lattice of ``resolution`` about the tile's model-frame origin, each coarser level the grid of
+    twice the voxel covering the finer (as a region's)."""
+    family = key_resolution(resolution)
+
+    def coarser(grid: Grid) -> Grid:
+        fine_first, fine_last = grid.index_range()
+        return lattice_grid(family, 2 * grid.step, fine_first // 2, -(-fine_last // 2))
+
+    return _coarser_levels(lattice_grid(family, family // resolution, first, last), coarser,
+                           options)

@@ -19,7 +19,7 @@ import onnxruntime as ort
 
 from surfr import pipeline
 from surfr.core import contract
-from surfr.core.features import InCellKNN, cell_ids
+from surfr.core.features import InCellKNN, Normalisation, cell_ids
 from surfr.errors import InputError, NoSurfaceError
 from surfr.mesh.region import Region
 from surfr.mesh.surface_level import surface_level_of
@@ -29,10 +29,12 @@ from surfr.model.encoding import CellMaxima, Encoding, cell_order
 from surfr.model.ensemble import check_ensemble, ensemble_field
 from surfr.model.far_field import box_distance, in_model_cube
 from surfr.model.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
-from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
-                           MeshOptions, PrepareOptions)
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAULT_TILES,
+                           CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
+from surfr.scene.mesh import mesh_tiled
+from surfr.scene.tiles import TiledEncoding
 from surfr.result import Mesh
 from surfr.timing import StageTimer
 
@@ -62,10 +64,11 @@ WARM_UP_LEVEL_TOLERANCE = 0.01
 healthy model's is under 0.0001 on that clean sphere, and meshing the level hides a wrong one."""
 
 
-def graphs_id(model_version: str, precision: str, prepare: PrepareOptions) -> str:
-    """Names the graphs and the preparation in the caches (encodings, decoded values, ETags):
-    another model's, precision's or preparation's differ."""
-    return f"{model_version}/{precision}/{prepare.digest()}"
+def graphs_id(model_version: str, precision: str, prepare: PrepareOptions,
+              tiles: TileOptions = DEFAULT_TILES) -> str:
+    """Names the graphs, the preparation and the tile plan in the caches (encodings, decoded
+    values, ETags): another model's, precision's, preparation's or tiling's differ."""
+    return f"{model_version}/{precision}/{prepare.digest()}/{tiles.digest()}"
 
 
 class Engine:
@@ -93,12 +96,13 @@ class Engine:
     """
 
     def __init__(self, artifacts: str | os.PathLike | None = None, threads: int | None = None,
-                 precision: str = DEFAULT_PRECISION, prepare: PrepareOptions = DEFAULT_PREPARE):
+                 precision: str = DEFAULT_PRECISION, prepare: PrepareOptions = DEFAULT_PREPARE,
+                 tiles: TileOptions = DEFAULT_TILES):
         if precision not in PRECISION_GRAPHS:
             raise ValueError(f"precision must be one of {sorted(PRECISION_GRAPHS)}, "
                              f"got {precision!r}")
         self.precision = precision
-        self.prepare = prepare
+        self.prepare, self.tiles = prepare, tiles
         encoder_graph, decoder_graph = (PRECISION_GRAPHS[precision][role]
                                         for role in ("encoder", "decoder"))
         self.model_card, graphs = load_artifacts(artifacts,
@@ -107,7 +111,7 @@ class Engine:
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
         self.k: int = model.k
-        self.graphs_id = graphs_id(self.model_version, precision, prepare)
+        self.graphs_id = graphs_id(self.model_version, precision, prepare, tiles)
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
@@ -135,9 +139,26 @@ class Engine:
         the preparation, the field read from their outputs and the decoder's batch size."""
         return f"{self.graphs_id}, {contract.FIELD_ID}, batch {DECODE_BATCH}"
 
-    def encode(self, points: object) -> Encoding:
+    def encode(self, points: object) -> Encoding | TiledEncoding:
         """Prepare an input-frame cloud [P, 3] (``surfr.prepare.cloud``: InputError if bad;
-        strays left out, dense noisy clouds denoised, as ``self.prepare`` says) and encode it.
+        strays left out, dense noisy clouds denoised, as ``self.prepare`` says) and encode it:
+        in one cube as an object (an Encoding), or, for a cloud the tile plan cuts
+        (``self.tiles``), as a TiledEncoding whose tiles are encoded when first meshed."""
+        timer = StageTimer()
+        with timer.stage("encode"):
+            prepared = prepare_cloud(points, self.prepare, self.tiles, self.workers)
+        if prepared.plan is not None:
+            return TiledEncoding(plan=prepared.plan, points=prepared.points,
+                                 model_version=self.model_version, outliers=prepared.outliers,
+                                 options=self.tiles, timings=timer.as_dict())
+        encoding = self.encode_model_points(prepared.model_points, prepared.normalisation,
+                                            prepared.outliers)
+        encoding.timings["encode"] += timer.as_dict()["encode"]
+        return encoding
+
+    def encode_model_points(self, model_points: np.ndarray, normalisation: Normalisation,
+                            left_out: int = 0) -> Encoding:
+        """Encode model-frame float32 points [P, 3] fitted by ``normalisation``.
 
         The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point cell
         features are folded into the per-cell maxima (``CellMaxima``), and the cells graph then
@@ -147,9 +168,6 @@ class Engine:
         """
         timer = StageTimer()
         with timer.stage("encode"):
-            prepared = prepare_cloud(points, self.prepare, self.workers)
-            normalisation, model_points = prepared.normalisation, prepared.model_points
-            left_out = prepared.outliers
             finest = max(self.scales)
             model_points = model_points[cell_order(cell_ids(model_points, finest), finest)]
             widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}
@@ -265,6 +283,13 @@ class Engine:
         NoSurfaceError when the mesh has no faces.
         """
         self._check_encoding(encoding)
+        if isinstance(encoding, TiledEncoding):
+            check_ensemble(ensemble)
+            if ensemble > 1:
+                raise InputError("ensembles are not available for clouds meshed in tiles")
+            if region is not None and not isinstance(region, Region):
+                region = Region.parse(region)
+            return mesh_tiled(self, encoding, resolution, region, meshing, cleanup)
         return pipeline.mesh_encoding(self, encoding, resolution, region, ensemble, meshing,
                                       cleanup, use_cache)
 
@@ -326,7 +351,8 @@ class Engine:
         if encoding.model_version != self.model_version:
             raise InputError(f"this encoding was made by model {encoding.model_version}, the "
                              f"engine runs {self.model_version}: encode the cloud again")
-        if len(encoding.point_features) != len(self.scales):
+        if not isinstance(encoding, TiledEncoding) and len(encoding.point_features) != len(
+                self.scales):
             raise InputError("the encoding does not match the model's scales: encode again")
 
 

@@ -8,27 +8,33 @@ import numpy as np
 
 from surfr.core.features import Normalisation
 from surfr.errors import InputError
-from surfr.options import PrepareOptions
+from surfr.options import PrepareOptions, TileOptions
 from surfr.prepare import denoise, outliers
 from surfr.prepare.checks import MIN_POINTS, check_points
+from surfr.scene.plan import TilePlan, plan_tiles
 
 log = logging.getLogger("surfr.prepare")
 
 
 @dataclass(frozen=True)
 class PreparedCloud:
-    """Model-frame float32 points [P, 3], the frame they were fitted in, and how many input
-    points were left out as strays."""
+    """A cloud ready to encode: in one cube, model-frame float32 points [P, 3] and the frame
+    they were fitted in; in tiles (``plan``), the input-frame float64 points. ``outliers``
+    counts the input points left out as strays."""
 
-    model_points: np.ndarray
-    normalisation: Normalisation
+    points: np.ndarray
     outliers: int
+    plan: TilePlan | None = None
+    model_points: np.ndarray | None = None
+    normalisation: Normalisation | None = None
 
 
-def prepare_cloud(points: object, options: PrepareOptions, workers: int = 1) -> PreparedCloud:
-    """Check the cloud (InputError if bad), leave out stray points far from its main body, fit
-    the model frame to the rest, and move a dense noisy cloud's points onto their local planes
-    (``options``; ``workers``: threads of the neighbour searches)."""
+def prepare_cloud(points: object, options: PrepareOptions, tiles: TileOptions,
+                  workers: int = 1) -> PreparedCloud:
+    """Check the cloud (InputError if bad), leave out stray points far from its main body, and
+    either plan its tiles (``surfr.scene.plan``) or fit the model frame to it and move a dense
+    noisy cloud's points onto their local planes (``options``; ``workers``: threads of the
+    neighbour searches)."""
     points = check_points(points)
     stray = outliers.find_outliers(points, options, workers)
     left_out = int(stray.sum())
@@ -39,6 +45,10 @@ def prepare_cloud(points: object, options: PrepareOptions, workers: int = 1) -> 
         if len(points) < MIN_POINTS:
             raise InputError(f"only {len(points)} of {len(stray)} points lie together (the rest "
                              f"are scattered far apart); at least {MIN_POINTS} are needed")
+    plan = plan_tiles(points, tiles)
+    if plan is not None:
+        return PreparedCloud(points=points, outliers=left_out, plan=plan)
     normalisation = Normalisation.fit(points)
     model_points = denoise.project_dense_cloud(normalisation.to_model(points), options, workers)
-    return PreparedCloud(model_points, normalisation, left_out)
+    return PreparedCloud(points=points, outliers=left_out, model_points=model_points,
+                         normalisation=normalisation)

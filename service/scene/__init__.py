@@ -1,0 +1,1 @@
+"""Scenes: clouds reconstructed in tiles, meshed as one seamless surface."""

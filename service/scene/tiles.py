@@ -1,0 +1,136 @@
+"""A cloud in tiles: its points, its tile plan, each tile's encoding (made when first needed,
+least recently used out past a byte budget) and each tile's decoded values (kept, so a re-mesh
+decodes nothing it has decoded before)."""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from surfr.core.features import MODEL_EXTENT
+from surfr.core.sampling import hashed_sample
+from surfr.mesh.grid import Grid
+from surfr.model.lattice import CachedEvaluator, ValueLattice, pack_keys
+from surfr.options import TileOptions
+from surfr.prepare.checks import MIN_POINTS
+from surfr.scene.plan import TileIndex, TilePlan
+from surfr.timing import StageTimer
+
+if TYPE_CHECKING:
+    from surfr.model.encoding import Encoding
+    from surfr.model.engine import Engine
+
+
+@dataclass(eq=False)
+class TiledEncoding:
+    """A cloud reconstructed in tiles: the input-frame float64 ``points`` (strays left out),
+    their ``plan``, and per tile its encoding (cached) and decoded values."""
+
+    plan: TilePlan
+    points: np.ndarray
+    model_version: str
+    options: TileOptions
+    outliers: int = 0
+    timings: dict[str, float] = field(default_factory=dict)
+    values: dict[TileIndex, ValueLattice] = field(default_factory=dict)
+    _encoded: OrderedDict = field(default_factory=OrderedDict, repr=False)
+    _span_counts: dict = field(default_factory=dict, repr=False)
+
+    def tile_cloud(self, tile: TileIndex) -> np.ndarray:
+        """The tile's model-frame float32 points: those in its span, an order-independent
+        sample of ``max_tile_points`` where there are more."""
+        span = self.points[self.plan.span_points(self.points, tile)]
+        if len(span) > self.options.max_tile_points:
+            span = span[hashed_sample(span, self.options.max_tile_points)]
+        return self.plan.normalisation(tile).to_model(span)
+
+    def tile_encoding(self, engine: Engine, tile: TileIndex, timer: StageTimer):
+        """The tile's encoding and its kNN index, encoded now unless held."""
+        held = self._encoded.get(tile)
+        if held is not None:
+            self._encoded.move_to_end(tile)
+            return held
+        with timer.stage("encode"):
+            encoding = engine.encode_model_points(self.tile_cloud(tile),
+                                                  self.plan.normalisation(tile))
+        held = (encoding, engine.lazy_knn(encoding, timer))
+        self._encoded[tile] = held
+        while (len(self._encoded) > 1 and sum(e.nbytes for e, _ in self._encoded.values())
+               > self.options.max_encoded_bytes):
+            self._encoded.popitem(last=False)
+        return held
+
+    def has_points(self, tile: TileIndex) -> bool:
+        """Whether the tile's span holds enough points to encode."""
+        if tile not in self._span_counts:
+            self._span_counts[tile] = int(self.plan.span_points(self.points, tile).sum())
+        return self._span_counts[tile] >= MIN_POINTS
+
+    @property
+    def nbytes(self) -> int:
+        return (self.points.nbytes + sum(v.nbytes for v in self.values.values())
+                + sum(e.nbytes for e, _ in self._encoded.values()))
+
+
+class TileFields:
+    """Each tile's field (a ``CachedEvaluator`` on its values) for one mesh, made on first use;
+    ``commit`` stores what they decoded, so the next tile reads the same values."""
+
+    def __init__(self, engine: Engine, tiled: TiledEncoding, timer: StageTimer):
+        self.engine, self.tiled, self.timer = engine, tiled, timer
+        self.fields: dict[TileIndex, CachedEvaluator] = {}
+
+    def __getitem__(self, tile: TileIndex) -> CachedEvaluator:
+        if tile not in self.fields:
+            lattice = self.tiled.values.setdefault(tile, ValueLattice())
+
+            def decode(queries: np.ndarray, tile=tile) -> np.ndarray:
+                encoding, knn = self.tiled.tile_encoding(self.engine, tile, self.timer)
+                return self.engine.model_sdf(encoding, queries, self.timer, knn)
+            self.fields[tile] = CachedEvaluator(lattice, self.engine.values_id, decode)
+        return self.fields[tile]
+
+    def commit(self) -> None:
+        for tile_field in self.fields.values():
+            tile_field.commit()
+
+    @property
+    def voxels(self) -> int:
+        return sum(f.voxels for f in self.fields.values())
+
+    @property
+    def decoded(self) -> int:
+        return sum(f.decoded for f in self.fields.values())
+
+
+class OwnedField:
+    """What meshing one tile asks of the decoder (an ``Evaluate`` on that tile's grids): each
+    voxel answered by the tile whose core holds it, on that tile's lattice, so a voxel has one
+    value whichever tile's mesh needs it. All tiles share the scale, so the values need no
+    conversion."""
+
+    def __init__(self, fields: TileFields, tile: TileIndex, resolution: int):
+        self.fields, self.tile, self.resolution = fields, tile, resolution
+        self.plan = fields.tiled.plan
+        self.centre = self.plan.centre_voxel(tile, resolution)
+
+    def __call__(self, grid: Grid, flat_index: np.ndarray) -> np.ndarray:
+        step = grid.family // self.resolution  # lattice units per voxel of this resolution
+        coordinates = grid._lattice_coordinates(np.asarray(flat_index))
+        voxels = self.centre + coordinates // step
+        owners = np.floor_divide(voxels, self.plan.core_voxels(self.resolution))
+        values = np.empty(len(voxels), dtype=np.float32)
+        unit = MODEL_EXTENT / grid.family
+        for owner in np.unique(owners, axis=0):
+            rows = np.flatnonzero(np.all(owners == owner, axis=1))
+            owner = tuple(int(i) for i in owner)
+            local = (voxels[rows] - self.plan.centre_voxel(owner, self.resolution)) * step
+            positions = (local * unit).astype(np.float32)
+            if owner != self.tile and not self.fields.tiled.has_points(owner):
+                owner, local = self.tile, coordinates[rows]  # nothing there to encode
+                positions = (local * unit).astype(np.float32)
+            values[rows] = self.fields[owner]._answer(grid.family, pack_keys(local),
+                                                      lambda r, p=positions: p[r])
+        return values
