@@ -3,6 +3,9 @@ least recently used out past a byte budget) and each tile's decoded values (kept
 decodes nothing it has decoded before)."""
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -11,6 +14,7 @@ import numpy as np
 
 from surfr.core.features import MODEL_EXTENT
 from surfr.core.sampling import hashed_sample
+from surfr.errors import InputError
 from surfr.mesh.grid import Grid
 from surfr.model.lattice import CachedEvaluator, ValueLattice, pack_keys
 from surfr.options import TileOptions
@@ -21,6 +25,50 @@ from surfr.timing import StageTimer
 if TYPE_CHECKING:
     from surfr.model.encoding import Encoding
     from surfr.model.engine import Engine
+
+
+TILED_FORMAT = "surfr-tiled-encoding-1"
+
+
+class TileValues(dict):
+    """Each tile's decoded values (tile index → ValueLattice), stored as one blob."""
+
+    @property
+    def nbytes(self) -> int:
+        return sum(lattice.nbytes for lattice in self.values())
+
+    def to_bytes(self) -> bytes:
+        tiles = sorted(self)
+        buffer = io.BytesIO()
+        np.savez(buffer, tiles=np.array(tiles, dtype=np.int64).reshape(-1, 3),
+                 **{f"tile_{i}": np.frombuffer(self[tile].to_bytes(), dtype=np.uint8)
+                    for i, tile in enumerate(tiles)})
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TileValues:
+        """What ``to_bytes`` wrote; InputError for anything else."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+                return cls({tuple(int(i) for i in tile):
+                            ValueLattice.from_bytes(archive[f"tile_{i}"].tobytes())
+                            for i, tile in enumerate(archive["tiles"])})
+        except InputError:
+            raise
+        except Exception as error:
+            raise InputError(f"not SurfR tile values ({type(error).__name__})") from error
+
+
+def encoding_from_bytes(data: bytes):
+    """An Encoding or a TiledEncoding from the bytes either wrote (its header says which)."""
+    from surfr.model.encoding import Encoding  # the encoding module imports the lattice only
+
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            tiled = json.loads(archive["header"].tobytes().decode()).get("format") == TILED_FORMAT
+    except Exception as error:
+        raise InputError(f"not a SurfR encoding ({type(error).__name__})") from error
+    return TiledEncoding.from_bytes(data) if tiled else Encoding.from_bytes(data)
 
 
 @dataclass(eq=False)
@@ -34,7 +82,7 @@ class TiledEncoding:
     options: TileOptions
     outliers: int = 0
     timings: dict[str, float] = field(default_factory=dict)
-    values: dict[TileIndex, ValueLattice] = field(default_factory=dict)
+    values: TileValues = field(default_factory=lambda: TileValues())
     _encoded: OrderedDict = field(default_factory=OrderedDict, repr=False)
     _span_counts: dict = field(default_factory=dict, repr=False)
 
@@ -70,8 +118,50 @@ class TiledEncoding:
 
     @property
     def nbytes(self) -> int:
-        return (self.points.nbytes + sum(v.nbytes for v in self.values.values())
+        return (self.points.nbytes + self.values.nbytes
                 + sum(e.nbytes for e, _ in self._encoded.values()))
+
+    def to_bytes(self) -> bytes:
+        """An uncompressed ``.npz`` (no pickles): the points, the plan and the options; the
+        tiles are encoded again where they are meshed, and the values are stored on their own
+        (``TileValues.to_bytes``)."""
+        plan = self.plan
+        header = {"format": TILED_FORMAT, "model_version": self.model_version,
+                  "outliers": int(self.outliers), "core_side": plan.core_side,
+                  "margin_share": plan.margin_share, "spacing": plan.spacing,
+                  "options": dataclasses.asdict(self.options)}
+        buffer = io.BytesIO()
+        np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+                 points=self.points, origin=plan.origin,
+                 tiles=np.array(plan.tiles, dtype=np.int64).reshape(-1, 3))
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> TiledEncoding:
+        """What ``to_bytes`` wrote; InputError for anything else or anything corrupt."""
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+                header = json.loads(archive["header"].tobytes().decode())
+                if header.get("format") != TILED_FORMAT:
+                    raise InputError(f"tiled encoding format {header.get('format')!r} is not "
+                                     f"{TILED_FORMAT}: encode the cloud again")
+                points, origin, tiles = archive["points"], archive["origin"], archive["tiles"]
+                plan = TilePlan(origin=origin, core_side=float(header["core_side"]),
+                                margin_share=float(header["margin_share"]),
+                                tiles=tuple(tuple(int(i) for i in tile) for tile in tiles),
+                                spacing=float(header["spacing"]))
+                options = TileOptions(**header["options"])
+        except InputError:
+            raise
+        except Exception as error:  # zip, npy, JSON and key errors all mean the same
+            raise InputError(f"not a SurfR tiled encoding ({type(error).__name__}: "
+                             f"{error})") from error
+        if (points.dtype != np.float64 or points.ndim != 2 or points.shape[1] != 3
+                or not np.isfinite(points).all() or origin.shape != (3,)
+                or not np.isfinite(origin).all() or not plan.core_side > 0 or not plan.tiles):
+            raise InputError("corrupt SurfR tiled encoding: arrays or plan do not match")
+        return cls(plan=plan, points=points, model_version=str(header["model_version"]),
+                   options=options, outliers=int(header["outliers"]))
 
 
 class TileFields:
