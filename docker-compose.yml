@@ -8,7 +8,9 @@ x-surfr: &surfr
     SURFR_REDIS_URL: redis://redis:6379/0
     SURFR_REDIS_TTL_S: "86400"
     SURFR_THREADS: "2"
-    SURFR_MAX_CONCURRENT_JOBS: "1"
+    # Two slots: long jobs (heavy /sdf, meshes at 512, ensembles) may take one, so uploads and
+    # ordinary meshes always have the other (SURFR_SHORT_JOB_SLOTS).
+    SURFR_MAX_CONCURRENT_JOBS: "2"
     SURFR_QUEUE_TIMEOUT_S: "30"
     SURFR_MAX_UPLOAD_BYTES: "67108864"
   depends_on:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api_support import npy_bytes, sphere_cloud
+from api_support import ServiceProcess, npy_bytes, sphere_cloud
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.errors import InputError
@@ -163,3 +163,104 @@ def test_healthz_answers_while_a_hostile_body_is_parsed(what):
         slowest, response = slowest_healthz_while(client, request)
         assert response.status_code == expected, response.text
         assert slowest < 1.0, f"/healthz waited {slowest:.2f} s"
+
+
+# ------------------------------------------------ a request's engine work: budget, slots, cancel
+
+def upload_sphere(client, seed: int, points: int = 300) -> str:
+    response = client.post("/v1/clouds", params={"format": "npy"}, headers=OCTET,
+                           content=npy_bytes(sphere_cloud(points, seed=seed)))
+    assert response.status_code == 201, response.text
+    return response.json()["id"]
+
+
+def test_sdf_work_over_the_budget_is_413_before_any_decoding():
+    """600k queries × ensemble 8 is 4.8M decoder queries, over the default budget (4M): refused
+    at once, not run for minutes in a slot."""
+    with TestClient(create_app(Settings(threads=1)), raise_server_exceptions=False) as client:
+        cloud = upload_sphere(client, 9)
+        queries = np.random.default_rng(0).uniform(-1, 1, (600_000, 3))
+        began = time.perf_counter()
+        response = client.post(f"/v1/clouds/{cloud}/sdf", params={"ensemble": 8},
+                               content=npy_bytes(queries), headers=OCTET)
+        assert response.status_code == 413, response.text
+        assert "SURFR_MAX_DECODER_QUERIES" in response.json()["message"]
+        assert time.perf_counter() - began < 30  # not minutes of decoding
+        assert client.app.state.metrics.jobs_running._value.get() == 0
+
+
+def test_a_mesh_past_the_budget_stops_with_413():
+    settings = Settings(threads=1, max_decoder_queries=5000)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        cloud = upload_sphere(client, 10)
+        response = client.get(f"/v1/clouds/{cloud}/mesh", params={"resolution": 64})
+        assert response.status_code == 413, response.text
+        assert "decoder queries" in response.json()["message"]
+        small = client.post(f"/v1/clouds/{cloud}/sdf", json={"points": [[0, 0, 0]] * 10})
+        assert small.status_code == 200  # the budget is per request
+
+
+def test_heavy_requests_cannot_take_every_slot():
+    """Two slots, two heavy /sdf requests: the second waits (503 after the queue timeout) while
+    a mesh still runs in the slot kept for short jobs."""
+    settings = Settings(threads=1, max_concurrent_jobs=2, queue_timeout_s=1.0)
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        cloud = upload_sphere(client, 11)
+        engine, release, started = client.app.state.engine, threading.Event(), threading.Event()
+        real_sdf = engine.sdf
+
+        def slow_sdf(*args):
+            started.set()
+            release.wait(60)
+            return real_sdf(*args)
+
+        engine.sdf = slow_sdf
+        heavy = np.zeros((200_000, 3))
+        results = {}
+
+        def post(name):
+            results[name] = client.post(f"/v1/clouds/{cloud}/sdf", params={"ensemble": 4},
+                                        content=npy_bytes(heavy), headers=OCTET)
+
+        first = threading.Thread(target=post, args=("first",))
+        first.start()
+        assert started.wait(30)
+        post("second")
+        mesh = client.get(f"/v1/clouds/{cloud}/mesh", params={"resolution": 32})
+        release.set()
+        first.join()
+        engine.sdf = real_sdf
+        assert results["second"].status_code == 503, results["second"].text
+        assert mesh.status_code == 200, mesh.text
+        assert results["first"].status_code == 200
+
+
+def jobs_running(url: str) -> float:
+    for line in httpx.get(f"{url}/metrics", timeout=10).text.splitlines():
+        if line.startswith("surfr_jobs_running "):
+            return float(line.split()[-1])
+    raise AssertionError("no surfr_jobs_running in /metrics")
+
+
+def test_the_work_of_a_client_that_gave_up_stops(tmp_path):
+    """A real uvicorn process: an /sdf request of 600k decoder queries whose client gives up
+    after 2 s stops at its next decoder batch and frees its slot, instead of decoding on."""
+    service = ServiceProcess({"SURFR_THREADS": "1", "SURFR_WARM_UP": "false"},
+                             tmp_path / "service.log").wait_ready()
+    try:
+        cloud = sphere_cloud(2000, seed=12)
+        upload = httpx.post(f"{service.url}/v1/clouds", params={"format": "npy"},
+                            content=npy_bytes(cloud), headers=OCTET, timeout=60)
+        assert upload.status_code == 201, upload.text
+        near = cloud[np.random.default_rng(1).integers(0, len(cloud), 150_000)] * 0.999
+        with pytest.raises(httpx.ReadTimeout):
+            httpx.post(f"{service.url}/v1/clouds/{upload.json()['id']}/sdf",
+                       params={"ensemble": 4}, content=npy_bytes(near), headers=OCTET,
+                       timeout=httpx.Timeout(60, read=2))
+        deadline = time.monotonic() + 20
+        while jobs_running(service.url) > 0 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert jobs_running(service.url) == 0, "the abandoned job is still decoding"
+        assert "the job was stopped" in service.log_path.read_text()
+    finally:
+        service.stop()

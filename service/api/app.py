@@ -66,7 +66,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                               settings.redis_ttl_s, settings.redis_timeout_s)
         app.state.engine, app.state.cache = engine, cache
         app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,
-                                   settings.retry_after_s, metrics, settings.trim_memory)
+                                   settings.retry_after_s, metrics, settings.trim_memory,
+                                   settings.short_job_slots, settings.long_job_queries,
+                                   settings.max_decoder_queries)
         log.info("SurfR model %s loaded; cache: %s", engine.model_version, cache.health().detail)
         try:
             yield

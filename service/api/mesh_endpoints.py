@@ -141,6 +141,16 @@ async def encode(jobs: JobRunner, engine: Engine, metrics: Metrics, points: np.n
     return encoding, seconds
 
 
+MESH_QUERIES_PER_SQUARE_VOXEL = 4
+"""A mesh's decoder queries are about this many per resolution² per member (a 20k-point sphere:
+3.4 at 128, with no values cached): the estimate that makes a mesh a long job."""
+
+
+def mesh_cost(resolution: int, ensemble: int) -> int:
+    """Estimated decoder queries of a mesh (none cached): what JobRunner calls its cost."""
+    return MESH_QUERIES_PER_SQUARE_VOXEL * resolution ** 2 * ensemble
+
+
 async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encoding: Encoding,
                         cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
                         meshing: MeshOptions, cache: EncodingCache | None = None,
@@ -160,7 +170,7 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         return result, data, time.perf_counter() - start
 
     held_bytes = encoding.values.nbytes
-    result, data, write_s = await jobs.run(job)
+    result, data, write_s = await jobs.run(job, cost=mesh_cost(resolution, ensemble))
     if cache is not None and (result.decoder_queries or encoding.values.nbytes != held_bytes):
         await run_in_threadpool(cache.put_values, cloud_id, encoding,
                                 bool(result.decoder_queries))

@@ -54,6 +54,17 @@ class Settings(BaseSettings):
         2, ge=1, description="Engine jobs (encode, mesh, sdf) running at once in this process.")
     queue_timeout_s: float = Field(
         10.0, ge=0, description="Seconds a request waits for a free job slot before 503.")
+    max_decoder_queries: int = Field(
+        4_000_000, ge=1, description="Decoder queries one request may run (an /sdf request's "
+        "queries × ensemble members, a mesh's voxels × members, counted as it decodes): 413 "
+        "above, before any work for /sdf, as soon as it is passed for a mesh.")
+    long_job_queries: int = Field(
+        500_000, ge=0, description="A job estimated to need more decoder queries than this "
+        "(/sdf: queries × ensemble; mesh: 4 × resolution² × ensemble) is long: long jobs may "
+        "hold every engine slot but SURFR_SHORT_JOB_SLOTS.")
+    short_job_slots: int = Field(
+        1, ge=0, description="Engine slots long jobs may not take (they always get at least "
+        "one), so uploads and ordinary meshes keep running beside heavy requests.")
     retry_after_s: int = Field(
         5, ge=1, description="Retry-After header (seconds) sent with a 503.")
     body_timeout_s: float = Field(

@@ -18,6 +18,7 @@ import numpy as np
 import onnxruntime as ort
 
 from surfr import pipeline
+from surfr.cancellation import current_check
 from surfr.core import contract
 from surfr.core.features import InCellKNN, Normalisation, cell_ids
 from surfr.errors import InputError, NoSurfaceError
@@ -316,8 +317,10 @@ class Engine:
         feed = cloud_feed(encoding, self.scales)
         index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)
+        check = current_check()  # raises between batches to stop the work (surfr.cancellation)
 
         def decode_batch(begin: int) -> tuple[float, float]:
+            check(min(DECODE_BATCH, len(queries) - begin))
             start = time.perf_counter()
             batch = np.ascontiguousarray(queries[begin:begin + DECODE_BATCH], dtype=np.float32)
             batch_feed = dict(feed)

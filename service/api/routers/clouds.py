@@ -13,7 +13,7 @@ from surfr.api.dependencies import (get_body_budget, get_cache, get_engine, get_
                                       get_jobs, get_metrics, get_owner, get_ownership,
                                       get_settings)
 from surfr.api.encodings import encoding_for
-from surfr.api.errors import UnknownCloud
+from surfr.api.errors import PayloadTooLarge, UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
                                         Region, Resolution, cached_encoding,
@@ -176,10 +176,16 @@ async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engi
     (outside).
     """
     queries = await read_sdf_queries(request, settings, budget)
+    work = len(queries) * ensemble
+    if work > settings.max_decoder_queries:
+        raise PayloadTooLarge(f"{len(queries)} queries × ensemble {ensemble} = {work} decoder "
+                              f"queries; the limit is {settings.max_decoder_queries} "
+                              "(SURFR_MAX_DECODER_QUERIES): send fewer queries per request or "
+                              "a smaller ensemble")
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "sdf")
     normalisation = encoding.normalisation
-    sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, meshing)
+    sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, meshing, cost=work)
     lower_bounds = int((~in_model_cube(normalisation, queries)).sum())
     cube_lo, cube_hi = model_cube_bounds(normalisation)
     return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=lower_bounds,
