@@ -25,6 +25,7 @@ from surfr.mesh.level_store import BuiltLevels
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
 from surfr.mesh.surface_level import relative_to_level, surface_level_of
+from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.model.artifacts import DEFAULT_PRECISION
 from surfr.model.ensemble import check_ensemble
 from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
@@ -94,6 +95,10 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
             "no surface found: the mesh has no faces. The points must sample a closed "
             "surface (not a plane, a line or a few scattered points); for a region, choose a "
             "box that the cloud's surface crosses")
+    if meshing.surface == "open":                                      # trim (open surface)
+        with timer.stage("trim"):
+            faces = trim_far_faces(vertices, faces, encoding.points, levels[0].voxel, meshing)
+            vertices, faces = used_vertices(vertices, faces)
     with timer.stage("postprocess"):                                   # clean up
         vertices, faces = clean_up(vertices, faces, lattice_resolution(levels[0]), cleanup)
     with timer.stage("marching_cubes"):

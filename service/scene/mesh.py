@@ -2,27 +2,27 @@
 voxel's value from the tile whose core holds it, and the pieces are joined by their lattice edges
 into one seamless mesh; open surfaces are then trimmed where no point is.
 
-The steps, per tile: levels on the tile's lattice (its core and a ring of ``SCENE_RING`` voxels)
-→ coarse to fine with signs propagated inside the tile (no border assumed outside) → marching
-cubes → the faces of the cells whose lower corner the core holds. Then: join → trim (open
-surfaces) → clean up.
+The steps: per tile, levels on the tile's lattice (its core and a ring of ``SCENE_RING`` voxels)
+and coarse to fine with signs propagated inside the tile (no border assumed outside); then per
+tile, its ring's voxels take their own tile's values and marching cubes keeps the faces of the
+cells whose lower corner the core holds; then join → trim (open surfaces) → clean up.
 """
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from surfr.cleanup import clean_up
-from surfr.core.sampling import hashed_sample
 from surfr.errors import NoSurfaceError
 from surfr.mesh.extract import marching_cubes_indexed
-from surfr.mesh.grid import check_resolution, tile_levels
+from surfr.mesh.grid import Grid, check_resolution, tile_levels
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
+from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
 from surfr.scene.plan import TileIndex, TilePlan, check_tile_resolution
@@ -37,8 +37,6 @@ log = logging.getLogger("surfr.scene")
 SCENE_RING = 2
 """Voxels of context meshed beyond a tile's core on each side (one more above, where the core's
 last cells end): sign propagation sees past the core's border."""
-TRIM_SAMPLE = 200_000
-"""Points the open-surface trim measures distances and local spacings on."""
 KEY_BITS = 20
 """Bits per axis of a lattice edge's key: a million voxels along each axis."""
 
@@ -58,10 +56,12 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
     tiles = tiles_meshed(plan, region)
-    pieces = []
+    levels = {}
     for tile in tqdm(tiles, desc="tiles", unit="tile", disable=None, leave=False):
-        pieces.append(mesh_tile(fields, tile, resolution, options, timer))
+        levels[tile] = refine_tile(fields, tile, resolution, options, timer)   # refine
         fields.commit()  # the next tile reads what this one decoded
+    with timer.stage("marching_cubes"):                                      # extract
+        pieces = [extract_tile(levels, tile, plan, resolution, options) for tile in tiles]
     with timer.stage("marching_cubes"):                                      # join
         vertices, faces = join_pieces(pieces, plan, resolution)
         if region is not None:
@@ -94,10 +94,25 @@ def tiles_meshed(plan: TilePlan, region: Region | None) -> list[TileIndex]:
     return sorted(tile for tile, keep in zip(plan.tiles, meets) if keep)
 
 
-def mesh_tile(fields: TileFields, tile: TileIndex, resolution: int, options: MeshOptions,
-              timer: StageTimer) -> tuple[np.ndarray, np.ndarray]:
-    """The faces of the cells whose lower corner ``tile``'s core holds: vertices as global
-    lattice coordinates (float64 [V, 3], voxels from the plan's origin) and faces [F, 3]."""
+@dataclass(frozen=True)
+class TileLevel:
+    """A tile's finest level after refinement: its grid, its values, and the global lattice
+    index of its voxel (0, 0, 0)."""
+
+    grid: Grid
+    values: np.ndarray
+    first: np.ndarray
+
+    def box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global lattice indices of the grid's first and last voxel per axis."""
+        return self.first, self.first + np.asarray(self.grid.shape) - 1
+
+
+def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: MeshOptions,
+                timer: StageTimer) -> TileLevel:
+    """The tile's finest level: its core and a ring of ``SCENE_RING`` voxels (one more above,
+    where the core's last cells end), refined coarse to fine with signs propagated inside the
+    tile (no border assumed outside) and values decoded by their voxels' own tiles."""
     plan = fields.tiled.plan
     encoding, _ = fields.tiled.tile_encoding(fields.engine, tile, timer)
     cores = plan.core_voxels(resolution)
@@ -106,9 +121,41 @@ def mesh_tile(fields: TileFields, tile: TileIndex, resolution: int, options: Mes
     levels = tile_levels(resolution, first, last, options)
     values, _ = coarse_to_fine_grid(levels, encoding.points, OwnedField(fields, tile, resolution),
                                     False, timer, options)
-    with timer.stage("marching_cubes"):
-        coordinates, faces = marching_cubes_indexed(levels[0], values, 0.0, options)
-    coordinates = coordinates + (plan.centre_voxel(tile, resolution) + first)
+    return TileLevel(levels[0], values, plan.centre_voxel(tile, resolution) + first)
+
+
+def take_owners_values(levels: dict[TileIndex, TileLevel], tile: TileIndex, cores: int
+                       ) -> np.ndarray:
+    """``tile``'s values with every voxel that another refined tile's core holds replaced by
+    that tile's own value: each voxel has one value in every grid that holds it, so the cells
+    on both sides of a seam see the same corners."""
+    level = levels[tile]
+    values = level.values.copy()
+    lo, hi = level.box()
+    for offset in np.ndindex(3, 3, 3):
+        owner = tuple(int(i) + d - 1 for i, d in zip(tile, offset))
+        if owner == tile or owner not in levels:
+            continue
+        core_lo = np.asarray(owner) * cores
+        a, b = np.maximum(lo, core_lo), np.minimum(hi, core_lo + cores - 1)
+        if np.any(a > b):
+            continue
+        source, source_lo = levels[owner].values, levels[owner].first
+        here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))
+        there = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, source_lo, b))
+        values[here] = source[there]
+    return values
+
+
+def extract_tile(levels: dict[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
+                 resolution: int, options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
+    """The faces of the cells whose lower corner ``tile``'s core holds: vertices as global
+    lattice coordinates (float64 [V, 3], voxels from the plan's origin) and faces [F, 3]."""
+    cores = plan.core_voxels(resolution)
+    level = levels[tile]
+    values = take_owners_values(levels, tile, cores)
+    coordinates, faces = marching_cubes_indexed(level.grid, values, 0.0, options)
+    coordinates = coordinates + level.first
     cells = np.floor(coordinates[faces].mean(axis=1)).astype(np.int64)
     owned = np.all(np.floor_divide(cells, cores) == np.asarray(tile), axis=1)
     return coordinates, faces[owned]
@@ -148,26 +195,3 @@ def faces_in_region(vertices: np.ndarray, faces: np.ndarray, region: Region) -> 
     centroids = vertices[faces].mean(axis=1)
     inside = np.all((centroids >= region.lo) & (centroids <= region.hi), axis=1)
     return faces[inside]
-
-
-def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, voxel: float,
-                   options: MeshOptions) -> np.ndarray:
-    """The faces of an open surface: those whose centroid lies within ``trim_spacings`` local
-    point spacings (the nearest point's distance to its 8th neighbour, on an order-independent
-    sample) or ``trim_voxels`` voxels of a point."""
-    if not len(faces):
-        return faces
-    sample = points[hashed_sample(points, TRIM_SAMPLE)]
-    tree = cKDTree(sample)
-    spacing = tree.query(sample, 9, workers=-1)[0][:, -1]
-    distance, nearest = tree.query(vertices[faces].mean(axis=1), 1, workers=-1)
-    reach = np.maximum(options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
-    return faces[distance <= reach]
-
-
-def used_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The mesh without vertices no face uses (their order kept)."""
-    used = np.zeros(len(vertices), dtype=bool)
-    used[faces.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    return vertices[used], remap[faces]

@@ -1,0 +1,167 @@
+"""Clouds meshed in tiles: the plan follows the point spacing, every voxel takes its value from the
+tile whose core holds it so the pieces join into one seamless mesh, a region gives the whole
+mesh's faces there, open surfaces are trimmed where no point is, and objects that fit one cube
+are not tiled. The machinery is checked with exact signed distances standing in for the
+decoder (``exact_decoder``), so these tests judge the tiling, not the network."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from conftest import chamfer_distance, sample_cloud, sphere_mesh, torus_mesh
+from scipy.spatial import cKDTree
+
+from surfr import CleanupOptions, Engine, MeshOptions
+from surfr.options import DEFAULT_TILES
+from surfr.scene.plan import plan_tiles
+from surfr.scene.tiles import TiledEncoding, encoding_from_bytes
+
+MAJOR, MINOR = 0.35, 0.15  # conftest's torus
+CLOSED = MeshOptions(surface="closed")
+SMALL_TILES = DEFAULT_TILES.replace(tile_above_points=1000, target_model_spacing=0.09)
+"""Tiles about a third of the torus wide (the plan's rule, with a coarser target spacing)."""
+
+
+def torus_sdf(x: np.ndarray) -> np.ndarray:
+    return np.hypot(np.hypot(x[:, 0], x[:, 1]) - MAJOR, x[:, 2]) - MINOR
+
+
+def ground_sdf(x: np.ndarray) -> np.ndarray:
+    """A ground slab from z = -0.5 to 0 (its top scanned, its bottom not) with a 0.4 m box
+    standing on it at the origin."""
+    box = np.max(np.abs(x - [0.0, 0.0, 0.2]) - 0.2, axis=1)
+    return np.minimum(np.abs(x[:, 2] + 0.25) - 0.25, box)
+
+
+def exact_decoder(engine: Engine, sdf) -> None:
+    """The engine decodes ``sdf`` (input frame) exactly, in each encoding's model units."""
+    def model_sdf(encoding, queries, timer, knn):
+        norm = encoding.normalisation
+        return (sdf(norm.to_input(queries)) * norm.scale).astype(np.float32)
+    engine.model_sdf = model_sdf
+
+
+@pytest.fixture(scope="module")
+def exact_torus():
+    engine = Engine(threads=2, tiles=SMALL_TILES)
+    exact_decoder(engine, torus_sdf)
+    return engine, engine.encode(sample_cloud(torus_mesh(), 8000, seed=2))
+
+
+def test_objects_that_fit_one_cube_are_not_tiled(engine):
+    assert plan_tiles(sample_cloud(sphere_mesh(), 6000, seed=1), DEFAULT_TILES) is None
+    assert not isinstance(engine.encode(sample_cloud(sphere_mesh(), 6000, seed=1)),
+                          TiledEncoding)
+
+
+def test_the_plan_follows_the_point_spacing():
+    """A 20 m ground of 100k points is tiled; the tile span puts its spacing where the training
+    clouds' is, and every point lies in exactly one planned core."""
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(0, 20, (100_000, 2)), rng.normal(0, 0.003, 100_000)])
+    plan = plan_tiles(ground, DEFAULT_TILES)
+    assert plan is not None and len(plan.tiles) > 4
+    assert plan.span_side == pytest.approx(plan.spacing * 1.8 / DEFAULT_TILES.target_model_spacing)
+    cores = {tuple(c) for c in np.unique(np.floor((ground - plan.origin) / plan.core_side)
+                                          .astype(int), axis=0)}
+    assert cores <= set(plan.tiles)  # every point's core, and the cores next to a point
+    for tile in set(plan.tiles) - cores:
+        lo = plan.origin + np.asarray(tile) * plan.core_side
+        gap = np.maximum(np.maximum(lo - ground, ground - lo - plan.core_side), 0).max(axis=1)
+        assert gap.min() <= DEFAULT_TILES.border_share * plan.core_side
+
+
+def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):
+    engine, encoding = exact_torus
+    assert isinstance(encoding, TiledEncoding)
+    assert encoding.plan.describe()["grid"][0] >= 3
+    mesh = engine.mesh(encoding, 64, meshing=CLOSED)
+    result = mesh.to_trimesh()
+    assert result.is_watertight and result.euler_number == 0  # genus 1, no seam left open
+    assert len(result.split(only_watertight=False)) == 1
+    assert np.abs(torus_sdf(mesh.vertices)).max() < 0.5 * encoding.plan.voxel(64)
+    assert chamfer_distance(result, torus_mesh()) < 0.012
+    assert mesh.tiles["tiles"] == len(encoding.plan.tiles)
+
+
+def test_no_faces_doubled_at_the_seams(exact_torus):
+    engine, encoding = exact_torus
+    mesh = engine.mesh(encoding, 64, meshing=CLOSED)
+    faces = np.sort(mesh.faces, axis=1)
+    assert len(np.unique(faces, axis=0)) == len(faces)
+    centroids = mesh.vertices[mesh.faces].mean(axis=1)
+    assert len(np.unique(np.round(centroids, 9), axis=0)) == len(faces)
+
+
+def test_a_region_across_a_tile_border_gives_the_whole_mesh_faces_there(exact_torus):
+    engine, encoding = exact_torus
+    plan = encoding.plan
+    border = plan.origin[0] + plan.core_side * (1 + min(t[0] for t in plan.tiles))
+    region = (border - 0.1, -0.5, -0.5, border + 0.1, 0.5, 0.5)
+    raw = CleanupOptions.none()  # smoothing moves vertices by what lies around them
+    whole = engine.mesh(encoding, 64, meshing=CLOSED, cleanup=raw)
+    part = engine.mesh(encoding, 64, region=region, meshing=CLOSED, cleanup=raw)
+
+    def centroids_in(mesh):
+        c = mesh.vertices[mesh.faces].mean(axis=1)
+        inside = np.all((c >= region[:3]) & (c <= region[3:]), axis=1)
+        return np.sort(np.round(c[inside], 6), axis=0)
+
+    expected = centroids_in(whole)
+    assert len(expected) > 500
+    np.testing.assert_allclose(centroids_in(part), expected, atol=1e-6)
+
+
+def test_a_tiled_encoding_survives_bytes(exact_torus):
+    engine, encoding = exact_torus
+    back = encoding_from_bytes(encoding.to_bytes())
+    assert isinstance(back, TiledEncoding) and back.plan.tiles == encoding.plan.tiles
+    np.testing.assert_array_equal(back.points, encoding.points)
+    first = engine.mesh(encoding, 48, meshing=CLOSED)
+    again = engine.mesh(back, 48, meshing=CLOSED)
+    np.testing.assert_array_equal(again.faces, first.faces)
+
+
+def scanned_ground(points: int = 90_000, seed: int = 3) -> np.ndarray:
+    """A 6 × 6 m flat ground with a box on it, sampled densely from above (2 mm noise)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-3, 3, (points, 2))
+    z = np.where(np.all(np.abs(xy) <= 0.2, axis=1), 0.4, 0.0) + rng.normal(0, 0.002, points)
+    sides = rng.uniform(-0.2, 0.2, (points // 20, 2))
+    wall = np.column_stack([np.full(len(sides), 0.2), sides[:, 0], sides[:, 1] + 0.2])
+    return np.vstack([np.column_stack([xy, z]), wall])
+
+
+@pytest.fixture(scope="module")
+def exact_ground():
+    engine = Engine(threads=2)
+    exact_decoder(engine, ground_sdf)
+    return engine, engine.encode(scanned_ground())
+
+
+def test_an_open_ground_comes_back_as_one_sheet_without_holes(exact_ground):
+    """Closed, the ground's surface runs on past the scan (where the inside under the ground
+    meets the outside above it); open, what lies farther than a few spacings from every point is
+    trimmed, and under the dense points the sheet has no hole: every point has a face within a
+    few spacings."""
+    engine, encoding = exact_ground
+    assert isinstance(encoding, TiledEncoding)
+    closed = engine.mesh(encoding, 64, meshing=CLOSED)
+    opened = engine.mesh(encoding, 64)  # auto: open for a tiled cloud
+    reach = 3.0 + MeshOptions().trim_spacings * 3 * encoding.plan.spacing
+    assert np.abs(closed.vertices[:, :2]).max() > reach + 0.1  # a skirt beyond the scan
+    assert np.abs(opened.vertices[:, :2]).max() <= reach
+    sheet = opened.to_trimesh()
+    assert len(sheet.split(only_watertight=False)) == 1
+    centroids = sheet.triangles_center
+    gap, _ = cKDTree(centroids).query(encoding.points[::7])
+    assert gap.max() < 3 * encoding.plan.spacing
+    # the surface is where the points are (smoothing rounds the box's edges a little)
+    assert np.percentile(np.abs(ground_sdf(opened.vertices)), 99) < 0.5 * encoding.plan.voxel(64)
+
+
+def test_surface_closed_keeps_objects_watertight(engine, sphere):
+    closed = engine.mesh(engine.encode(sphere.points), 48)
+    opened = engine.mesh(engine.encode(sphere.points), 48, meshing=MeshOptions(surface="open"))
+    assert closed.to_trimesh().is_watertight
+    assert len(opened.faces) > 0.9 * len(closed.faces)  # a well-scanned object loses little
