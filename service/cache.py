@@ -3,7 +3,8 @@
 An :class:`~service.engine.Encoding` is all a re-mesh needs, so caching it makes every mesh after
 the first skip the encoder. Ids are content hashes of the parsed points, so an entry never goes
 stale; it only leaves the cache (LRU eviction, Redis TTL, DELETE), and the API then answers 404
-with a message to upload the cloud again.
+with a message to upload the cloud again. While Redis cannot be reached, an id this replica does
+not hold raises :class:`CacheUnavailable` (503 + Retry-After): its fate is unknown, not "gone".
 """
 from __future__ import annotations
 
@@ -11,29 +12,22 @@ import logging
 import threading
 import time
 import uuid
-from collections import OrderedDict
-from dataclasses import dataclass
 from typing import Protocol
 
-import numpy as np
 import redis
 from redis.backoff import NoBackoff
 from redis.retry import Retry
 
+from surfr.cache_checks import check_cached_encoding, check_cached_values
+from surfr.errors import InputError
+from surfr.memory_cache import LOCAL_CLAIM, CacheHealth, MemoryCache
 from surfr.model.encoding import Encoding
 from surfr.model.lattice import ValueLattice
-from surfr.errors import InputError
+
+__all__ = ["LOCAL_CLAIM", "CacheHealth", "CacheUnavailable", "EncodingCache", "MemoryCache",
+           "RedisCache", "check_cached_encoding"]
 
 log = logging.getLogger("surfr.cache")
-
-
-@dataclass(frozen=True)
-class CacheHealth:
-    """What /readyz reports about the cache: ``ok`` False means degraded (still answering)."""
-
-    backend: str
-    ok: bool
-    detail: str
 
 
 class EncodingCache(Protocol):
@@ -67,106 +61,21 @@ class EncodingCache(Protocol):
     def encoding_claimed(self, cloud_id: str) -> bool:
         """Whether another replica's claim on encoding this cloud is still held."""
 
+    def renew_claim(self, cloud_id: str, token: str, ttl_s: float) -> bool:
+        """Extend a held claim to ``ttl_s`` from now (the encoder's heartbeat); False when it
+        is no longer this caller's."""
+
     def release_claim(self, cloud_id: str, token: str) -> None:
         """End a claim taken by ``claim_encoding``."""
 
 
-LOCAL_CLAIM = "local"
-"""The claim token when no other replica can be encoding (in-process cache, Redis down)."""
+class CacheUnavailable(Exception):
+    """The shared store cannot be reached and this replica's memory does not hold the id: the
+    answer is unknown (a 503 to retry, never a 404 that would tell a client to upload again)."""
 
-
-def check_cached_encoding(encoding: Encoding, scales: tuple[int, ...] | None) -> None:
-    """InputError unless an encoding read back from a shared store is one the engine can use:
-    every array finite, the points in the model cube, one s³-row cell array per model scale.
-    (A parseable but tampered entry would otherwise fail deep inside a mesh with a 500.)"""
-    arrays = [value for value in vars(encoding).values() if isinstance(value, np.ndarray)]
-    arrays += [item for value in vars(encoding).values() if isinstance(value, list)
-               for item in value if isinstance(item, np.ndarray)]
-    arrays.append(np.asarray(encoding.normalisation.centre))
-    if not all(np.isfinite(array).all() for array in arrays if array.dtype.kind == "f"):
-        raise InputError("corrupt SurfR encoding: NaN or infinite values")
-    if not np.isfinite(encoding.normalisation.scale) or not np.all(np.abs(encoding.points) <= 1):
-        raise InputError("corrupt SurfR encoding: points outside the model cube")
-    cells = getattr(encoding, "cell_rows", None) or getattr(encoding, "cell_features", None)
-    if scales is not None and cells is not None and (
-            len(cells) != len(scales) or any(len(c) != s ** 3 for c, s in zip(cells, scales))):
-        raise InputError("corrupt SurfR encoding: cell arrays do not match the model's scales")
-
-
-class MemoryCache:
-    """In-process LRU bounded by the encodings' total size in bytes (``Encoding.nbytes``: the
-    arrays and the decoded values beside them, which grow with each mesh: ``put_values``
-    counts them again)."""
-
-    def __init__(self, max_bytes: int):
-        self.max_bytes = max_bytes
-        self._entries: OrderedDict[str, Encoding] = OrderedDict()
-        self._sizes: dict[str, int] = {}
-        self._bytes = 0
-        self._lock = threading.Lock()
-
-    @property
-    def nbytes(self) -> int:
-        """Bytes held now."""
-        return self._bytes
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def get(self, cloud_id: str) -> Encoding | None:
-        with self._lock:
-            encoding = self._entries.get(cloud_id)
-            if encoding is not None:
-                self._entries.move_to_end(cloud_id)
-            return encoding
-
-    def put(self, cloud_id: str, encoding: Encoding) -> None:
-        size = encoding.nbytes
-        if size > self.max_bytes:
-            log.warning("encoding %s (%d bytes) exceeds the whole cache budget (%d bytes); "
-                        "not cached", cloud_id, size, self.max_bytes)
-            return
-        with self._lock:
-            if self._entries.pop(cloud_id, None) is not None:
-                self._bytes -= self._sizes.pop(cloud_id)
-            while self._entries and self._bytes + size > self.max_bytes:
-                evicted_id, _ = self._entries.popitem(last=False)
-                evicted_size = self._sizes.pop(evicted_id)
-                self._bytes -= evicted_size
-                log.info("evicted encoding %s (%d bytes)", evicted_id, evicted_size)
-            self._entries[cloud_id] = encoding
-            self._sizes[cloud_id] = size
-            self._bytes += size
-
-    def put_values(self, cloud_id: str, encoding: Encoding, decoded: bool = True) -> None:
-        """Count the grown value lattice of a held encoding (evicting others if it no longer
-        fits); an encoding no longer held is not stored again."""
-        if self.contains(cloud_id):
-            self.put(cloud_id, encoding)
-
-    def contains(self, cloud_id: str) -> bool:
-        with self._lock:
-            return cloud_id in self._entries
-
-    def delete(self, cloud_id: str) -> bool:
-        with self._lock:
-            encoding = self._entries.pop(cloud_id, None)
-            if encoding is None:
-                return False
-            self._bytes -= self._sizes.pop(cloud_id)
-            return True
-
-    def health(self) -> CacheHealth:
-        return CacheHealth("memory", True, f"{len(self._entries)} encodings, {self._bytes} bytes")
-
-    def claim_encoding(self, cloud_id: str, ttl_s: float) -> str | None:
-        return LOCAL_CLAIM  # one process: SingleFlight already lets one request encode
-
-    def encoding_claimed(self, cloud_id: str) -> bool:
-        return False
-
-    def release_claim(self, cloud_id: str, token: str) -> None:
-        pass
+    def __init__(self, cloud_id: str):
+        super().__init__(f"the shared cache is unreachable and this replica does not hold "
+                         f"{cloud_id!r}")
 
 
 class RedisCache:
@@ -213,13 +122,19 @@ class RedisCache:
 
     def _attach_values(self, cloud_id: str, encoding: Encoding | None,
                        data: bytes | None) -> Encoding | None:
-        """``encoding`` with the value lattice read from Redis (none, or unreadable: empty)."""
+        """``encoding`` with the value lattice read from Redis (none, or unreadable or corrupt:
+        empty, and the bad entry deleted so that meshing decodes and stores it afresh)."""
         if encoding is not None and data is not None:
             try:
-                encoding.values = ValueLattice.from_bytes(data)
+                values = ValueLattice.from_bytes(data)
+                check_cached_values(values, len(getattr(encoding, "points", ())) or None)
+                encoding.values = values
             except InputError as error:
-                log.error("unreadable decoded values of %s in Redis ignored: %s", cloud_id,
-                          error)
+                log.error("corrupt decoded values of %s in Redis deleted: %s", cloud_id, error)
+                try:
+                    self._client.delete(self.values_key(cloud_id))
+                except redis.RedisError as failure:
+                    self._failed("delete values", failure)
         return encoding
 
     def _available(self) -> bool:
@@ -287,7 +202,14 @@ class RedisCache:
                     self.fallback.delete(cloud_id)
                     return None
                 return self._attach_values(cloud_id, self._decode(cloud_id, data), values)
-        return self.fallback.get(cloud_id)
+        return self._from_memory(cloud_id)
+
+    def _from_memory(self, cloud_id: str) -> Encoding:
+        """This replica's copy while Redis is unreachable; CacheUnavailable without one."""
+        encoding = self.fallback.get(cloud_id)
+        if encoding is None:
+            raise CacheUnavailable(cloud_id)
+        return encoding
 
     def put(self, cloud_id: str, encoding: Encoding) -> None:
         if self._available():
@@ -319,22 +241,24 @@ class RedisCache:
                 return bool(self._client.exists(self.key(cloud_id)))
             except redis.RedisError as error:
                 self._failed("exists", error)
-        return self.fallback.contains(cloud_id)
+        return self._from_memory(cloud_id) is not None
 
     def delete(self, cloud_id: str) -> bool:
-        removed = False
+        """Removed from Redis, or (while it is unreachable) from memory, the delete replayed
+        later; CacheUnavailable when neither can say."""
         with self._pending_lock:
             self._pending.pop(cloud_id, None)
         if self._available():
             try:
                 removed = bool(self._client.delete(self.key(cloud_id),
                                                    self.values_key(cloud_id)))
+                return self.fallback.delete(cloud_id) or removed
             except redis.RedisError as error:
                 self._failed("delete", error)
-                self._pend(cloud_id, "delete")
-        else:
-            self._pend(cloud_id, "delete")
-        return self.fallback.delete(cloud_id) or removed
+        if not self.fallback.delete(cloud_id):
+            raise CacheUnavailable(cloud_id)
+        self._pend(cloud_id, "delete")
+        return True
 
     def claim_encoding(self, cloud_id: str, ttl_s: float) -> str | None:
         if not self._available():
@@ -357,6 +281,19 @@ class RedisCache:
             self._failed("claim check", error)
             return False
 
+    _RENEW_CLAIM = ("if redis.call('get', KEYS[1]) == ARGV[1] then "
+                    "return redis.call('pexpire', KEYS[1], ARGV[2]) else return 0 end")
+
+    def renew_claim(self, cloud_id: str, token: str, ttl_s: float) -> bool:
+        if token == LOCAL_CLAIM:
+            return True
+        try:
+            return bool(self._client.eval(self._RENEW_CLAIM, 1, self.claim_key(cloud_id), token,
+                                          max(1, int(ttl_s * 1000))))
+        except redis.RedisError as error:
+            self._failed("claim renewal", error)
+            return False
+
     def release_claim(self, cloud_id: str, token: str) -> None:
         if token == LOCAL_CLAIM:
             return
@@ -370,8 +307,8 @@ class RedisCache:
             self._client.ping()
         except redis.RedisError as error:
             self._failed("ping", error)
-            return CacheHealth("redis", False, f"Redis unreachable ({type(error).__name__}); "
-                                               "serving from this replica's memory")
+            return CacheHealth("redis", False, "Redis unreachable; serving from this "
+                                               "replica's memory")
         self._retry_at = 0.0
         try:
             self._write_back()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from api_support import RedisServer, free_port
-from surfr.cache import MemoryCache, RedisCache
+from surfr.cache import CacheUnavailable, MemoryCache, RedisCache
 from surfr.model.encoding import Encoding
 from surfr.core.features import Normalisation
 
@@ -96,8 +96,11 @@ def test_redis_cache_falls_back_to_memory_when_redis_is_unreachable(unreachable_
     assert cache.contains("a")
     # Within retry_s the cache does not wait on Redis again: no new failure is counted.
     assert cache.failures == 1
-    assert cache.get("missing") is None
-    assert cache.delete("a") is True and cache.get("a") is None
+    with pytest.raises(CacheUnavailable):  # unknown for now, not "gone"
+        cache.get("missing")
+    assert cache.delete("a") is True
+    with pytest.raises(CacheUnavailable):
+        cache.get("a")
 
 
 def test_redis_cache_health_reports_degraded(unreachable_redis_cache):

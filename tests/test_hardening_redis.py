@@ -169,7 +169,7 @@ def test_identical_uploads_to_two_replicas_encode_once(redis_server, monkeypatch
 
 
 def test_with_keys_a_cloud_belongs_to_its_uploader_on_every_replica(redis_server):
-    keys = {"api_keys": "key-a,key-b"}
+    keys = {"api_keys": "key-a,key-b", "owner_secret": "one secret for every replica"}
     with replica(redis_server.url, **keys) as first, replica(redis_server.url, **keys) as second:
         body = upload(first, sphere_cloud(270, seed=107), **{"X-API-Key": "key-a"})
         path = f"/v1/clouds/{body['id']}"

@@ -143,9 +143,11 @@ def test_redis_stopped_mid_test_service_keeps_answering(tmp_path):
         mesh = httpx.get(f"{service.url}/v1/clouds/{during.json()['id']}/mesh",
                          params={"resolution": 32}, timeout=120)
         assert mesh.status_code == 200, mesh.text
-        # What only Redis held is gone with it: a clear 404, and uploading again works.
+        # What only Redis held is unknown while it is down: 503 + Retry-After, never a 404
+        # that tells the client to upload again; uploading again works meanwhile.
         lost = httpx.get(f"{service.url}/v1/clouds/{before.json()['id']}/mesh", timeout=10)
-        assert lost.status_code == 404 and "upload the cloud again" in lost.json()["message"]
+        assert lost.status_code == 503 and lost.json()["error"] == "cache_unavailable"
+        assert lost.headers["retry-after"]
         assert upload(service.url, npy_bytes(sphere_cloud(200, seed=25)), "npy").status_code == 201
 
         redis_server.start()

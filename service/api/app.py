@@ -18,7 +18,7 @@ from surfr.api.auth import ApiKeyMiddleware, cors_options
 from surfr.api.errors import install_error_handlers
 from surfr.api.jobs import JobRunner
 from surfr.api.metrics import Metrics, MetricsMiddleware
-from surfr.api.ownership import build_ownership
+from surfr.api.ownership import build_ownership, owner_secret
 from surfr.api.ratelimit import RateLimitMiddleware
 from surfr.api.routers import clouds, health, reconstruct, web
 from surfr.api.settings import Settings
@@ -63,7 +63,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.info("engine warmed up in %.2f s", engine.warm_up())
         cache = build_cache(settings, engine.graphs_id, engine.scales)
         app.state.ownership = build_ownership(settings.redis_url, engine.graphs_id,
-                                              settings.redis_ttl_s, settings.redis_timeout_s)
+                                              settings.redis_ttl_s, settings.redis_timeout_s,
+                                              settings.redis_retry_s)
         app.state.engine, app.state.cache = engine, cache
         app.state.jobs = JobRunner(settings.max_concurrent_jobs, settings.queue_timeout_s,
                                    settings.retry_after_s, metrics, settings.trim_memory,
@@ -97,7 +98,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Innermost first: the rate limit needs the caller the key check found; metrics count
     # the 401s and 429s too; CORS answers browsers' preflights before any key is asked for.
     app.add_middleware(RateLimitMiddleware, per_minute=settings.rate_limit_per_minute)
-    app.add_middleware(ApiKeyMiddleware, settings=settings)
+    secret = owner_secret(settings.owner_secret.get_secret_value()
+                          if settings.owner_secret is not None else None,
+                          settings.redis_url is not None and bool(settings.api_key_list))
+    app.add_middleware(ApiKeyMiddleware, settings=settings, owner_secret=secret)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     if settings.cors_origin_list:
         app.add_middleware(CORSMiddleware, **cors_options(settings))

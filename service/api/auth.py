@@ -45,9 +45,10 @@ def presented_key(headers: dict[bytes, bytes]) -> str | None:
 
 
 class ApiKeyMiddleware:
-    def __init__(self, app: ASGIApp, settings: Settings):
+    def __init__(self, app: ASGIApp, settings: Settings, owner_secret: bytes = b""):
         self.app = app
         self.settings = settings
+        self.owner_secret = owner_secret
         self.keys = tuple(key.encode() for key in settings.api_key_list)
 
     def _known(self, key: str) -> bool:
@@ -60,7 +61,7 @@ class ApiKeyMiddleware:
             return
         key = presented_key(dict(scope["headers"]))
         if key is not None and self._known(key):
-            scope.setdefault("state", {})[OWNER_STATE] = owner_of(key)
+            scope.setdefault("state", {})[OWNER_STATE] = owner_of(key, self.owner_secret)
         elif needs_key(scope["path"], self.settings):
             problem = "no API key" if key is None else "an unknown API key"
             error = Unauthorized(f"this request carries {problem}: send a key of this service "

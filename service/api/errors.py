@@ -15,6 +15,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from surfr.api.schemas import ErrorBody, FieldError
+from surfr.cache import CacheUnavailable
 from surfr.errors import InputError, NoSurfaceError
 
 log = logging.getLogger("surfr.api")
@@ -142,6 +143,12 @@ async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResp
                           str(exc.detail), headers=getattr(exc, "headers", None))
 
 
+async def _cache_unavailable(request: Request, exc: CacheUnavailable) -> JSONResponse:
+    retry_after_s = request.app.state.settings.retry_after_s
+    return error_response(503, "cache_unavailable", f"{exc}; retry in {retry_after_s} s",
+                          headers={"Retry-After": str(retry_after_s)})
+
+
 async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
     log.exception("unexpected error on %s %s", request.method, request.url.path)
     return error_response(500, "internal", "internal error; it has been logged")
@@ -153,4 +160,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(NoSurfaceError, _no_surface)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(CacheUnavailable, _cache_unavailable)
     app.add_exception_handler(Exception, _unexpected)

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from surfr.model.artifacts import DEFAULT_PRECISION
@@ -75,8 +75,12 @@ class Settings(BaseSettings):
                                        "(being received or parsed); a request that would "
                                        "exceed it gets 503 + Retry-After.")
     encode_lock_s: float = Field(
-        120.0, gt=0, description="With Redis: how long one replica's claim to encode a cloud "
-                                 "lasts; the others wait for its encoding that long at most.")
+        120.0, gt=0, description="With Redis: how long the other replicas wait at most for the "
+                                 "encoding of a cloud one replica has claimed.")
+    encode_claim_lease_s: float = Field(
+        10.0, gt=0, description="With Redis: the lease of a replica's claim to encode a cloud, "
+                                "renewed every quarter of it while its encoder runs, so the "
+                                "claim of a replica that died lapses within this many seconds.")
     trim_memory: bool = Field(
         True, description="After each engine job, ask glibc (malloc_trim) to return freed "
                           "heap pages to the system (docs/results.md, \"Memory\").")
@@ -84,6 +88,11 @@ class Settings(BaseSettings):
         None, description="Comma-separated API keys; set: every /v1 request needs one "
                           "(Authorization: Bearer <key> or X-API-Key: <key>), else 401, and a "
                           "cloud belongs to the keys that uploaded it. None: no keys.")
+    owner_secret: SecretStr | None = Field(
+        None, description="Secret of the HMAC that turns an API key into the owner id stored "
+        "beside a cloud (never the key itself). Set the same value on every replica sharing "
+        "Redis; None: a random secret per process (owners then differ between replicas and "
+        "restarts).")
     metrics_need_key: bool = Field(
         True, description="With API keys on, /metrics needs a key too.")
     docs_need_key: bool = Field(

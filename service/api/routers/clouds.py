@@ -85,7 +85,7 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
     points, cloud_id = await read_cloud_upload(request, settings, budget, format)
     encoding, encode_s, cached = await encoding_for(cloud_id, points, cache, flights, jobs,
                                                     engine, metrics, settings.encode_lock_s,
-                                                    "upload")
+                                                    "upload", settings.encode_claim_lease_s)
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return CloudCreated(id=cloud_id, points=len(points), outliers=encoding.outliers,

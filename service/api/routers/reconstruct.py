@@ -33,7 +33,8 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
     box = parse_region(region)
     points, cloud_id = await read_cloud_upload(request, settings, budget, input_format)
     encoding, _, _ = await encoding_for(cloud_id, points, cache, flights, jobs, engine, metrics,
-                                        settings.encode_lock_s, "reconstruct")
+                                        settings.encode_lock_s, "reconstruct",
+                                        settings.encode_claim_lease_s)
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
