@@ -148,8 +148,7 @@ class TileOptions(_Identified):
     ``spacing_sample`` points), is cut into cubic tiles whose span puts that spacing at
     ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
     ``margin_share`` of the span on each side as context, and a tile keeps at most
-    ``max_tile_points`` points (an order-independent sample) where the scan is denser. A tile is
-meshed when its core holds a point or lies within ``border_share`` of a core side of one. Tiles
+    ``max_tile_points`` points (an order-independent sample) where the scan is denser. Tiles
     are kept encoded up to ``max_encoded_bytes`` (least recently used first out)."""
 
     tile_above_points: int = 64_000
@@ -158,7 +157,6 @@ meshed when its core holds a point or lies within ``border_share`` of a core sid
     spacing_neighbour: int = 8
     spacing_sample: int = 20_000
     margin_share: float = 0.125
-    border_share: float = 0.15
     max_tile_points: int = 32_768
     max_encoded_bytes: int = 768 * 2 ** 20
 

@@ -62,13 +62,8 @@ def test_the_plan_follows_the_point_spacing():
     plan = plan_tiles(ground, DEFAULT_TILES)
     assert plan is not None and len(plan.tiles) > 4
     assert plan.span_side == pytest.approx(plan.spacing * 1.8 / DEFAULT_TILES.target_model_spacing)
-    cores = {tuple(c) for c in np.unique(np.floor((ground - plan.origin) / plan.core_side)
-                                          .astype(int), axis=0)}
-    assert cores <= set(plan.tiles)  # every point's core, and the cores next to a point
-    for tile in set(plan.tiles) - cores:
-        lo = plan.origin + np.asarray(tile) * plan.core_side
-        gap = np.maximum(np.maximum(lo - ground, ground - lo - plan.core_side), 0).max(axis=1)
-        assert gap.min() <= DEFAULT_TILES.border_share * plan.core_side
+    cores = np.floor((ground - plan.origin) / plan.core_side).astype(int)
+    assert {tuple(c) for c in np.unique(cores, axis=0)} == set(plan.tiles)
 
 
 def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):

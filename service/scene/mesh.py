@@ -9,6 +9,7 @@ cells whose lower corner the core holds; then join → trim (open surfaces) → 
 """
 from __future__ import annotations
 
+import heapq
 import logging
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -55,13 +56,11 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     resolution = check_tile_resolution(check_resolution(resolution))
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
-    tiles = tiles_meshed(plan, region)
-    levels = {}
-    for tile in tqdm(tiles, desc="tiles", unit="tile", disable=None, leave=False):
-        levels[tile] = refine_tile(fields, tile, resolution, options, timer)   # refine
-        fields.commit()  # the next tile reads what this one decoded
+    tiles = tiles_meeting(plan, plan.tiles, region)
+    levels = refine_tiles(fields, tiles, resolution, options, timer)         # refine
     with timer.stage("marching_cubes"):                                      # extract
-        pieces = [extract_tile(levels, tile, plan, resolution, options) for tile in tiles]
+        pieces = [extract_tile(levels, tile, plan, resolution, options)
+                  for tile in tiles_meeting(plan, sorted(levels), region)]
     with timer.stage("marching_cubes"):                                      # join
         vertices, faces = join_pieces(pieces, plan, resolution)
         if region is not None:
@@ -84,14 +83,15 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
                 decoder_queries=fields.decoded, tiles=plan.describe(resolution))
 
 
-def tiles_meshed(plan: TilePlan, region: Region | None) -> list[TileIndex]:
-    """The planned tiles whose core meets ``region`` (all without one), in lattice order."""
-    if region is None:
-        return sorted(plan.tiles)
-    lo = plan.origin + np.array(plan.tiles) * plan.core_side
+def tiles_meeting(plan: TilePlan, tiles, region: Region | None) -> list[TileIndex]:
+    """The ``tiles`` whose core meets ``region`` (all without one), in lattice order."""
+    tiles = sorted(tiles)
+    if region is None or not tiles:
+        return tiles
+    lo = plan.origin + np.array(tiles) * plan.core_side
     meets = np.all((lo <= np.asarray(region.hi)) & (lo + plan.core_side >= np.asarray(region.lo)),
                    axis=1)
-    return sorted(tile for tile, keep in zip(plan.tiles, meets) if keep)
+    return [tile for tile, keep in zip(tiles, meets) if keep]
 
 
 @dataclass(frozen=True)
@@ -124,6 +124,55 @@ def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: M
     return TileLevel(levels[0], values, plan.centre_voxel(tile, resolution) + first)
 
 
+def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
+                 options: MeshOptions, timer: StageTimer) -> dict[TileIndex, TileLevel]:
+    """Every tile of ``tiles`` refined, and every tile next to one whose surface runs into its
+    core (its ring there holds both signs), in lattice order; each tile's decoded values are
+    committed before the next, which reads them."""
+    queue, queued, levels = list(tiles), set(tiles), {}
+    heapq.heapify(queue)
+    cores = fields.tiled.plan.core_voxels(resolution)
+    progress = tqdm(total=len(queue), desc="tiles", unit="tile", disable=None, leave=False)
+    while queue:
+        tile = heapq.heappop(queue)
+        levels[tile] = refine_tile(fields, tile, resolution, options, timer)
+        fields.commit()
+        for neighbour in reached_neighbours(levels[tile], tile, cores):
+            if neighbour not in queued and fields.tiled.has_points(neighbour):
+                queued.add(neighbour)
+                heapq.heappush(queue, neighbour)
+                progress.total += 1
+        progress.update()
+    progress.close()
+    return levels
+
+
+def overlaps(level: TileLevel, tile: TileIndex, cores: int):
+    """For each tile next to ``tile``: it and the slices of ``level``'s grid its core holds."""
+    lo, hi = level.box()
+    for offset in np.ndindex(3, 3, 3):
+        other = tuple(int(i) + d - 1 for i, d in zip(tile, offset))
+        if other == tile:
+            continue
+        core_lo = np.asarray(other) * cores
+        a, b = np.maximum(lo, core_lo), np.minimum(hi, core_lo + cores - 1)
+        if np.all(a <= b):
+            yield other, a, b
+
+
+def reached_neighbours(level: TileLevel, tile: TileIndex, cores: int) -> list[TileIndex]:
+    """The tiles next to ``tile`` that own a cell of ``level`` the surface crosses (a cell
+    belongs to the core holding its lower corner)."""
+    lo, hi = level.box()
+    reached = []
+    for other, a, b in overlaps(level, tile, cores):
+        b = np.minimum(b + 1, hi)  # the cells' upper corners
+        inside = level.values[tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))] < 0
+        if inside.any() and not inside.all():
+            reached.append(other)
+    return reached
+
+
 def take_owners_values(levels: dict[TileIndex, TileLevel], tile: TileIndex, cores: int
                        ) -> np.ndarray:
     """``tile``'s values with every voxel that another refined tile's core holds replaced by
@@ -131,14 +180,9 @@ def take_owners_values(levels: dict[TileIndex, TileLevel], tile: TileIndex, core
     on both sides of a seam see the same corners."""
     level = levels[tile]
     values = level.values.copy()
-    lo, hi = level.box()
-    for offset in np.ndindex(3, 3, 3):
-        owner = tuple(int(i) + d - 1 for i, d in zip(tile, offset))
-        if owner == tile or owner not in levels:
-            continue
-        core_lo = np.asarray(owner) * cores
-        a, b = np.maximum(lo, core_lo), np.minimum(hi, core_lo + cores - 1)
-        if np.any(a > b):
+    lo, _ = level.box()
+    for owner, a, b in overlaps(level, tile, cores):
+        if owner not in levels:
             continue
         source, source_lo = levels[owner].values, levels[owner].first
         here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))

@@ -103,24 +103,6 @@ def plan_tiles(points: np.ndarray, options: TileOptions) -> TilePlan | None:
     core = span * (1.0 - 2.0 * options.margin_share)
     return TilePlan(origin=np.asarray(lo, np.float64), core_side=float(core),
                     margin_share=options.margin_share,
-                    tiles=tiles_near_points(points, lo, core, options.border_share),
+                    tiles=tuple(tuple(int(i) for i in tile) for tile in np.unique(
+                        np.floor((points - lo) / core).astype(np.int64), axis=0)),
                     spacing=spacing)
-
-
-def tiles_near_points(points: np.ndarray, origin: np.ndarray, core: float,
-                      border_share: float) -> tuple[TileIndex, ...]:
-    """The tiles whose core holds a point or lies within ``border_share`` of a core side of one:
-    a surface through points by a core's face runs on into the next tile, which must mesh its
-    part of it."""
-    position = (points - origin) / core
-    base = np.floor(position).astype(np.int64)
-    within = position - base
-    found = []
-    for offset in np.ndindex(3, 3, 3):
-        step = np.asarray(offset) - 1
-        near = np.all((step == 0) | ((step < 0) & (within < border_share))
-                      | ((step > 0) & (within > 1.0 - border_share)), axis=1)
-        if near.any():
-            found.append(np.unique(base[near] + step, axis=0))
-    return tuple(tuple(int(i) for i in tile) for tile in np.unique(np.concatenate(found),
-                                                                    axis=0))
