@@ -25,5 +25,7 @@ HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
 
 # One uvicorn worker per container: scale out with replicas (docker-compose.yml), and set
-# SURFR_THREADS to the cores each replica may use.
-CMD ["uvicorn", "surfr.api.app:app", "--host", "0.0.0.0", "--port", "8000"]
+# SURFR_THREADS to the cores each replica may use. `surfr serve` runs uvicorn with forwarded
+# headers trusted only from SURFR_TRUSTED_PROXIES, a request-head deadline and bounded
+# connections (docs/operations.md).
+CMD ["surfr", "serve", "--host", "0.0.0.0", "--port", "8000"]

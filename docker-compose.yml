@@ -13,6 +13,11 @@ x-surfr: &surfr
     SURFR_MAX_CONCURRENT_JOBS: "2"
     SURFR_QUEUE_TIMEOUT_S: "30"
     SURFR_MAX_UPLOAD_BYTES: "67108864"
+    # X-Forwarded-For is honoured from the balancer alone (its fixed address below), so the
+    # rate limits see each client's address and nobody else can choose one.
+    SURFR_TRUSTED_PROXIES: "172.28.0.10"
+    # The same secret on every replica: owner ids (HMACs of API keys) agree between them.
+    SURFR_OWNER_SECRET: "${SURFR_OWNER_SECRET:-change-me}"
   depends_on:
     redis:
       condition: service_healthy
@@ -39,6 +44,9 @@ services:
     image: nginx:1.27-alpine
     ports:
       - "8080:80"
+    networks:
+      default:
+        ipv4_address: 172.28.0.10
     volumes:
       - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:
@@ -47,3 +55,9 @@ services:
       api-2:
         condition: service_healthy
     restart: unless-stopped
+
+networks:
+  default:
+    ipam:
+      config:
+        - subnet: 172.28.0.0/24

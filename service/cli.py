@@ -139,8 +139,12 @@ def serve(args: argparse.Namespace) -> None:
     import uvicorn
 
     from surfr.api.app import app
+    from surfr.api.server import uvicorn_options
 
-    uvicorn.run(app, host=args.host, port=args.port)
+    # Forwarded headers only from SURFR_TRUSTED_PROXIES, a deadline on request heads, bounded
+    # connections (surfr.api.server).
+    uvicorn.run(app, host=args.host, port=args.port,
+                **uvicorn_options(app.state.settings))
 
 
 def main(argv: list[str] | None = None) -> int:

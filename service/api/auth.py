@@ -9,11 +9,13 @@ state for the routes (cloud ownership) and the rate limiter.
 from __future__ import annotations
 
 import hmac
+import math
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from surfr.api.errors import Unauthorized, api_error_response
+from surfr.api.errors import RateLimited, Unauthorized, api_error_response
 from surfr.api.ownership import owner_of
+from surfr.api.buckets import TokenBuckets
 from surfr.api.settings import Settings
 
 API_PREFIX = "/v1/"
@@ -50,6 +52,8 @@ class ApiKeyMiddleware:
         self.settings = settings
         self.owner_secret = owner_secret
         self.keys = tuple(key.encode() for key in settings.api_key_list)
+        per_minute = settings.auth_failures_per_minute
+        self.failures = TokenBuckets(per_minute) if per_minute > 0 else None
 
     def _known(self, key: str) -> bool:
         candidate = key.encode("latin-1", "replace")
@@ -60,9 +64,21 @@ class ApiKeyMiddleware:
             await self.app(scope, receive, send)
             return
         key = presented_key(dict(scope["headers"]))
+        address = (scope.get("client") or ("?",))[0]
+        if self.failures is not None and key is not None and needs_key(scope["path"],
+                                                                        self.settings):
+            wait_s = self.failures.wait(address)
+            if wait_s > 0:  # too many wrong keys from here: no key is checked until it refills
+                error = RateLimited(self.settings.auth_failures_per_minute,
+                                    max(1, math.ceil(wait_s)),
+                                    "requests with an unknown API key from this address")
+                await api_error_response(error)(scope, receive, send)
+                return
         if key is not None and self._known(key):
             scope.setdefault("state", {})[OWNER_STATE] = owner_of(key, self.owner_secret)
         elif needs_key(scope["path"], self.settings):
+            if key is not None and self.failures is not None:
+                self.failures.take(address)
             problem = "no API key" if key is None else "an unknown API key"
             error = Unauthorized(f"this request carries {problem}: send a key of this service "
                                  "as 'Authorization: Bearer <key>' or 'X-API-Key: <key>'")

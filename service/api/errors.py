@@ -85,12 +85,13 @@ class BodyTimeout(ApiError):
 
 
 class RateLimited(ApiError):
-    """This key (or client address) sent more requests than SURFR_RATE_LIMIT_PER_MINUTE."""
+    """This key (or client address) sent more requests than SURFR_RATE_LIMIT_PER_MINUTE, or
+    this address more requests with unknown keys than SURFR_AUTH_FAILURES_PER_MINUTE."""
 
     status, code = 429, "rate_limited"
 
-    def __init__(self, limit_per_minute: int, retry_after_s: int):
-        super().__init__(f"more than {limit_per_minute} requests a minute; retry in "
+    def __init__(self, limit_per_minute: int, retry_after_s: int, what: str = "requests"):
+        super().__init__(f"more than {limit_per_minute} {what} a minute; retry in "
                          f"{retry_after_s} s", headers={"Retry-After": str(retry_after_s)})
 
 

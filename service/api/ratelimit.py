@@ -7,44 +7,12 @@ second. Behind a balancer with N replicas a key may get up to N times the limit.
 from __future__ import annotations
 
 import math
-import time
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from surfr.api.auth import API_PREFIX, OWNER_STATE
+from surfr.api.buckets import MAX_BUCKETS, TokenBuckets  # noqa: F401 (re-exported)
 from surfr.api.errors import RateLimited, api_error_response
-
-MAX_BUCKETS = 10_000
-"""Buckets kept before full (idle) ones are dropped, so unknown addresses cannot grow memory."""
-
-
-class TokenBuckets:
-    """One bucket per caller; ``clock`` in seconds (monotonic)."""
-
-    def __init__(self, per_minute: int, clock=time.monotonic):
-        self.capacity = float(per_minute)
-        self.refill_per_s = per_minute / 60.0
-        self.clock = clock
-        self._buckets: dict[str, tuple[float, float]] = {}  # caller -> (tokens, at)
-
-    def take(self, caller: str) -> float:
-        """0 when the request may go ahead (a token taken), else seconds until one is free."""
-        now = self.clock()
-        tokens, at = self._buckets.get(caller, (self.capacity, now))
-        tokens = min(self.capacity, tokens + (now - at) * self.refill_per_s)
-        if tokens >= 1.0:
-            self._buckets[caller] = (tokens - 1.0, now)
-            self._prune(now)
-            return 0.0
-        self._buckets[caller] = (tokens, now)
-        return (1.0 - tokens) / self.refill_per_s
-
-    def _prune(self, now: float) -> None:
-        if len(self._buckets) <= MAX_BUCKETS:
-            return
-        full_after_s = self.capacity / self.refill_per_s
-        self._buckets = {caller: state for caller, state in self._buckets.items()
-                         if now - state[1] < full_after_s}
 
 
 class RateLimitMiddleware:

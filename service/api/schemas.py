@@ -43,6 +43,10 @@ class CloudInfo(BaseModel):
     bounds: Bounds = Field(description="Of the points encoded (outliers left out).")
     model_version: str
     precision: str = Field(description="The graphs that encode and decode it: int8 or fp32.")
+    tiles: dict | None = Field(
+        default=None, description="For a cloud reconstructed in tiles (a scene: more points, or "
+        "a finer spacing, than one cube resolves): the tile plan — tiles, grid, core_side, "
+        "span_side and spacing in the upload's units. None for an object in one cube.")
 
 
 class CloudCreated(CloudInfo):
@@ -87,12 +91,14 @@ class CacheStatus(BaseModel):
 
 class Readiness(BaseModel):
     """``degraded``: the service answers, but its shared cache (Redis) is unreachable, so ids
-    uploaded to other replicas are not found here and uploads stay on this replica."""
+    uploaded to other replicas are answered 503 here and uploads stay on this replica. With API
+    keys on, a request without a valid key gets ``status`` alone."""
 
     status: Literal["ready", "degraded"]
-    model_version: str
-    precision: str = Field(description="The graphs this replica runs: int8 or fp32.")
-    cache: CacheStatus
+    model_version: str | None = None
+    precision: str | None = Field(None, description="The graphs this replica runs: int8 or "
+                                                    "fp32.")
+    cache: CacheStatus | None = None
 
 
 def error_responses(*statuses: int) -> dict[int, dict]:

@@ -105,6 +105,27 @@ class Settings(BaseSettings):
                              "without keys), per replica, with bursts of as many; 0: no limit. "
                              "429 + Retry-After above.")
 
+    auth_failures_per_minute: int = Field(
+        10, ge=0, description="Requests with an unknown API key allowed a minute per client "
+        "address, with bursts of as many; past them the address gets 429 + Retry-After for "
+        "every request that needs a key (its keys are not checked) until the bucket refills. "
+        "0: no limit.")
+    trusted_proxies: str | None = Field(
+        None, description="Comma-separated addresses or networks (CIDR) of the reverse proxies "
+        "whose X-Forwarded-For / X-Forwarded-Proto `surfr serve` honours (the client address "
+        "the rate limits see); None: none, the peer's address is the client's.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="`surfr serve`: seconds a connection has to send a request's "
+        "line and headers, from its opening or its previous response (408 and closed after).")
+    keep_alive_s: int = Field(
+        5, ge=1, description="`surfr serve`: seconds an idle keep-alive connection stays open.")
+    max_connections: int = Field(
+        1000, ge=1, description="`surfr serve`: connections plus requests in progress at once "
+        "(uvicorn's limit_concurrency); a request beyond them gets 503.")
+    max_header_bytes: int = Field(
+        16384, ge=1024, description="`surfr serve`: largest request line plus headers, in bytes "
+        "(uvicorn's h11_max_incomplete_event_size; 400 above).")
+
     @property
     def api_key_list(self) -> tuple[str, ...]:
         """The configured API keys (empty: keys are off)."""

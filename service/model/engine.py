@@ -17,8 +17,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import onnxruntime as ort
 
-from surfr import pipeline
-from surfr.cancellation import current_check
+from surfr import cancellation, pipeline
 from surfr.core import contract
 from surfr.core.features import InCellKNN, Normalisation, cell_ids
 from surfr.errors import InputError, NoSurfaceError
@@ -317,7 +316,7 @@ class Engine:
         feed = cloud_feed(encoding, self.scales)
         index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)
-        check = current_check()  # raises between batches to stop the work (surfr.cancellation)
+        check = cancellation.current_check()  # raises between batches to stop the work
 
         def decode_batch(begin: int) -> tuple[float, float]:
             check(min(DECODE_BATCH, len(queries) - begin))

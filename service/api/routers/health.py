@@ -1,10 +1,11 @@
 """Liveness, readiness and Prometheus metrics."""
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from surfr.api.dependencies import get_owner
 from surfr.api.routers.clouds import CacheDep, EngineDep, MetricsDep
 from surfr.api.schemas import CacheStatus, Health, Readiness
 
@@ -17,13 +18,17 @@ async def healthz() -> Health:
     return Health()
 
 
-@router.get("/readyz", response_model=Readiness)
-async def readyz(engine: EngineDep, cache: CacheDep) -> Readiness:
+@router.get("/readyz", response_model=Readiness, response_model_exclude_none=True)
+async def readyz(request: Request, engine: EngineDep, cache: CacheDep) -> Readiness:
     """Ready to serve: the model is loaded. ``degraded`` (still 200, still serving) when the
-    shared cache is unreachable; the body says why."""
+    shared cache is unreachable. With API keys on, only a request with a valid key gets more
+    than the status (the model, the precision, the cache's backend and state)."""
     health = await run_in_threadpool(cache.health)
-    return Readiness(status="ready" if health.ok else "degraded",
-                     model_version=engine.model_version, precision=engine.precision,
+    status = "ready" if health.ok else "degraded"
+    if request.app.state.settings.api_key_list and get_owner(request) is None:
+        return Readiness(status=status)
+    return Readiness(status=status, model_version=engine.model_version,
+                     precision=engine.precision,
                      cache=CacheStatus(backend=health.backend, ok=health.ok,
                                        detail=health.detail))
 
