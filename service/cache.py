@@ -19,6 +19,7 @@ from redis.backoff import NoBackoff
 from redis.retry import Retry
 
 from surfr.cache_checks import check_cached_encoding, check_cached_values
+from surfr.scene.tiles import TiledEncoding, TileValues, encoding_from_bytes
 from surfr.errors import InputError
 from surfr.memory_cache import LOCAL_CLAIM, CacheHealth, MemoryCache
 from surfr.model.encoding import Encoding
@@ -126,8 +127,13 @@ class RedisCache:
         empty, and the bad entry deleted so that meshing decodes and stores it afresh)."""
         if encoding is not None and data is not None:
             try:
-                values = ValueLattice.from_bytes(data)
-                check_cached_values(values, len(getattr(encoding, "points", ())) or None)
+                if isinstance(encoding, TiledEncoding):
+                    values = TileValues.from_bytes(data)
+                    for tile_values in values.values():
+                        check_cached_values(tile_values, None)
+                else:
+                    values = ValueLattice.from_bytes(data)
+                    check_cached_values(values, len(getattr(encoding, "points", ())) or None)
                 encoding.values = values
             except InputError as error:
                 log.error("corrupt decoded values of %s in Redis deleted: %s", cloud_id, error)
@@ -175,8 +181,9 @@ class RedisCache:
     def _decode(self, cloud_id: str, data: bytes) -> Encoding | None:
         """The encoding in ``data``; None (and the entry deleted) when it is corrupt."""
         try:
-            encoding = Encoding.from_bytes(data)
-            check_cached_encoding(encoding, self.scales)
+            encoding = encoding_from_bytes(data)
+            if not isinstance(encoding, TiledEncoding):
+                check_cached_encoding(encoding, self.scales)
             return encoding
         except InputError as error:
             log.error("corrupt encoding %s in Redis deleted (upload the cloud again): %s",

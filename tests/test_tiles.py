@@ -160,3 +160,67 @@ def test_surface_closed_keeps_objects_watertight(engine, sphere):
     opened = engine.mesh(engine.encode(sphere.points), 48, meshing=MeshOptions(surface="open"))
     assert closed.to_trimesh().is_watertight
     assert len(opened.faces) > 0.9 * len(closed.faces)  # a well-scanned object loses little
+
+
+def test_signed_distances_of_a_tiled_cloud(exact_torus):
+    """Each query is answered by the tile whose core holds it; far from every tile, a positive
+    lower bound."""
+    engine, encoding = exact_torus
+    rng = np.random.default_rng(4)
+    near = sample_cloud(torus_mesh(), 500, seed=5) + rng.normal(0, 0.01, (500, 3))
+    np.testing.assert_allclose(engine.sdf(encoding, near), torus_sdf(near), atol=1e-5)
+    far = np.array([[5.0, 0.0, 0.0], [0.0, 0.0, 3.0]])
+    bound = engine.sdf(encoding, far)
+    assert np.all(bound > 0) and np.all(bound <= torus_sdf(far))
+
+
+def test_the_service_reports_and_meshes_a_tiled_cloud():
+    """Upload a scene over HTTP: the answer names its tiles, a mesh comes back (open), and the
+    signed distances are the tiles'."""
+    from fastapi.testclient import TestClient
+
+    from api_support import npy_bytes
+    from surfr.api.app import create_app
+    from surfr.api.settings import Settings
+    from surfr.io.formats import read_cloud
+
+    cloud = scanned_ground(70_000)
+    with TestClient(create_app(Settings(threads=2))) as client:
+        created = client.post("/v1/clouds?format=npy", content=npy_bytes(cloud))
+        assert created.status_code == 201, created.text
+        body = created.json()
+        assert body["tiles"]["tiles"] > 4 and body["tiles"]["span_side"] > 0
+        assert client.get(f"/v1/clouds/{body['id']}").json()["tiles"] == body["tiles"]
+        mesh = client.get(f"/v1/clouds/{body['id']}/mesh",
+                          params={"resolution": 48, "format": "ply"})
+        assert mesh.status_code == 200, mesh.text
+        vertices = np.asarray(trimesh.load(trimesh.util.wrap_as_stream(mesh.content),
+                                           file_type="ply", process=False).vertices)
+        assert len(vertices) > 1000
+        assert np.all(vertices.min(axis=0) > cloud.min(axis=0) - 1.0)
+        closed = client.get(f"/v1/clouds/{body['id']}/mesh",
+                            params={"resolution": 48, "format": "ply", "surface": "closed"})
+        assert closed.status_code == 200 and closed.headers["etag"] != mesh.headers["etag"]
+        sdf = client.post(f"/v1/clouds/{body['id']}/sdf", json={"points": [[0.0, 2.0, 5.0]]})
+        assert sdf.status_code == 200 and sdf.json()["sdf"][0] > 0
+    assert len(read_cloud(npy_bytes(cloud), "npy")) == len(cloud)
+
+
+def test_a_tiled_encoding_round_trips_through_redis(exact_torus):
+    from api_support import RedisServer
+    from surfr.cache import MemoryCache, RedisCache
+
+    engine, encoding = exact_torus
+    engine.mesh(encoding, 48, meshing=CLOSED)  # some decoded values to store
+    server = RedisServer().start()
+    try:
+        cache = RedisCache(server.url, "test", 60, MemoryCache(2 ** 30))
+        cache.put("a" * 64, encoding)
+        cache.put_values("a" * 64, encoding)
+        back = RedisCache(server.url, "test", 60, MemoryCache(2 ** 30)).get("a" * 64)
+        assert isinstance(back, TiledEncoding) and back.plan.tiles == encoding.plan.tiles
+        assert set(back.values) == set(encoding.values) and back.values.nbytes > 0
+        again = engine.mesh(back, 48, meshing=CLOSED)
+        assert again.decoder_queries == 0  # every value came back from Redis
+    finally:
+        server.stop()

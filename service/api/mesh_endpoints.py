@@ -5,7 +5,7 @@ import hashlib
 import json
 import re
 import time
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import Query, Request
@@ -17,6 +17,8 @@ from surfr.api.jobs import JobRunner
 from surfr.api.metrics import Metrics
 from surfr.cache import EncodingCache
 from surfr.model.encoding import Encoding
+from surfr.model.far_field import in_model_cube, model_cube_bounds
+from surfr.scene.tiles import TiledEncoding
 from surfr.core.features import bounds
 from surfr.io.formats import MESH_MEDIA_TYPES, write_mesh
 from surfr.mesh.grid import MAX_RESOLUTION, MIN_RESOLUTION
@@ -41,6 +43,10 @@ Ensemble = Annotated[int, Query(
 Raw = Annotated[bool, Query(
     description="The raw marching-cubes mesh: no Taubin smoothing, tiny disconnected pieces "
                 "kept.")]
+Surface = Annotated[Literal["auto", "closed", "open"], Query(
+    description="closed: a watertight mesh; open: faces farther than a few point spacings from "
+                "every point trimmed (a scan sees surfaces, not solids); auto: closed for an "
+                "object, open for a cloud reconstructed in tiles (a scene).")]
 Region = Annotated[str | None, Query(
     description="Mesh only this box: xmin,ymin,zmin,xmax,ymax,zmax in the upload's units; it "
                 "must overlap the cloud.", examples=["-0.5,-0.5,-0.5,0.5,0.5,0.5"])]
@@ -123,8 +129,30 @@ def bounds_of(points: np.ndarray) -> dict[str, list[float]]:
     return {"min": lo.tolist(), "max": hi.tolist()}
 
 
-def encoding_bounds(encoding: Encoding) -> dict[str, list[float]]:
+def encoding_bounds(encoding: Encoding | TiledEncoding) -> dict[str, list[float]]:
+    if isinstance(encoding, TiledEncoding):
+        return bounds_of(encoding.points)
     return bounds_of(encoding.normalisation.to_input(encoding.points))
+
+
+def distance_box(encoding: Encoding | TiledEncoding, queries: np.ndarray
+                 ) -> tuple[int, tuple[np.ndarray, np.ndarray]]:
+    """How many of ``queries`` got a distance bound rather than the network's value, and the
+    box (input frame) inside which the network answers: the model cube of an object, the
+    planned tiles' cores of a tiled cloud."""
+    if isinstance(encoding, TiledEncoding):
+        plan = encoding.plan
+        cores = plan.origin + np.array(plan.tiles) * plan.core_side
+        owners = np.floor((queries - plan.origin) / plan.core_side).astype(np.int64).tolist()
+        bound = sum(1 for owner in owners if not encoding.has_points(tuple(owner)))
+        return bound, (cores.min(axis=0), cores.max(axis=0) + plan.core_side)
+    inside = in_model_cube(encoding.normalisation, queries)
+    return int((~inside).sum()), model_cube_bounds(encoding.normalisation)
+
+
+def encoding_tiles(encoding: Encoding | TiledEncoding) -> dict | None:
+    """The tile plan of a tiled cloud, as the API reports it; None for an object."""
+    return encoding.plan.describe() if isinstance(encoding, TiledEncoding) else None
 
 
 async def encode(jobs: JobRunner, engine: Engine, metrics: Metrics, points: np.ndarray

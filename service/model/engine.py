@@ -34,7 +34,7 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
 from surfr.scene.mesh import mesh_tiled
-from surfr.scene.tiles import TiledEncoding
+from surfr.scene.tiles import TiledEncoding, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
 
@@ -252,6 +252,10 @@ class Engine:
         self._check_encoding(encoding)
         check_ensemble(ensemble)
         queries = check_queries(queries)
+        if isinstance(encoding, TiledEncoding):
+            if ensemble > 1:
+                raise InputError("ensembles are not available for clouds meshed in tiles")
+            return tiled_sdf(self, encoding, queries)
         normalisation = encoding.normalisation
         inside = in_model_cube(normalisation, queries)
         sdf = np.empty(len(queries), dtype=np.float64)

@@ -224,3 +224,35 @@ class OwnedField:
             values[rows] = self.fields[owner]._answer(grid.family, pack_keys(local),
                                                       lambda r, p=positions: p[r])
         return values
+
+
+def tiled_sdf(engine: Engine, tiled: TiledEncoding, queries: np.ndarray) -> np.ndarray:
+    """Signed distances (float64 [Q], input units) of a tiled cloud: each query decoded by the
+    tile whose core holds it (its zero level, as tiles are meshed) where that tile has points
+    to encode; any other gets its distance to the nearest planned tile, a positive lower
+    bound."""
+    plan, timer = tiled.plan, StageTimer()
+    owners = np.floor((queries - plan.origin) / plan.core_side).astype(np.int64)
+    sdf = np.empty(len(queries), dtype=np.float64)
+    decoded = np.zeros(len(queries), dtype=bool)
+    for owner in np.unique(owners, axis=0):
+        rows = np.flatnonzero(np.all(owners == owner, axis=1))
+        tile = tuple(int(i) for i in owner)
+        if tile not in plan.tiles and not tiled.has_points(tile):
+            continue
+        encoding, knn = tiled.tile_encoding(engine, tile, timer)
+        norm = plan.normalisation(tile)
+        values = engine.model_sdf(encoding, norm.to_model(queries[rows]), timer, knn)
+        sdf[rows] = values.astype(np.float64) / norm.scale
+        decoded[rows] = True
+    if not decoded.all():
+        lo = plan.origin + np.array(plan.tiles) * plan.core_side
+        rest = queries[~decoded]
+        gap = np.full(len(rest), np.inf)
+        for begin in range(0, len(lo), 256):  # boxes in chunks: bounded temporaries
+            box = lo[begin:begin + 256]
+            outside = np.maximum(np.maximum(box[None] - rest[:, None], 0.0),
+                                 rest[:, None] - box[None] - plan.core_side)
+            gap = np.minimum(gap, np.linalg.norm(np.maximum(outside, 0.0), axis=2).min(axis=1))
+        sdf[~decoded] = gap
+    return sdf

@@ -16,9 +16,10 @@ from surfr.api.encodings import encoding_for
 from surfr.api.errors import PayloadTooLarge, UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
-                                        Region, Resolution, cached_encoding,
+                                        Region, Resolution, Surface, cached_encoding,
                                         cleanup_options,
-                                        encoding_bounds, mesh_etag, mesh_format,
+                                        distance_box, encoding_bounds, encoding_tiles, mesh_etag,
+                                        mesh_format,
                                         mesh_response, not_modified, parse_region)
 from surfr.api.metrics import Metrics
 from surfr.api.ownership import Ownership
@@ -30,7 +31,6 @@ from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
-from surfr.model.far_field import in_model_cube, model_cube_bounds
 from surfr.singleflight import SingleFlight
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
@@ -92,7 +92,7 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
                         bounds=encoding_bounds(encoding),
                         model_version=engine.model_version, precision=engine.precision,
                         encode_ms=encode_s * 1000,
-                        cached=cached)
+                        cached=cached, tiles=encoding_tiles(encoding))
 
 
 @router.get("/{cloud_id}", response_model=CloudInfo, responses=error_responses(401, 404, 422))
@@ -103,7 +103,8 @@ async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep, metrics:
     encoding = await cached_encoding(cache, metrics, cloud_id, "info")
     return CloudInfo(id=cloud_id, points=len(encoding.points) + encoding.outliers,
                      outliers=encoding.outliers, bounds=encoding_bounds(encoding),
-                     model_version=encoding.model_version, precision=engine.precision)
+                     model_version=encoding.model_version, precision=engine.precision,
+                     tiles=encoding_tiles(encoding))
 
 
 @router.delete("/{cloud_id}", status_code=204, response_class=Response,
@@ -130,7 +131,7 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
                      metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
                      resolution: Resolution = 128, format: MeshFormat = "glb",
                      region: Region = None, ensemble: Ensemble = 1,
-                     raw: Raw = False) -> Response:
+                     raw: Raw = False, surface: Surface = "auto") -> Response:
     """A watertight mesh from the cached encoding, in the upload's coordinates.
 
     Re-meshing at another resolution or region reuses the encoding: no encoder run, and the
@@ -140,6 +141,7 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     """
     fmt = mesh_format(format)
     box = parse_region(region)
+    meshing = meshing.replace(surface=surface)
     await check_owner(ownership, owner, cloud_id)
     unchanged = await not_modified(request, cache, cloud_id,
                                    mesh_etag(engine, cloud_id, resolution, fmt, box, ensemble,
@@ -184,9 +186,7 @@ async def cloud_sdf(cloud_id: str, request: Request, settings: SettingsDep, engi
                               "a smaller ensemble")
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "sdf")
-    normalisation = encoding.normalisation
     sdf = await jobs.run(engine.sdf, encoding, queries, ensemble, meshing, cost=work)
-    lower_bounds = int((~in_model_cube(normalisation, queries)).sum())
-    cube_lo, cube_hi = model_cube_bounds(normalisation)
+    lower_bounds, (cube_lo, cube_hi) = distance_box(encoding, queries)
     return SdfResponse(count=len(sdf), sdf=sdf.tolist(), lower_bounds=lower_bounds,
                        distance_box=Bounds(min=cube_lo.tolist(), max=cube_hi.tolist()))

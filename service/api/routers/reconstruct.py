@@ -7,7 +7,8 @@ from starlette.concurrency import run_in_threadpool
 
 from surfr.api.encodings import encoding_for
 from surfr.api.mesh_endpoints import (MESH_RESPONSES, Ensemble, MeshFormat, Raw, Region,
-                                        Resolution, mesh_format, mesh_response, parse_region)
+                                        Resolution, Surface, mesh_format, mesh_response,
+                                        parse_region)
 from surfr.api.routers.clouds import (CLOUD_BODY, BudgetDep, CacheDep, EngineDep,
                                         FlightsDep, JobsDep, MeshOptionsDep, MetricsDep,
                                         OwnerDep, OwnershipDep, SettingsDep)
@@ -25,12 +26,14 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
                       flights: FlightsDep, ownership: OwnershipDep, owner: OwnerDep,
                       meshing: MeshOptionsDep, resolution: Resolution = 128, format: MeshFormat = "glb",
                       region: Region = None, input_format: CloudFormat = None,
-                      ensemble: Ensemble = 1, raw: Raw = False) -> Response:
+                      ensemble: Ensemble = 1, raw: Raw = False,
+                      surface: Surface = "auto") -> Response:
     """One shot: upload a cloud and get its mesh. The encoding is cached as an upload's would
     be (its id is in the ``X-Cloud-Id`` header), so later re-meshes skip the encoder. 422
     ``no_surface`` when the cloud has no surface to mesh."""
     fmt = mesh_format(format)
     box = parse_region(region)
+    meshing = meshing.replace(surface=surface)
     points, cloud_id = await read_cloud_upload(request, settings, budget, input_format)
     encoding, _, _ = await encoding_for(cloud_id, points, cache, flights, jobs, engine, metrics,
                                         settings.encode_lock_s, "reconstruct",
