@@ -16,8 +16,8 @@ from pathlib import Path
 from surfr.model.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
 from surfr.errors import InputError
 from surfr.mesh.region import Region
-from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
-                           MeshOptions, PrepareOptions)
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, SURFACES,
+                           CleanupOptions, MeshOptions, PrepareOptions)
 
 log = logging.getLogger("surfr.cli")
 
@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="encode every point: no stray points left out (PrepareOptions)")
     rec.add_argument("--no-denoise", action="store_true",
                      help="do not move dense, noisy clouds' points onto their local planes")
+    rec.add_argument("--surface", choices=SURFACES, default="auto",
+                     help="closed: a watertight mesh; open: faces far from every point trimmed; "
+                          "auto (default): closed for an object, open for a scene meshed in tiles")
     rec.add_argument("--zero-level", action="store_true",
                      help="mesh the SDF's zero level, not the level at the points (MeshOptions)")
     rec.add_argument("--threads", type=int, default=None,
@@ -82,12 +85,13 @@ def options_of(args: argparse.Namespace) -> tuple[PrepareOptions, MeshOptions, C
     """The option objects the ``reconstruct`` flags ask for (the defaults otherwise)."""
     prepare = DEFAULT_PREPARE.replace(remove_outliers=not args.keep_outliers,
                                       project_dense_clouds=not args.no_denoise)
-    meshing = DEFAULT_MESH.replace(mesh_surface_level=not args.zero_level)
+    meshing = DEFAULT_MESH.replace(mesh_surface_level=not args.zero_level, surface=args.surface)
     return prepare, meshing, CleanupOptions.none() if args.raw else DEFAULT_CLEANUP
 
 
 def reconstruct(args: argparse.Namespace) -> None:
     from surfr.model.engine import Engine
+    from surfr.scene.tiles import TiledEncoding
     from surfr.io.formats import (
         CLOUD_FORMATS,
         MESH_FORMATS,
@@ -116,6 +120,10 @@ def reconstruct(args: argparse.Namespace) -> None:
     log.info("read %d points: %.3f s", len(points), time.perf_counter() - start)
     encoding = engine.encode(points)
     log.info("encode: %.3f s", encoding.timings["encode"])
+    if isinstance(encoding, TiledEncoding):
+        log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))
+    else:
+        log.info("tiles: none (one cube)")
     mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
                        ensemble=args.ensemble, meshing=meshing, cleanup=cleanup)
     for stage, seconds in mesh.timings.items():

@@ -224,3 +224,18 @@ def test_a_tiled_encoding_round_trips_through_redis(exact_torus):
         assert again.decoder_queries == 0  # every value came back from Redis
     finally:
         server.stop()
+
+
+def test_the_command_reports_the_tiles(tmp_path, caplog):
+    import logging
+
+    from surfr.cli import main
+
+    source, target = tmp_path / "ground.npy", tmp_path / "ground.ply"
+    np.save(source, scanned_ground(70_000))
+    with caplog.at_level(logging.INFO, logger="surfr.cli"):
+        assert main(["reconstruct", str(source), "-o", str(target), "--resolution", "48",
+                     "--threads", "2", "--verbose"]) == 0
+    reported = [r.getMessage() for r in caplog.records if r.getMessage().startswith("tiles: ")]
+    assert reported and '"tiles":' in reported[0] and '"voxel":' in reported[0]
+    assert len(trimesh.load(target, process=False).faces) > 1000

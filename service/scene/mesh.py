@@ -78,7 +78,8 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
                                    cleanup.replace(min_component_share=0.0))
     timings = {**tiled.timings, **timer.as_dict()}
     timings["total"] = sum(timings.values())
-    log.info("meshed %d tiles at %d: %d faces", len(tiles), resolution, len(faces))
+    log.info("meshed %d tiles at %d (voxel %.4g): %d faces", len(levels), resolution,
+             plan.voxel(resolution), len(faces))
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=fields.voxels,
                 decoder_queries=fields.decoded, tiles=plan.describe(resolution))
 
