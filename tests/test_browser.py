@@ -259,6 +259,41 @@ def test_deep_link_opens_a_cloud_the_service_holds(service, browser):
     assert severe_console_entries(browser) == []
 
 
+@pytest.fixture(scope="module")
+def scene_service(tmp_path_factory):
+    """A service that takes a scene-sized upload."""
+    process = ServiceProcess({"SURFR_THREADS": "2"},
+                             tmp_path_factory.mktemp("browser-scene") / "service.log")
+    try:
+        yield process.wait_ready()
+    finally:
+        process.stop()
+
+
+def test_a_scene_is_shown_z_up_and_the_link_keeps_the_choice(scene_service, browser):
+    """A tiled ground opens Z-up (the orbit turns about Z) at a multiple of 8; the Up choice
+    goes into the link and a link with it opens that way."""
+    from test_tiles import scanned_ground
+
+    from api_support import npy_bytes
+
+    service = scene_service
+    created = httpx.post(f"{service.url}/v1/clouds?format=npy",
+                         content=npy_bytes(scanned_ground(70_000)), timeout=WAIT_S)
+    assert created.status_code == 201, created.text
+    assert created.json()["tiles"]
+    cloud_id = created.json()["id"]
+    browser.get(f"{service.url}/?cloud={cloud_id}&resolution=44")
+    data = wait_for_mesh(browser, 48)  # snapped to a multiple of 8 for tiles
+    assert data["up"] == "z" and int(data["faces"]) > 100
+    browser.get(f"{service.url}/?cloud={cloud_id}&resolution=48&up=y")
+    data = wait_for_mesh(browser, 48)
+    assert data["up"] == "y"
+    assert browser.find_element(By.ID, "up-axis").get_attribute("value") == "y"
+    assert "up=y" in browser.current_url
+    assert severe_console_entries(browser) == []
+
+
 REFUSED_UPLOADS = {
     "txt": ("notes.txt", lambda: b"not a point cloud\n", 415),
     "too-few-points": ("five.ply", lambda: ply_bytes(sphere_cloud(5), ascii=True), 422),

@@ -26,7 +26,7 @@ from surfr.mesh.region import Region
 from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
-from surfr.scene.plan import TileIndex, TilePlan, check_tile_resolution
+from surfr.scene.plan import TileIndex, TilePlan, tile_resolution
 from surfr.scene.tiles import OwnedField, TiledEncoding, TileFields
 from surfr.timing import StageTimer
 
@@ -52,8 +52,9 @@ def scene_meshing(meshing: MeshOptions) -> MeshOptions:
 
 def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Region | None,
                meshing: MeshOptions, cleanup: CleanupOptions) -> Mesh:
-    """The mesh of a tiled cloud (or of ``region``) at ``resolution`` voxels a tile span."""
-    resolution = check_tile_resolution(check_resolution(resolution))
+    """The mesh of a tiled cloud (or of ``region``) at ``resolution`` voxels a tile span (the
+    nearest multiple of 8)."""
+    resolution = tile_resolution(check_resolution(resolution))
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
     tiles = tiles_meeting(plan, plan.tiles, region)

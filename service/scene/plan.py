@@ -17,7 +17,6 @@ from scipy.spatial import cKDTree
 
 from surfr.core.features import MODEL_EXTENT, Normalisation, bounds
 from surfr.core.sampling import hashed_sample
-from surfr.errors import InputError
 from surfr.options import TileOptions
 
 TileIndex = tuple[int, int, int]
@@ -75,12 +74,10 @@ class TilePlan:
         return about
 
 
-def check_tile_resolution(resolution: int) -> int:
-    """A tiled mesh's resolution: a multiple of 8 (its core and margins whole, even voxels)."""
-    if resolution % 8:
-        raise InputError(f"a cloud meshed in tiles takes a resolution that is a multiple of 8 "
-                         f"(voxels along a tile's span), got {resolution}")
-    return resolution
+def tile_resolution(resolution: int) -> int:
+    """A tiled mesh's resolution (voxels along a tile's span): the nearest multiple of 8 (its
+    core and margins whole, even voxels), at least 32."""
+    return max(32, int(round(resolution / 8)) * 8)
 
 
 def cloud_spacing(points: np.ndarray, options: TileOptions) -> float:

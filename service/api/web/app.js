@@ -20,6 +20,7 @@ const viewerElement = $("#viewer");
 const viewer = new Viewer(viewerElement);
 const slider = $("#resolution");
 const ensembleSelect = $("#ensemble");
+const upSelect = $("#up-axis");
 const regionInputs = ["min", "max"].flatMap((end) => AXES.map((axis) => $(`#region-${axis}${end}`)));
 const state = { cloudId: null, bounds: null, encodeMs: 0, meshAbort: null, meshRequests: 0 };
 
@@ -92,7 +93,20 @@ function showCloud(info, encodingText) {
   $("#cloud-cache").textContent = encodingText;
   $("#cloud-info").hidden = false;
   fillRegion(info.bounds);
+  // a scene is meshed in tiles whose resolution is a multiple of 8
+  slider.step = info.tiles ? "8" : "1";
+  if (info.tiles) slider.value = String(Math.max(32, Math.round(slider.value / 8) * 8));
+  $("#resolution-value").textContent = slider.value;
+  state.info = info;
+  viewer.setUp(upAxis(info), info.bounds);
   enableControls(true);
+}
+
+/** "z" for a cloud the user marked Z-up, a scene (tiles) or a flat one; "y" otherwise. */
+function upAxis(info) {
+  if (upSelect.value !== "auto") return upSelect.value;
+  const [dx, dy, dz] = info.bounds.max.map((hi, axis) => hi - info.bounds.min[axis]);
+  return info.tiles || dz < 0.35 * Math.min(dx, dy) ? "z" : "y";
 }
 
 function updateLink() {
@@ -100,6 +114,7 @@ function updateLink() {
   const box = region();
   if (box) query.set("region", box.join(","));
   if (ensembleSelect.value !== "1") query.set("ensemble", ensembleSelect.value);
+  if (upSelect.value !== "auto") query.set("up", upSelect.value);
   history.replaceState(null, "", `?${query}`);
 }
 
@@ -300,6 +315,10 @@ function wire() {
     showRegionBox();
     remesh();
   });
+  upSelect.addEventListener("change", () => {
+    if (state.info) viewer.setUp(upAxis(state.info), state.info.bounds);
+    if (state.cloudId) updateLink();
+  });
   for (const button of document.querySelectorAll("#downloads button")) {
     button.addEventListener("click", () => download(button.dataset.format));
   }
@@ -313,6 +332,7 @@ function start() {
     slider.value = String(Math.round(resolution));  // the range input clamps to 32..512
   }
   $("#resolution-value").textContent = slider.value;
+  if (["y", "z"].includes(params.get("up"))) upSelect.value = params.get("up");
   if ([...ensembleSelect.options].some((option) => option.value === params.get("ensemble"))) {
     ensembleSelect.value = params.get("ensemble");
   }

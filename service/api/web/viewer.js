@@ -24,8 +24,8 @@ export class Viewer {
     headlight.position.set(0.6, 1.0, 0.4);  // camera space: from above-right of the eye
     this.camera.add(headlight);
 
-    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
-    this.controls.addEventListener("change", () => this.render());
+    this.up = "y";
+    this.makeControls();
 
     this.meshMaterial = new THREE.MeshStandardMaterial({
       color: 0xc9d3e3, roughness: 0.6, metalness: 0.0, side: THREE.DoubleSide,
@@ -43,6 +43,21 @@ export class Viewer {
 
     new ResizeObserver(() => this.resize()).observe(container);
     this.resize();
+  }
+
+  makeControls() {
+    if (this.controls) this.controls.dispose();
+    this.controls = new OrbitControls(this.camera, this.renderer.domElement);
+    this.controls.addEventListener("change", () => this.render());
+  }
+
+  /** Which axis points up ("y" or "z"): the orbit turns about it, and the view is reframed. */
+  setUp(axis, bounds) {
+    this.up = axis === "z" ? "z" : "y";
+    this.camera.up.set(0, this.up === "y" ? 1 : 0, this.up === "z" ? 1 : 0);
+    this.container.dataset.up = this.up;
+    this.makeControls();  // OrbitControls reads the up axis when made
+    if (bounds) this.frame(bounds);
   }
 
   resize() {
@@ -64,7 +79,8 @@ export class Viewer {
     const centre = box.getCenter(new THREE.Vector3());
     const radius = Math.max(box.getSize(new THREE.Vector3()).length() / 2, 1e-6);
     const distance = radius / Math.sin(THREE.MathUtils.degToRad(this.camera.fov / 2)) * 0.9;
-    this.camera.position.copy(centre).add(new THREE.Vector3(0.9, 0.6, 1.2).normalize().multiplyScalar(distance));
+    const eye = this.up === "z" ? new THREE.Vector3(0.9, -1.2, 0.6) : new THREE.Vector3(0.9, 0.6, 1.2);
+    this.camera.position.copy(centre).add(eye.normalize().multiplyScalar(distance));
     this.camera.near = distance / 100;
     this.camera.far = distance * 100;
     this.camera.updateProjectionMatrix();
