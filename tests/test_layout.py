@@ -45,6 +45,9 @@ def test_the_wheel_installs_one_package(tmp_path):
     top = {name.split("/")[0] for name in names}
     assert top == {"surfr", f"{wheel.name.split('-')[0]}-{wheel.name.split('-')[1]}.dist-info"}
     assert "surfr/model_artifacts/model.json" in names and "surfr/api/web/index.html" in names
+    for package in (REPO / "service").rglob("__init__.py"):  # every subpackage is shipped
+        inside = package.relative_to(REPO / "service").as_posix()
+        assert f"surfr/{inside}" in names, inside
     assert not any(name.endswith(".pt") for name in names)  # training checkpoints stay out
 
 
