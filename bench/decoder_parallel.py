@@ -21,7 +21,8 @@ import onnxruntime as ort
 from bench.testsets import DEFAULT_DATA, cloud_path, load_cloud, shape_names
 from surfr.core import contract
 from surfr.model.artifacts import PRECISION_GRAPHS, load_artifacts
-from surfr.model.engine import Engine, cloud_feed, session_options
+from surfr.model.engine import Engine
+from surfr.model.sessions import cloud_feed, session_options
 from surfr.core.features import InCellKNN
 
 

@@ -24,7 +24,8 @@ from tqdm import tqdm
 
 from export.quantize import INT8_GRAPHS, gemm_to_matmul_add, quantize_graph, small_matmuls
 from surfr.model.artifacts import load_artifacts
-from surfr.model.engine import Engine, session_options
+from surfr.model.engine import Engine
+from surfr.model.sessions import session_options
 from surfr.mesh.grid import check_resolution
 from training.organic import FAMILIES
 from training.samples import DEFAULT_TRAIN_MESHES

@@ -28,8 +28,8 @@ from surfr.mesh.surface_level import relative_to_level, surface_level_of
 from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.model.artifacts import DEFAULT_PRECISION
 from surfr.model.ensemble import check_ensemble
-from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions,
-                           MeshOptions, PrepareOptions)
+from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAULT_TILES,
+                           CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import COLLINEAR_RATIO, principal_spread
 from surfr.result import Mesh
 from surfr.timing import StageTimer
@@ -44,16 +44,17 @@ log = logging.getLogger("surfr.pipeline")
 def reconstruct(points: object, resolution: int = 128, *,
                 region: Region | Sequence[float] | None = None, ensemble: int = 1,
                 prepare: PrepareOptions = DEFAULT_PREPARE, meshing: MeshOptions = DEFAULT_MESH,
-                cleanup: CleanupOptions = DEFAULT_CLEANUP, precision: str | None = None,
+                cleanup: CleanupOptions = DEFAULT_CLEANUP, tiles: TileOptions = DEFAULT_TILES,
+                precision: str | None = None,
                 threads: int | None = None, output: str | os.PathLike | None = None) -> Mesh:
     """A mesh of the point cloud ``points`` ([N, 3], any units; input frame), ``resolution``
     voxels along the largest side of its bounding box (32..512).
 
     ``region`` (xmin,ymin,zmin,xmax,ymax,zmax) meshes one box alone; ``ensemble`` > 1 averages
-    that many rotated encodings; ``prepare``, ``meshing`` and ``cleanup`` are the settings of
-    the steps (``surfr.options``); ``precision`` "int8" (the default) or "fp32"; ``threads``
+    that many rotated encodings; ``prepare``, ``meshing``, ``cleanup`` and ``tiles`` (when a
+    scene is cut into tiles) are the settings of the steps (``surfr.options``); ``precision`` "int8" (the default) or "fp32"; ``threads``
     the cores to use (None: all); ``output`` a file to write (format from its suffix). The
-    graphs load once per (precision, threads, prepare) and stay loaded for later calls.
+    graphs load once per (precision, threads, prepare, tiles) and stay loaded for later calls.
 
     >>> import numpy as np, surfr
     >>> angle = np.random.default_rng(1).uniform(0, 2 * np.pi, (2, 3000))
@@ -63,7 +64,7 @@ def reconstruct(points: object, resolution: int = 128, *,
     >>> mesh.to_trimesh().is_watertight
     True
     """
-    engine = shared_engine(precision, threads, prepare)
+    engine = shared_engine(precision, threads, prepare, tiles)
     encoding = engine.encode(points)                                   # prepare → encode
     mesh = engine.mesh(encoding, resolution, region, ensemble, meshing, cleanup)
     if output is not None:
@@ -141,9 +142,10 @@ def check_mesh_request(encoding: Encoding, resolution: object,
 
 
 @functools.lru_cache(maxsize=4)
-def shared_engine(precision: str | None, threads: int | None,
-                  prepare: PrepareOptions) -> Engine:
-    """An engine per (precision, threads, prepare), loaded on first use and kept."""
+def shared_engine(precision: str | None, threads: int | None, prepare: PrepareOptions,
+                  tiles: TileOptions) -> Engine:
+    """An engine per (precision, threads, prepare, tiles), loaded on first use and kept."""
     from surfr.model.engine import Engine  # the engine imports this module
 
-    return Engine(threads=threads, precision=precision or DEFAULT_PRECISION, prepare=prepare)
+    return Engine(threads=threads, precision=precision or DEFAULT_PRECISION, prepare=prepare,
+                  tiles=tiles)
