@@ -102,3 +102,31 @@ def test_etag_names_the_meshing_rules(client, cloud_id, monkeypatch):
     changed = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"resolution": 48, "format": "glb"},
                          headers={"If-None-Match": etag})
     assert changed.status_code == 200 and changed.headers["etag"] != etag
+
+
+def test_a_mesh_is_the_same_bytes_whatever_was_meshed_before(client):
+    """The int8 decoder quantises per batch, so values decoded for a region differ in their last
+    bits from the whole mesh's: region requests must not change the whole mesh (or a region)
+    that an unchanged ETag names."""
+    cloud = ply_bytes(sphere_cloud(6000, seed=31))
+    regions = ["8,-7,1,10.2,-4.8,3.2", "9.6,-7,1,12,-4.4,5", "8,-5,2,12,-3,4"]  # centre 10,-5,3
+
+    def fresh_id():
+        created = client.post("/v1/clouds", files={"file": ("sphere.ply", cloud)})
+        assert created.status_code in (200, 201), created.text
+        return created.json()["id"]
+
+    cloud_id = fresh_id()
+    whole = mesh(client, cloud_id, resolution=128, format="ply")
+    region = mesh(client, cloud_id, resolution=128, format="ply", region=regions[0])
+    client.delete(f"/v1/clouds/{cloud_id}")
+    cloud_id = fresh_id()
+    for box in regions:
+        assert mesh(client, cloud_id, resolution=128, format="ply", region=box).status_code == 200
+    after_regions = mesh(client, cloud_id, resolution=128, format="ply")
+    region_after_whole = mesh(client, cloud_id, resolution=128, format="ply", region=regions[0])
+    client.delete(f"/v1/clouds/{cloud_id}")
+    assert after_regions.headers["etag"] == whole.headers["etag"]
+    assert after_regions.content == whole.content
+    assert region_after_whole.headers["etag"] == region.headers["etag"]
+    assert region_after_whole.content == region.content

@@ -74,10 +74,10 @@ def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
               cleanup: CleanupOptions) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's
     ``values_id`` names the model version, the precision, the preparation and the field read
-    from the decoder; the option objects name every meshing and clean-up setting). Weak
-    (``W/``): values cached by an earlier region request may differ from fresh ones in their
-    last float bit (the int8 decoder quantises per batch), so two responses are the same mesh,
-    not always the same bytes."""
+    from the decoder; the option objects name every meshing and clean-up setting). A whole
+    cloud's mesh decodes the same voxels in the same batches whatever was meshed before, and a
+    region is meshed without the cache (``mesh_response``), so one ETag names one set of
+    bytes; it stays weak (``W/``) as caches treat a transformed response."""
     named = json.dumps([cloud_id, engine.values_id, meshing.identity(), cleanup.identity(),
                         resolution, fmt, None if region is None else str(region), ensemble])
     return f'W/"{hashlib.sha256(named.encode()).hexdigest()[:32]}"'
@@ -191,8 +191,10 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
     cleanup = cleanup_options(raw)
 
     def job():
+        # A region is meshed without the value cache: the int8 decoder quantises per batch, so
+        # values decoded for a region would change later meshes that the same ETag names.
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
-                             meshing=meshing, cleanup=cleanup)
+                             meshing=meshing, cleanup=cleanup, use_cache=region is None)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start

@@ -8,6 +8,7 @@ torch.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -35,7 +36,7 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
 from surfr.scene.mesh import mesh_tiled
-from surfr.scene.tiles import TiledEncoding, tiled_sdf
+from surfr.scene.tiles import TiledEncoding, TileValues, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
 
@@ -294,6 +295,8 @@ class Engine:
                 raise InputError("ensembles are not available for clouds meshed in tiles")
             if region is not None and not isinstance(region, Region):
                 region = Region.parse(region)
+            if not use_cache:  # decode afresh, and leave the tiles' values as they were
+                encoding = dataclasses.replace(encoding, values=TileValues())
             return mesh_tiled(self, encoding, resolution, region, meshing, cleanup)
         return pipeline.mesh_encoding(self, encoding, resolution, region, ensemble, meshing,
                                       cleanup, use_cache)
