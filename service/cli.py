@@ -1,6 +1,7 @@
 """The ``surfr`` command: reconstruct a cloud file into a mesh file, show the model card, serve.
 
     surfr reconstruct examples/example.ply -o example.glb --resolution 128 --verbose
+    surfr reconstruct survey.laz -o mesh.ply
     surfr info
     surfr serve --host 0.0.0.0 --port 8000
 """
@@ -37,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     rec = commands.add_parser("reconstruct", help="mesh a point-cloud file")
     rec.add_argument("input", type=Path,
-                     help="cloud file: .ply (ascii or binary), .xyz, .pts, .npy")
+                     help="cloud file: .ply (ascii or binary), .xyz, .pts, .npy, .las, .laz "
+                          "(colours, when it has them, colour the mesh)")
     rec.add_argument("-o", "--output", type=Path, required=True,
                      help="mesh file, format by extension: .glb, .ply, .obj, .stl")
     rec.add_argument("--resolution", type=int, default=128,
@@ -93,31 +95,31 @@ def reconstruct(args: argparse.Namespace) -> None:
     from surfr.model.engine import Engine
     from surfr.scene.tiles import TiledEncoding
     from surfr.io.formats import (
-        CLOUD_FORMATS,
         MESH_FORMATS,
+        READ_FORMATS,
         format_from_name,
-        read_cloud,
+        read_cloud_file,
         write_mesh,
     )
+    from surfr.pipeline import colour_mesh
 
     in_format, out_format = format_from_name(args.input.name), format_from_name(args.output.name)
-    if in_format not in CLOUD_FORMATS:
-        raise InputError(f"{args.input} is not a point-cloud file: use .ply, .xyz, .pts or .npy")
+    if in_format not in READ_FORMATS:
+        raise InputError(f"{args.input} is not a point-cloud file: use one of "
+                         f"{', '.join(f'.{f}' for f in READ_FORMATS)}")
     if out_format not in MESH_FORMATS:
         raise InputError(f"{args.output} is not a mesh file name: use .glb, .ply, .obj or .stl")
-    try:
-        data = args.input.read_bytes()
-    except OSError as error:
-        raise InputError(f"cannot read {args.input}: {error.strerror}") from error
 
+    start = time.perf_counter()
+    cloud = read_cloud_file(args.input)  # before the graphs load: a bad file fails at once
+    points = cloud.points
+    log.info("read %d points%s: %.3f s", len(points),
+             "" if cloud.colors is None else " with colours", time.perf_counter() - start)
     start = time.perf_counter()
     prepare, meshing, cleanup = options_of(args)
     engine = Engine(artifacts=args.artifacts, threads=args.threads,
                     precision=args.precision, prepare=prepare)
     log.info("load graphs: %.3f s", time.perf_counter() - start)
-    start = time.perf_counter()
-    points = read_cloud(data, in_format)
-    log.info("read %d points: %.3f s", len(points), time.perf_counter() - start)
     encoding = engine.encode(points)
     log.info("encode: %.3f s", encoding.timings["encode"])
     if isinstance(encoding, TiledEncoding):
@@ -126,6 +128,8 @@ def reconstruct(args: argparse.Namespace) -> None:
         log.info("tiles: none (one cube)")
     mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
                        ensemble=args.ensemble, meshing=meshing, cleanup=cleanup)
+    if cloud.colors is not None:
+        colour_mesh(mesh, points, cloud.colors, args.threads)
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)
     start = time.perf_counter()

@@ -1,23 +1,25 @@
 """A reconstruction, step by step: prepare → encode → levels → decode → sign and sight → refine
-→ extract → clean up → write.
+→ extract → clean up → colour → write.
 
 ``reconstruct`` is the whole of it for one cloud; ``mesh_encoding`` is every step after the
 encoder, which a cached encoding repeats for each mesh. Each step lives in its own module:
 ``surfr.prepare`` (checks, strays, denoising), ``surfr.model`` (the graphs, the value cache,
 ensembles), ``surfr.mesh`` (grids, signs, lines of sight, coarse to fine, extraction),
-``surfr.cleanup`` and ``surfr.io``.
+``surfr.cleanup``, ``surfr.colour`` and ``surfr.io``.
 """
 from __future__ import annotations
 
 import functools
 import logging
 import os
+import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from surfr.cleanup import clean_up
+from surfr.colour import check_colors, vertex_colours
 from surfr.errors import NoSurfaceError
 from surfr.mesh.extract import extract_surface
 from surfr.mesh.grid import Evaluate, Grid, check_resolution, lattice_resolution, mesh_levels
@@ -45,14 +47,16 @@ def reconstruct(points: object, resolution: int = 128, *,
                 region: Region | Sequence[float] | None = None, ensemble: int = 1,
                 prepare: PrepareOptions = DEFAULT_PREPARE, meshing: MeshOptions = DEFAULT_MESH,
                 cleanup: CleanupOptions = DEFAULT_CLEANUP, tiles: TileOptions = DEFAULT_TILES,
-                precision: str | None = None,
+                colors: object | None = None, precision: str | None = None,
                 threads: int | None = None, output: str | os.PathLike | None = None) -> Mesh:
     """A mesh of the point cloud ``points`` ([N, 3], any units; input frame), ``resolution``
     voxels along the largest side of its bounding box (32..512).
 
     ``region`` (xmin,ymin,zmin,xmax,ymax,zmax) meshes one box alone; ``ensemble`` > 1 averages
     that many rotated encodings; ``prepare``, ``meshing``, ``cleanup`` and ``tiles`` (when a
-    scene is cut into tiles) are the settings of the steps (``surfr.options``); ``precision`` "int8" (the default) or "fp32"; ``threads``
+    scene is cut into tiles) are the settings of the steps (``surfr.options``); ``colors``
+    ([N, 3] uint8, or floats in 0..1) the points' colours, which then colour the mesh's vertices
+    (``Mesh.colors``); ``precision`` "int8" (the default) or "fp32"; ``threads``
     the cores to use (None: all); ``output`` a file to write (format from its suffix). The
     graphs load once per (precision, threads, prepare, tiles) and stay loaded for later calls.
 
@@ -64,9 +68,12 @@ def reconstruct(points: object, resolution: int = 128, *,
     >>> mesh.to_trimesh().is_watertight
     True
     """
+    colours = None if colors is None else check_colors(colors, len(np.asarray(points)))
     engine = shared_engine(precision, threads, prepare, tiles)
     encoding = engine.encode(points)                                   # prepare → encode
     mesh = engine.mesh(encoding, resolution, region, ensemble, meshing, cleanup)
+    if colours is not None:
+        colour_mesh(mesh, np.asarray(points, dtype=np.float64), colours, threads)  # colour
     if output is not None:
         mesh.save(output)                                              # write
     return mesh
@@ -111,6 +118,19 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=field.voxels,
                 decoder_queries=field.decoded,
                 surface_level=level / encoding.normalisation.scale)
+
+
+def colour_mesh(mesh: Mesh, points: np.ndarray, colours: np.ndarray,
+                threads: int | None = None) -> Mesh:
+    """The colour step, after clean-up: ``mesh.colors`` from the input ``points`` and their
+    ``colours`` (float 0..1, ``surfr.colour.check_colors``); its seconds go to the timings."""
+    start = time.perf_counter()
+    mesh.colors = vertex_colours(mesh.vertices, points, colours, workers=threads or -1)
+    seconds = time.perf_counter() - start
+    mesh.timings["colour"] = seconds
+    if "total" in mesh.timings:
+        mesh.timings["total"] += seconds
+    return mesh
 
 
 def mesh_field(levels: list[Grid], points: np.ndarray, evaluate: Evaluate, level: float,

@@ -28,11 +28,16 @@ class Mesh:
     """The level of the decoder's SDF meshed (input units; ``surfr.mesh.surface_level``)."""
     tiles: dict | None = None
     """For a cloud meshed in tiles, the tile plan (``surfr.scene.plan.TilePlan.describe``)."""
+    colors: np.ndarray | None = None
+    """uint8 [V, 3] vertex colours (0..255) from a coloured cloud's points
+    (``surfr.colour.vertex_colours``), or None."""
 
     def to_trimesh(self) -> trimesh.Trimesh:
-        return trimesh.Trimesh(vertices=self.vertices, faces=self.faces, process=False)
+        return trimesh.Trimesh(vertices=self.vertices, faces=self.faces,
+                               vertex_colors=self.colors, process=False)
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the mesh to ``path``; the format comes from its suffix (glb, ply, obj, stl)."""
+        """Write the mesh to ``path``; the format comes from its suffix (glb, ply, obj, stl).
+        A georeferenced mesh stays exact in each (``surfr.io.mesh_files``)."""
         path = Path(path)
         path.write_bytes(write_mesh(self, path.suffix.lower().lstrip(".")))

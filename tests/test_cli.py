@@ -87,7 +87,8 @@ def test_info_prints_the_model_card(capsys):
 
 @pytest.mark.parametrize("content, name, message", [
     (b"1 2 3\n" * 10, "few.xyz", "at least 16"),
-    (b"1 2 3\n", "cloud.las", "unknown file format"),
+    (b"1 2 3\n", "cloud.e57", "unknown file format"),
+    (b"1 2 3\n", "cloud.las", "not a readable LAS/LAZ file"),
     (b"ply\nnonsense", "bad.ply", "PLY"),
 ])
 def test_bad_input_exits_2_with_a_message(tmp_path, capsys, content, name, message):

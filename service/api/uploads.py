@@ -28,7 +28,7 @@ from surfr.api.multipart import form_file
 from surfr.api.settings import Settings
 from surfr.prepare.checks import check_points
 from surfr.errors import InputError
-from surfr.io.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, TooManyPoints,
+from surfr.io.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, SURVEY_FORMATS, TooManyPoints,
                              declared_point_count, format_from_name, read_cloud)
 from surfr.io.json_points import MalformedJson, TooManyRows, read_points_json
 
@@ -138,6 +138,10 @@ def _cloud_format(stated: str | None, filename: str) -> str:
             fmt = format_from_name(filename)
         except InputError as error:
             raise UnsupportedFormat(str(error)) from None
+        if fmt in SURVEY_FORMATS:
+            raise UnsupportedFormat(f"{filename!r}: LAS and LAZ are read by the command line "
+                                    "and the library, not uploaded yet; upload one of "
+                                    f"{', '.join(CLOUD_FORMATS)}")
         if fmt not in CLOUD_FORMATS:
             raise UnsupportedFormat(f"{filename!r} is a mesh file; upload a point cloud: "
                                     f"{', '.join(CLOUD_FORMATS)}")

@@ -1,9 +1,16 @@
 """Point-cloud files in, mesh files out: the formats the CLI and the HTTP API accept.
 
-Clouds: PLY (ascii and binary; only the vertex positions are used), XYZ and PTS text (one point
-per line, the first three columns are x y z; whitespace or commas; ``#`` comments; the count line
-a PTS file may start with), NPY (a numeric [P, ≥3] array; never unpickled). Meshes: GLB, PLY
-(binary), OBJ, STL (binary), written by trimesh.
+Clouds: PLY (ascii and binary; the vertex positions, and ``red green blue`` when present), XYZ
+and PTS text (one point per line, x y z first; whitespace or commas; ``#`` comments; the count
+line a PTS file may start with; a header line naming the columns, such as ``x,y,z,r,g,b``; colour
+columns, below), NPY (a numeric [P, ≥3] array; never unpickled), and the survey formats LAS and
+LAZ (``surfr.io.las``). Colours come back as float32 [P, 3] in 0..1 (``surfr.colour``). Meshes:
+GLB, PLY (binary), OBJ, STL (binary), written by ``surfr.io.mesh_files``.
+
+Text colours: the columns a header line names r, g, b (or red, green, blue); without a header,
+columns 4–6 of a line with six or more numbers (5–7 of a PTS line with seven: x y z intensity r g
+b) when every value there is an integer in 0..255, or a fraction in 0..1 and not a unit vector
+(x y z nx ny nz files hold normals there, which are left alone).
 
 Readers are written for hostile input: the size a header declares (PLY ``element vertex N``, an
 NPY shape) is checked against the bytes actually present and against ``max_points`` before any
@@ -15,19 +22,29 @@ Parsing only checks that a file holds an array of points; the engine checks the 
 from __future__ import annotations
 
 import io
+import logging
+import os
 from dataclasses import dataclass
-from pathlib import PurePath
+from pathlib import Path, PurePath
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from surfr.colour import unit_colours
 from surfr.errors import InputError
+from surfr.io.mesh_files import mesh_bytes
 from surfr.io.text import MoreRowsThanAllowed, first_data_line, has_text_after, parse_rows
 
 if TYPE_CHECKING:
     from surfr.result import Mesh
 
+log = logging.getLogger("surfr.io")
+
 CLOUD_FORMATS: tuple[str, ...] = ("ply", "xyz", "pts", "npy")
+"""Cloud formats read everywhere: the command, the library and the HTTP API's uploads."""
+SURVEY_FORMATS: tuple[str, ...] = ("las", "laz")
+"""Survey formats, read by the command and the library (not uploaded over HTTP yet)."""
+READ_FORMATS: tuple[str, ...] = CLOUD_FORMATS + SURVEY_FORMATS
 MESH_FORMATS: tuple[str, ...] = ("glb", "ply", "obj", "stl")
 
 MESH_MEDIA_TYPES: dict[str, str] = {
@@ -49,6 +66,18 @@ PLY_TYPES: dict[str, str] = {
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 """PLY scalar property types and their numpy dtype codes (byte order added per file)."""
 
+COLOUR_NAMES: tuple[tuple[str, str, str], ...] = (("red", "green", "blue"), ("r", "g", "b"))
+"""Names of colour properties (PLY) and columns (a text header line), in order of preference."""
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A cloud as read from a file: points float64 [P, 3] in the file's own frame, and colours
+    float32 [P, 3] in 0..1 when the file has them (None otherwise)."""
+
+    points: np.ndarray
+    colors: np.ndarray | None = None
+
 
 class TooManyPoints(InputError):
     """The cloud holds (or its header declares) more points than the caller's limit."""
@@ -63,8 +92,8 @@ class TooManyPoints(InputError):
 def format_from_name(name: str) -> str:
     """The format a file name's extension names (lower case, no dot), or InputError."""
     suffix = PurePath(name).suffix.lower().lstrip(".")
-    if suffix not in CLOUD_FORMATS + MESH_FORMATS:
-        known = ", ".join(f".{f}" for f in sorted(set(CLOUD_FORMATS + MESH_FORMATS)))
+    if suffix not in READ_FORMATS + MESH_FORMATS:
+        known = ", ".join(f".{f}" for f in sorted(set(READ_FORMATS + MESH_FORMATS)))
         raise InputError(f"unknown file format {suffix or '(no extension)'!r} in {name!r}: "
                          f"use one of {known}")
     return suffix
@@ -77,14 +106,47 @@ def read_cloud(data: bytes | bytearray, fmt: str, max_points: int | None = None)
     TooManyPoints (an InputError) as soon as the file declares or holds more than ``max_points``.
     Float64 keeps the precision of georeferenced coordinates (12 MB at 500k points).
     """
-    if fmt not in CLOUD_FORMATS:
+    return _read(data, fmt, max_points, colours=False).points
+
+
+def read_cloud_with_colours(data: bytes | bytearray, fmt: str,
+                            max_points: int | None = None) -> Cloud:
+    """The points and, when the file has them, the colours of a cloud file's bytes (the errors
+    of :func:`read_cloud`, and InputError for colour values out of every range)."""
+    return _read(data, fmt, max_points, colours=True)
+
+
+def read_cloud_file(path: str | os.PathLike, max_points: int | None = None) -> Cloud:
+    """The points and colours of a cloud file, format from its extension. LAS and LAZ are
+    streamed from the file in chunks; the other formats are read whole."""
+    path = Path(path)
+    fmt = format_from_name(path.name)
+    if fmt not in READ_FORMATS:
+        raise InputError(f"{path} is not a point-cloud file: use one of "
+                         f"{', '.join(f'.{f}' for f in READ_FORMATS)}")
+    try:
+        if fmt in SURVEY_FORMATS:
+            from surfr.io.las import read_las  # laspy is imported only for these files
+
+            return read_las(path, max_points, colours=True)
+        return read_cloud_with_colours(path.read_bytes(), fmt, max_points)
+    except OSError as error:
+        raise InputError(f"cannot read {path}: {error.strerror or error}") from None
+
+
+def _read(data: bytes | bytearray, fmt: str, max_points: int | None, colours: bool) -> Cloud:
+    if fmt not in READ_FORMATS:
         raise InputError(f"cannot read point clouds in {fmt!r}: use one of "
-                         f"{', '.join(CLOUD_FORMATS)}")
+                         f"{', '.join(READ_FORMATS)}")
     if fmt == "ply":
-        return _read_ply(data, max_points)
+        return _read_ply(data, max_points, colours)
     if fmt == "npy":
-        return _read_npy(data, max_points)
-    return _read_text(data, fmt, max_points)
+        return Cloud(_read_npy(data, max_points))
+    if fmt in SURVEY_FORMATS:
+        from surfr.io.las import read_las
+
+        return read_las(data, max_points, colours)
+    return _read_text(data, fmt, max_points, colours)
 
 
 def declared_point_count(prefix: bytes) -> int | None:
@@ -179,15 +241,32 @@ def _ply_header(data: bytes) -> PlyHeader:
     return PlyHeader(encoding, tuple(elements), newline + 1)
 
 
-def _read_ply(data: bytes, max_points: int | None) -> np.ndarray:
+def _ply_colour_columns(vertex: PlyElement) -> tuple[list[int], int | None] | None:
+    """(columns, largest value of their integer type, None for floats) of the vertex's colour
+    properties (``COLOUR_NAMES``), or None when it has none."""
+    names = [name for name, _ in vertex.properties]
+    for channels in COLOUR_NAMES:
+        if set(channels) <= set(names):
+            columns = [names.index(channel) for channel in channels]
+            code = PLY_TYPES[vertex.properties[columns[0]][1]]
+            return columns, (int(np.iinfo(code).max) if code[0] in "iu" else None)
+    return None
+
+
+def _read_ply(data: bytes, max_points: int | None, colours: bool = False) -> Cloud:
     header = _ply_header(data)
     vertex = header.vertex
     _check_count(vertex.count, max_points, declared=True)
     names = [name for name, _ in vertex.properties]
     columns = [names.index(axis) for axis in "xyz"]
+    colour = _ply_colour_columns(vertex) if colours else None
+    if colour is not None:
+        columns += colour[0]
     only_vertices = len(header.elements) == 1
     if header.encoding == "ascii":
-        return _read_ply_ascii(data, header, columns, only_vertices)
+        rows = _read_ply_ascii(data, header, columns, only_vertices)
+        return Cloud(np.ascontiguousarray(rows[:, :3]),
+                     None if colour is None else unit_colours(rows[:, 3:], colour[1]))
     order = "<" if header.encoding == "binary_little_endian" else ">"
     dtype = np.dtype([(f"p{i}", order + PLY_TYPES[kind])
                       for i, (_, kind) in enumerate(vertex.properties)])
@@ -201,9 +280,12 @@ def _read_ply(data: bytes, max_points: int | None) -> np.ndarray:
                          "vertices its header declares: fix the vertex count")
     rows = np.frombuffer(data, dtype=dtype, count=vertex.count, offset=header.body_offset)
     points = np.empty((vertex.count, 3), dtype=np.float64)
-    for axis, column in enumerate(columns):
+    for axis, column in enumerate(columns[:3]):
         points[:, axis] = rows[f"p{column}"]
-    return points
+    if colour is None:
+        return Cloud(points)
+    stored = np.stack([rows[f"p{column}"] for column in colour[0]], axis=1)
+    return Cloud(points, unit_colours(stored, colour[1]))
 
 
 def _read_ply_ascii(data: bytes, header: PlyHeader, columns: list[int],
@@ -217,7 +299,7 @@ def _read_ply_ascii(data: bytes, header: PlyHeader, columns: list[int],
     if only_vertices and has_text_after(data, after_vertices):
         raise InputError(f"the PLY body has more vertex lines than the {count} its header "
                          "declares: fix the vertex count")
-    return points
+    return points  # [P, len(columns)]
 
 
 # --- NPY ------------------------------------------------------------------------------------
@@ -270,28 +352,88 @@ def _read_npy(data: bytes, max_points: int | None) -> np.ndarray:
 
 # --- XYZ / PTS ------------------------------------------------------------------------------
 
-def _read_text(data: bytes, fmt: str, max_points: int | None) -> np.ndarray:
+def _read_text(data: bytes, fmt: str, max_points: int | None, colours: bool = False) -> Cloud:
     if b"\x00" in data[:MAX_HEADER_BYTES]:
         raise InputError(f"the .{fmt} file is binary, not text")
     first = first_data_line(data)
     if first is None:
         raise InputError(f"the .{fmt} file holds no points")
     start, line = first
-    if len(line.replace(b",", b" ").split()) == 1:  # a PTS count line
+    words = line.split(b"#")[0].replace(b",", b" ").split()
+    names = None
+    if len(words) == 1 or not all(_is_number(word) for word in words):
+        # a PTS count line (or one word), or a header line naming the columns
+        names = [word.decode("ascii", "replace").lstrip("/").lower() for word in words]
         newline = data.find(b"\n", start)
         start = len(data) if newline < 0 else newline + 1
+    columns, colour_columns, declared = _text_columns(data, start, fmt, names)
+    if not colours:
+        colour_columns = []
     try:
-        points, _ = parse_rows(data, start, [0, 1, 2], f".{fmt}", max_points)
+        rows, _ = parse_rows(data, start, columns + colour_columns, f".{fmt}", max_points)
     except MoreRowsThanAllowed:
         raise TooManyPoints(None, max_points) from None
-    if len(points) == 0:
+    if len(rows) == 0:
         raise InputError(f"the .{fmt} file holds no points")
-    return points
+    points = np.ascontiguousarray(rows[:, :3])
+    if not colour_columns:
+        return Cloud(points)
+    values = rows[:, 3:]
+    if declared:
+        return Cloud(points, unit_colours(values))
+    scale = _colour_scale(values)
+    if scale is None:
+        log.info("columns %s of the .%s file are not colours (normals?): left out",
+                 "-".join(str(c + 1) for c in colour_columns[::2]), fmt)
+        return Cloud(points)
+    return Cloud(points, unit_colours(values, scale))
+
+
+def _is_number(word: bytes) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
+def _text_columns(data: bytes, start: int, fmt: str, names: list[str] | None
+                  ) -> tuple[list[int], list[int], bool]:
+    """(x y z columns, colour columns, whether a header line named the colours) of a text body
+    whose lines start at ``start``; ``names`` are a header line's words (a PTS count: one)."""
+    if names is not None and len(names) > 1:
+        if not {"x", "y", "z"} <= set(names):
+            raise InputError(f"the first line of the .{fmt} file is neither numbers nor a "
+                             f"header naming x, y and z columns: {' '.join(names)[:60]!r}")
+        for channels in COLOUR_NAMES:
+            if set(channels) <= set(names):
+                return ([names.index(axis) for axis in "xyz"],
+                        [names.index(channel) for channel in channels], True)
+        return [names.index(axis) for axis in "xyz"], [], False
+    first = first_data_line(data, start)
+    count = 0 if first is None else len(first[1].split(b"#")[0].replace(b",", b" ").split())
+    if fmt == "pts" and count >= 7:
+        return [0, 1, 2], [4, 5, 6], False  # x y z intensity r g b
+    return [0, 1, 2], ([3, 4, 5] if count >= 6 else []), False
+
+
+def _colour_scale(values: np.ndarray) -> int | None:
+    """1 or 255 when undeclared columns hold colours (fractions in 0..1, or integers in
+    0..255, and not every row a unit vector); None when they hold something else."""
+    if len(values) == 0 or not np.all(np.isfinite(values)):
+        return None
+    if values.min() < 0 or values.max() > 255:
+        return None
+    if np.all(np.abs(np.linalg.norm(values, axis=1) - 1.0) < 1e-3):
+        return None  # normals
+    if values.max() <= 1:
+        return 1
+    return 255 if np.all(values == np.round(values)) else None
 
 
 def write_mesh(mesh: Mesh, fmt: str) -> bytes:
-    """The mesh as a file's bytes in ``fmt`` (glb, ply, obj or stl)."""
+    """The mesh as a file's bytes in ``fmt`` (glb, ply, obj or stl; georeferenced meshes and
+    colours as ``surfr.io.mesh_files`` says)."""
     if fmt not in MESH_FORMATS:
         raise InputError(f"cannot write meshes as {fmt!r}: use one of {', '.join(MESH_FORMATS)}")
-    exported = mesh.to_trimesh().export(file_type=fmt)
-    return exported.encode() if isinstance(exported, str) else bytes(exported)
+    return mesh_bytes(mesh, fmt)

@@ -36,9 +36,9 @@ class MoreRowsThanAllowed(InputError):
 def parse_rows(data: bytes | bytearray, start: int, columns: list[int], what: str,
                max_rows: int | None = None, lines: int | None = None
                ) -> tuple[np.ndarray, int]:
-    """(float64 rows [R, 3] of ``columns``, offset just past the last line read) of the text
-    lines of ``data`` from ``start``: all of them, or exactly the first ``lines`` lines (blank
-    and comment lines count as lines there, and are skipped; the caller compares R with
+    """(float64 rows [R, len(columns)] of ``columns``, offset just past the last line read) of
+    the text lines of ``data`` from ``start``: all of them, or exactly the first ``lines`` lines
+    (blank and comment lines count as lines there, and are skipped; the caller compares R with
     ``lines``). Commas count as spaces, ``#`` starts a comment. InputError for a line that is
     not numbers or longer than TEXT_CHUNK_BYTES; MoreRowsThanAllowed past ``max_rows`` rows."""
     parts: list[np.ndarray] = []
@@ -71,7 +71,8 @@ def parse_rows(data: bytes | bytearray, start: int, columns: list[int], what: st
         if max_rows is not None and rows > max_rows:
             raise MoreRowsThanAllowed(f"more {what} lines than the limit of {max_rows}")
         parts.append(parsed)
-    points = np.concatenate(parts) if parts else np.empty((0, 3), dtype=np.float64)
+    points = (np.concatenate(parts) if parts
+              else np.empty((0, len(columns)), dtype=np.float64))
     return points, position
 
 
