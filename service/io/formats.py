@@ -22,7 +22,6 @@ Parsing only checks that a file holds an array of points; the engine checks the 
 from __future__ import annotations
 
 import io
-import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path, PurePath
@@ -32,13 +31,12 @@ import numpy as np
 
 from surfr.colour import unit_colours
 from surfr.errors import InputError
+from surfr.io.cloud import COLOUR_NAMES, Cloud, TooManyPoints, check_count  # API: here
 from surfr.io.mesh_files import mesh_bytes
-from surfr.io.text import MoreRowsThanAllowed, first_data_line, has_text_after, parse_rows
+from surfr.io.text import has_text_after, parse_rows, read_text_cloud
 
 if TYPE_CHECKING:
     from surfr.result import Mesh
-
-log = logging.getLogger("surfr.io")
 
 CLOUD_FORMATS: tuple[str, ...] = ("ply", "xyz", "pts", "npy")
 """Cloud formats read everywhere: the command, the library and the HTTP API's uploads."""
@@ -65,29 +63,6 @@ PLY_TYPES: dict[str, str] = {
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
     "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 """PLY scalar property types and their numpy dtype codes (byte order added per file)."""
-
-COLOUR_NAMES: tuple[tuple[str, str, str], ...] = (("red", "green", "blue"), ("r", "g", "b"))
-"""Names of colour properties (PLY) and columns (a text header line), in order of preference."""
-
-
-@dataclass(frozen=True)
-class Cloud:
-    """A cloud as read from a file: points float64 [P, 3] in the file's own frame, and colours
-    float32 [P, 3] in 0..1 when the file has them (None otherwise)."""
-
-    points: np.ndarray
-    colors: np.ndarray | None = None
-
-
-class TooManyPoints(InputError):
-    """The cloud holds (or its header declares) more points than the caller's limit."""
-
-    def __init__(self, count: int | None, limit: int, declared: bool = False):
-        amount = f"more than {limit}" if count is None else str(count)
-        super().__init__(f"the file {'declares' if declared else 'holds'} {amount} points; "
-                         f"the limit is {limit}")
-        self.count, self.limit = count, limit
-
 
 def format_from_name(name: str) -> str:
     """The format a file name's extension names (lower case, no dot), or InputError."""
@@ -146,7 +121,9 @@ def _read(data: bytes | bytearray, fmt: str, max_points: int | None, colours: bo
         from surfr.io.las import read_las
 
         return read_las(data, max_points, colours)
-    return _read_text(data, fmt, max_points, colours)
+    if b"\x00" in data[:MAX_HEADER_BYTES]:
+        raise InputError(f"the .{fmt} file is binary, not text")
+    return read_text_cloud(data, fmt, max_points, colours)
 
 
 def declared_point_count(prefix: bytes) -> int | None:
@@ -161,11 +138,6 @@ def declared_point_count(prefix: bytes) -> int | None:
     except InputError:
         return None
     return None
-
-
-def _check_count(count: int, max_points: int | None, declared: bool) -> None:
-    if max_points is not None and count > max_points:
-        raise TooManyPoints(count, max_points, declared)
 
 
 # --- PLY ------------------------------------------------------------------------------------
@@ -256,7 +228,7 @@ def _ply_colour_columns(vertex: PlyElement) -> tuple[list[int], int | None] | No
 def _read_ply(data: bytes, max_points: int | None, colours: bool = False) -> Cloud:
     header = _ply_header(data)
     vertex = header.vertex
-    _check_count(vertex.count, max_points, declared=True)
+    check_count(vertex.count, max_points, declared=True)
     names = [name for name, _ in vertex.properties]
     columns = [names.index(axis) for axis in "xyz"]
     colour = _ply_colour_columns(vertex) if colours else None
@@ -339,7 +311,7 @@ def _read_npy(data: bytes, max_points: int | None) -> np.ndarray:
     if len(shape) != 2 or shape[1] < 3:
         raise InputError(f"the NPY array must have shape [P, 3] (extra columns are ignored), "
                          f"got {shape}")
-    _check_count(shape[0], max_points, declared=True)
+    check_count(shape[0], max_points, declared=True)
     needed = shape[0] * shape[1] * dtype.itemsize  # Python ints: no overflow
     present = len(data) - offset
     if present != needed:
@@ -348,87 +320,6 @@ def _read_npy(data: bytes, max_points: int | None) -> np.ndarray:
     array = np.frombuffer(data, dtype=dtype, count=shape[0] * shape[1], offset=offset)
     array = array.reshape(shape, order="F" if fortran else "C")
     return np.array(array[:, :3], dtype=np.float64, order="C")  # a copy: never a view of data
-
-
-# --- XYZ / PTS ------------------------------------------------------------------------------
-
-def _read_text(data: bytes, fmt: str, max_points: int | None, colours: bool = False) -> Cloud:
-    if b"\x00" in data[:MAX_HEADER_BYTES]:
-        raise InputError(f"the .{fmt} file is binary, not text")
-    first = first_data_line(data)
-    if first is None:
-        raise InputError(f"the .{fmt} file holds no points")
-    start, line = first
-    words = line.split(b"#")[0].replace(b",", b" ").split()
-    names = None
-    if len(words) == 1 or not all(_is_number(word) for word in words):
-        # a PTS count line (or one word), or a header line naming the columns
-        names = [word.decode("ascii", "replace").lstrip("/").lower() for word in words]
-        newline = data.find(b"\n", start)
-        start = len(data) if newline < 0 else newline + 1
-    columns, colour_columns, declared = _text_columns(data, start, fmt, names)
-    if not colours:
-        colour_columns = []
-    try:
-        rows, _ = parse_rows(data, start, columns + colour_columns, f".{fmt}", max_points)
-    except MoreRowsThanAllowed:
-        raise TooManyPoints(None, max_points) from None
-    if len(rows) == 0:
-        raise InputError(f"the .{fmt} file holds no points")
-    points = np.ascontiguousarray(rows[:, :3])
-    if not colour_columns:
-        return Cloud(points)
-    values = rows[:, 3:]
-    if declared:
-        return Cloud(points, unit_colours(values))
-    scale = _colour_scale(values)
-    if scale is None:
-        log.info("columns %s of the .%s file are not colours (normals?): left out",
-                 "-".join(str(c + 1) for c in colour_columns[::2]), fmt)
-        return Cloud(points)
-    return Cloud(points, unit_colours(values, scale))
-
-
-def _is_number(word: bytes) -> bool:
-    try:
-        float(word)
-    except ValueError:
-        return False
-    return True
-
-
-def _text_columns(data: bytes, start: int, fmt: str, names: list[str] | None
-                  ) -> tuple[list[int], list[int], bool]:
-    """(x y z columns, colour columns, whether a header line named the colours) of a text body
-    whose lines start at ``start``; ``names`` are a header line's words (a PTS count: one)."""
-    if names is not None and len(names) > 1:
-        if not {"x", "y", "z"} <= set(names):
-            raise InputError(f"the first line of the .{fmt} file is neither numbers nor a "
-                             f"header naming x, y and z columns: {' '.join(names)[:60]!r}")
-        for channels in COLOUR_NAMES:
-            if set(channels) <= set(names):
-                return ([names.index(axis) for axis in "xyz"],
-                        [names.index(channel) for channel in channels], True)
-        return [names.index(axis) for axis in "xyz"], [], False
-    first = first_data_line(data, start)
-    count = 0 if first is None else len(first[1].split(b"#")[0].replace(b",", b" ").split())
-    if fmt == "pts" and count >= 7:
-        return [0, 1, 2], [4, 5, 6], False  # x y z intensity r g b
-    return [0, 1, 2], ([3, 4, 5] if count >= 6 else []), False
-
-
-def _colour_scale(values: np.ndarray) -> int | None:
-    """1 or 255 when undeclared columns hold colours (fractions in 0..1, or integers in
-    0..255, and not every row a unit vector); None when they hold something else."""
-    if len(values) == 0 or not np.all(np.isfinite(values)):
-        return None
-    if values.min() < 0 or values.max() > 255:
-        return None
-    if np.all(np.abs(np.linalg.norm(values, axis=1) - 1.0) < 1e-3):
-        return None  # normals
-    if values.max() <= 1:
-        return 1
-    return 255 if np.all(values == np.round(values)) else None
 
 
 def write_mesh(mesh: Mesh, fmt: str) -> bytes:

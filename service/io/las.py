@@ -21,7 +21,7 @@ import numpy as np
 
 from surfr.colour import unit_colours
 from surfr.errors import InputError
-from surfr.io.formats import Cloud, TooManyPoints
+from surfr.io.cloud import Cloud, check_count
 
 log = logging.getLogger("surfr.io")
 
@@ -59,8 +59,7 @@ def _read_points(reader, size: int, max_points: int | None, colours: bool) -> Cl
     header = reader.header
     count = int(header.point_count)
     kind = "LAZ" if header.are_points_compressed else "LAS"
-    if max_points is not None and count > max_points:
-        raise TooManyPoints(count, max_points, declared=True)
+    check_count(count, max_points, declared=True)
     if not header.are_points_compressed:
         _check_record_bytes(header, size, count)
     has_rgb = colours and "red" in set(header.point_format.dimension_names)

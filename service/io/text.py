@@ -1,4 +1,5 @@
-"""Text point clouds (XYZ, PTS, ASCII PLY bodies) parsed in bounded steps, straight from the bytes.
+"""Text point clouds (XYZ, PTS, ASCII PLY bodies) parsed in bounded steps, straight from the bytes;
+XYZ and PTS clouds with their header line and colour columns (``read_text_cloud``).
 
 A text body is read in windows of at most :data:`TEXT_CHUNK_BYTES` that end on a newline, each
 parsed by one ``np.loadtxt`` call into a small array: numpy holds the GIL during one call, so
@@ -12,11 +13,16 @@ refused as soon as its rows pass the limit.
 from __future__ import annotations
 
 import io
+import logging
 import re
 
 import numpy as np
 
+from surfr.colour import unit_colours
 from surfr.errors import InputError
+from surfr.io.cloud import COLOUR_NAMES, Cloud, TooManyPoints
+
+log = logging.getLogger("surfr.io")
 
 TEXT_CHUNK_BYTES = 128 * 1024
 """Bytes of text per ``np.loadtxt`` call, and the longest line accepted (a point's line is tens
@@ -110,3 +116,86 @@ def has_text_after(data: bytes | bytearray, start: int) -> bool:
         if _NON_SPACE.search(data, position, min(position + SCAN_BYTES, len(data))):
             return True
     return False
+
+
+# --- XYZ / PTS clouds ------------------------------------------------------------------------
+
+def read_text_cloud(data: bytes | bytearray, fmt: str, max_points: int | None,
+                    colours: bool) -> Cloud:
+    """The points (and, when ``colours``, the colours: ``surfr.io.formats`` says which columns)
+    of an XYZ or PTS text body. InputError for lines that are not a cloud's; TooManyPoints past
+    ``max_points``."""
+    first = first_data_line(data)
+    if first is None:
+        raise InputError(f"the .{fmt} file holds no points")
+    start, line = first
+    words = line.split(b"#")[0].replace(b",", b" ").split()
+    names = None
+    if len(words) == 1 or not all(_is_number(word) for word in words):
+        # a PTS count line (or one word), or a header line naming the columns
+        names = [word.decode("ascii", "replace").lstrip("/").lower() for word in words]
+        newline = data.find(b"\n", start)
+        start = len(data) if newline < 0 else newline + 1
+    columns, colour_columns, declared = _text_columns(data, start, fmt, names)
+    if not colours:
+        colour_columns = []
+    try:
+        rows, _ = parse_rows(data, start, columns + colour_columns, f".{fmt}", max_points)
+    except MoreRowsThanAllowed:
+        raise TooManyPoints(None, max_points) from None
+    if len(rows) == 0:
+        raise InputError(f"the .{fmt} file holds no points")
+    points = np.ascontiguousarray(rows[:, :3])
+    if not colour_columns:
+        return Cloud(points)
+    values = rows[:, 3:]
+    if declared:
+        return Cloud(points, unit_colours(values))
+    scale = _colour_scale(values)
+    if scale is None:
+        log.info("columns %s of the .%s file are not colours (normals?): left out",
+                 "-".join(str(c + 1) for c in colour_columns[::2]), fmt)
+        return Cloud(points)
+    return Cloud(points, unit_colours(values, scale))
+
+
+def _is_number(word: bytes) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
+
+
+def _text_columns(data: bytes, start: int, fmt: str, names: list[str] | None
+                  ) -> tuple[list[int], list[int], bool]:
+    """(x y z columns, colour columns, whether a header line named the colours) of a text body
+    whose lines start at ``start``; ``names`` are a header line's words (a PTS count: one)."""
+    if names is not None and len(names) > 1:
+        if not {"x", "y", "z"} <= set(names):
+            raise InputError(f"the first line of the .{fmt} file is neither numbers nor a "
+                             f"header naming x, y and z columns: {' '.join(names)[:60]!r}")
+        for channels in COLOUR_NAMES:
+            if set(channels) <= set(names):
+                return ([names.index(axis) for axis in "xyz"],
+                        [names.index(channel) for channel in channels], True)
+        return [names.index(axis) for axis in "xyz"], [], False
+    first = first_data_line(data, start)
+    count = 0 if first is None else len(first[1].split(b"#")[0].replace(b",", b" ").split())
+    if fmt == "pts" and count >= 7:
+        return [0, 1, 2], [4, 5, 6], False  # x y z intensity r g b
+    return [0, 1, 2], ([3, 4, 5] if count >= 6 else []), False
+
+
+def _colour_scale(values: np.ndarray) -> int | None:
+    """1 or 255 when undeclared columns hold colours (fractions in 0..1, or integers in
+    0..255, and not every row a unit vector); None when they hold something else."""
+    if len(values) == 0 or not np.all(np.isfinite(values)):
+        return None
+    if values.min() < 0 or values.max() > 255:
+        return None
+    if np.all(np.abs(np.linalg.norm(values, axis=1) - 1.0) < 1e-3):
+        return None  # normals
+    if values.max() <= 1:
+        return 1
+    return 255 if np.all(values == np.round(values)) else None
