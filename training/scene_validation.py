@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> None:
         model, _ = load_checkpoint(path)
         rows[str(path)] = validate_scenes(model, crops)
     keys = sorted({key for row in rows.values() for key in row})
-    print("checkpoint".ljust(48) + "".join(k.removeprefix("val_scene_sign").strip("_")[:9]
-                                             .rjust(10) or "all".rjust(10) for k in keys))
+    labels = [k.removeprefix("val_scene_sign").strip("_") or "all" for k in keys]
+    print("checkpoint".ljust(48) + "".join(label[:9].rjust(10) for label in labels))
     for path, row in rows.items():
         print(path[-48:].ljust(48) + "".join(f"{row[k]:10.3f}" for k in keys))
     if args.out:
