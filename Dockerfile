@@ -19,6 +19,8 @@ RUN pip install /tmp/build && rm -rf /tmp/build
 RUN useradd --system --uid 10001 --home-dir /srv/surfr --create-home surfr
 USER surfr
 WORKDIR /srv/surfr
+# The job spool (SURFR_SPOOL_DIR in docker-compose.yml): a volume mounted here keeps this owner.
+RUN mkdir -p /srv/surfr/spool
 
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
@@ -28,4 +30,5 @@ HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
 # SURFR_THREADS to the cores each replica may use. `surfr serve` runs uvicorn with forwarded
 # headers trusted only from SURFR_TRUSTED_PROXIES, a request-head deadline and bounded
 # connections (docs/operations.md).
+# `surfr worker` (the same image) runs the jobs of POST /v1/jobs against SURFR_REDIS_URL.
 CMD ["surfr", "serve", "--host", "0.0.0.0", "--port", "8000"]

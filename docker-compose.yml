@@ -1,4 +1,4 @@
-# Scale-out recipe: Redis shared by two SurfR replicas behind nginx.
+# Scale-out recipe: Redis shared by two SurfR replicas behind nginx, and two job workers.
 #   docker compose up --build -d        then   curl http://localhost:8080/readyz
 # An id uploaded through the balancer can be meshed by either replica: both read Redis.
 x-surfr: &surfr
@@ -18,6 +18,10 @@ x-surfr: &surfr
     SURFR_TRUSTED_PROXIES: "172.28.0.10"
     # The same secret on every replica: owner ids (HMACs of API keys) agree between them.
     SURFR_OWNER_SECRET: "${SURFR_OWNER_SECRET:-change-me}"
+    # POST /v1/jobs: clouds and meshes in one folder that the replicas and workers share.
+    SURFR_SPOOL_DIR: /srv/surfr/spool
+  volumes:
+    - spool:/srv/surfr/spool
   depends_on:
     redis:
       condition: service_healthy
@@ -40,6 +44,16 @@ services:
   api-1: *surfr
   api-2: *surfr
 
+  # Jobs of POST /v1/jobs (RQ on the same Redis): each worker loads the model once and runs one
+  # job at a time; `docker compose up --scale worker=N` for more.
+  worker:
+    <<: *surfr
+    command: ["surfr", "worker"]
+    healthcheck:
+      disable: true
+    deploy:
+      replicas: 2
+
   lb:
     image: nginx:1.27-alpine
     ports:
@@ -55,6 +69,9 @@ services:
       api-2:
         condition: service_healthy
     restart: unless-stopped
+
+volumes:
+  spool:
 
 networks:
   default:

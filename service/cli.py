@@ -4,6 +4,7 @@
     surfr reconstruct survey.laz -o mesh.ply
     surfr info
     surfr serve --host 0.0.0.0 --port 8000
+    SURFR_REDIS_URL=redis://localhost:6379/0 surfr worker
 """
 from __future__ import annotations
 
@@ -80,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve = commands.add_parser("serve", help="run the HTTP API (uvicorn)")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
+
+    worker = commands.add_parser(
+        "worker", help="run jobs of POST /v1/jobs from the queue on SURFR_REDIS_URL (RQ)")
+    worker.add_argument("--burst", action="store_true",
+                        help="stop once the queue is empty")
     return parser
 
 
@@ -159,6 +165,14 @@ def serve(args: argparse.Namespace) -> None:
                 **uvicorn_options(app.state.settings))
 
 
+def worker(args: argparse.Namespace) -> None:
+    from surfr.api.job_work import run_worker
+    from surfr.api.settings import Settings
+
+    logging.getLogger("surfr").setLevel(logging.INFO)
+    run_worker(Settings(), burst=args.burst)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``surfr``; returns the exit status (2: bad input, 1: broken model files)."""
     from surfr.model.engine import ModelIntegrityError
@@ -167,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(format="%(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("surfr").setLevel(
         logging.INFO if getattr(args, "verbose", False) else logging.WARNING)
-    command = {"reconstruct": reconstruct, "info": info, "serve": serve}[args.command]
+    command = {"reconstruct": reconstruct, "info": info, "serve": serve,
+               "worker": worker}[args.command]
     try:
         command(args)
     except InputError as error:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import json
 import string
+import time
 from urllib.parse import quote
 
 import pytest
@@ -52,6 +53,21 @@ def cloud_id(client) -> str:
     return response.json()["id"]
 
 
+@pytest.fixture
+def job_id(client, cloud_id) -> str:
+    """A finished job (submitted again before each operation: the DELETE fuzz removes it)."""
+    cloud = sphere_cloud(40, radius=1.0, centre=(0, 0, 0), seed=5)
+    response = client.post("/v1/jobs", params={"input_format": "npy", "resolution": 32},
+                           content=npy_bytes(cloud))
+    assert response.status_code == 202, response.text
+    job = response.json()["id"]
+    for _ in range(600):
+        if client.get(f"/v1/jobs/{job}").json()["state"] not in ("queued", "running"):
+            break
+        time.sleep(0.05)
+    return job
+
+
 @st.composite
 def cloud_file(draw, valid: bool) -> tuple[bytes, str]:
     """A small cloud file and its format; unless ``valid``, maybe truncated or corrupted."""
@@ -70,10 +86,12 @@ def cloud_file(draw, valid: bool) -> tuple[bytes, str]:
     return data, fmt
 
 
-def valid_value(schema: dict, name: str, cloud_id: str) -> st.SearchStrategy:
+def valid_value(schema: dict, name: str, cloud_id: str, job_id: str) -> st.SearchStrategy:
     options = [schema] + schema.get("anyOf", [])
     if name == "cloud_id":
         return st.just(cloud_id)
+    if name == "job_id":
+        return st.just(job_id)
     if any(option.get("type") == "integer" for option in options):
         low = next(o["minimum"] for o in options if "minimum" in o)
         return st.integers(low, low + 8)  # the cheap end of the range
@@ -91,7 +109,7 @@ def any_value(schema: dict, name: str) -> st.SearchStrategy:
 
 
 @st.composite
-def requests(draw, path: str, method: str, cloud_id: str) -> dict:
+def requests(draw, path: str, method: str, cloud_id: str, job_id: str) -> dict:
     operation = SPEC["paths"][path][method]
     valid = draw(st.booleans())
 
@@ -103,7 +121,8 @@ def requests(draw, path: str, method: str, cloud_id: str) -> dict:
     url, params = path, {}
     for parameter in operation.get("parameters", []):
         schema, name = parameter["schema"], parameter["name"]
-        value = draw(valid_value(schema, name, cloud_id) if keep() else any_value(schema, name))
+        value = draw(valid_value(schema, name, cloud_id, job_id) if keep()
+                     else any_value(schema, name))
         if body and schema.get("enum") == list(CLOUD_FORMATS) and keep():
             value = body[1]  # the cloud-format parameter says what the body is
         if parameter["in"] == "path":
@@ -142,14 +161,14 @@ def query_points(draw, valid: bool):
 
 
 @pytest.mark.parametrize("path, method", OPERATIONS, ids=[f"{m} {p}" for p, m in OPERATIONS])
-def test_no_server_errors(client, cloud_id, path, method):
+def test_no_server_errors(client, cloud_id, job_id, path, method):
     statuses: collections.Counter = collections.Counter()
 
     @settings(max_examples=EXAMPLES_PER_OPERATION, deadline=None, derandomize=True,
               database=None, suppress_health_check=list(HealthCheck))
     @given(data=st.data())
     def fuzz(data):
-        request = data.draw(requests(path, method, cloud_id))
+        request = data.draw(requests(path, method, cloud_id, job_id))
         response = client.request(**request)
         statuses[response.status_code] += 1
         assert response.status_code < 500, (request, response.text)

@@ -16,11 +16,12 @@ from starlette.middleware.cors import CORSMiddleware
 from surfr.options import DEFAULT_MESH
 from surfr.api.auth import ApiKeyMiddleware, cors_options
 from surfr.api.errors import install_error_handlers
+from surfr.api.job_queue import build_job_queue
 from surfr.api.jobs import JobRunner
 from surfr.api.metrics import Metrics, MetricsMiddleware
 from surfr.api.ownership import build_ownership, owner_secret
 from surfr.api.ratelimit import RateLimitMiddleware
-from surfr.api.routers import clouds, health, reconstruct, web
+from surfr.api.routers import clouds, health, jobs, reconstruct, web
 from surfr.api.settings import Settings
 from surfr.api.uploads import BodyBudget
 from surfr.cache import EncodingCache, MemoryCache, RedisCache
@@ -34,7 +35,8 @@ DESCRIPTION = """Watertight meshes from raw, unoriented point clouds (SurfR, CPU
 
 Upload a cloud once (`POST /v1/clouds`): it is encoded and cached under its content hash. Then
 mesh it at any resolution or region (`GET /v1/clouds/{id}/mesh`) or query signed distances
-(`POST /v1/clouds/{id}/sdf`) without encoding it again. `POST /v1/reconstruct` does both at once.
+(`POST /v1/clouds/{id}/sdf`) without encoding it again. `POST /v1/reconstruct` does both at once;
+`POST /v1/jobs` does it as a job to watch and fetch later, for clouds that take minutes.
 Every error is a JSON body with `status`, `error` and `message`."""
 
 
@@ -70,10 +72,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                    settings.retry_after_s, metrics, settings.trim_memory,
                                    settings.short_job_slots, settings.long_job_queries,
                                    settings.max_decoder_queries)
+        app.state.job_queue = build_job_queue(settings, engine, cache)
         log.info("SurfR model %s loaded; cache: %s", engine.model_version, cache.health().detail)
         try:
             yield
         finally:
+            app.state.job_queue.close()
             if isinstance(cache, RedisCache):
                 cache.close()
 
@@ -105,7 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     if settings.cors_origin_list:
         app.add_middleware(CORSMiddleware, **cors_options(settings))
-    for module in (clouds, reconstruct, health):
+    for module in (clouds, reconstruct, jobs, health):
         app.include_router(module.router)
     web.install(app)
     return app

@@ -8,6 +8,7 @@ from __future__ import annotations
 from fastapi import Request
 
 from surfr.api.auth import OWNER_STATE
+from surfr.api.job_queue import JobQueue
 from surfr.api.jobs import RequestJobs
 from surfr.api.metrics import Metrics
 from surfr.api.ownership import Ownership
@@ -43,6 +44,11 @@ def get_cache(request: Request) -> EncodingCache:
 def get_jobs(request: Request) -> RequestJobs:
     """The job runner, dropping this request's queued jobs if its client goes away."""
     return request.app.state.jobs.for_request(request)
+
+
+def get_job_queue(request: Request) -> JobQueue:
+    """The queue of /v1/jobs: RQ on SURFR_REDIS_URL, or jobs in this process."""
+    return request.app.state.job_queue
 
 
 def get_body_budget(request: Request) -> BodyBudget:

@@ -95,6 +95,33 @@ class RateLimited(ApiError):
                          f"{retry_after_s} s", headers={"Retry-After": str(retry_after_s)})
 
 
+class UnknownJob(ApiError):
+    """No job under this id: never submitted, or its result has expired."""
+
+    status, code = 404, "unknown_job"
+
+    def __init__(self, job_id: str):
+        super().__init__(f"no job with id {job_id!r}: it was never submitted, or it ended more "
+                         "than SURFR_JOB_RESULT_TTL_S ago and has expired; submit it again "
+                         "(POST /v1/jobs)")
+
+
+class JobNotFinished(ApiError):
+    """The job's mesh was asked for before the job finished."""
+
+    status, code = 409, "job_not_finished"
+
+
+class QueueUnavailable(ApiError):
+    """The job queue (Redis) cannot be reached."""
+
+    status, code = 503, "queue_unavailable"
+
+    def __init__(self, retry_after_s: int):
+        super().__init__(f"the job queue (Redis, SURFR_REDIS_URL) cannot be reached; retry in "
+                         f"{retry_after_s} s", headers={"Retry-After": str(retry_after_s)})
+
+
 class ClientClosedRequest(ApiError):
     """The client went away before its answer (nginx's 499): nobody reads the body."""
 
@@ -119,12 +146,22 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     return api_error_response(exc)
 
 
+def engine_error_body(error: InputError | NoSurfaceError | ApiError) -> ErrorBody:
+    """The error body of a failure the user can fix (also what a failed job reports)."""
+    if isinstance(error, ApiError):
+        return ErrorBody(status=error.status, error=error.code, message=error.message)
+    code = "no_surface" if isinstance(error, NoSurfaceError) else "invalid_input"
+    return ErrorBody(status=422, error=code, message=str(error))
+
+
 async def _input_error(request: Request, exc: InputError) -> JSONResponse:
-    return error_response(422, "invalid_input", str(exc))
+    body = engine_error_body(exc)
+    return error_response(body.status, body.error, body.message)
 
 
 async def _no_surface(request: Request, exc: NoSurfaceError) -> JSONResponse:
-    return error_response(422, "no_surface", str(exc))
+    body = engine_error_body(exc)
+    return error_response(body.status, body.error, body.message)
 
 
 async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

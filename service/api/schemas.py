@@ -101,6 +101,38 @@ class Readiness(BaseModel):
     cache: CacheStatus | None = None
 
 
+JobState = Literal["queued", "running", "finished", "failed", "cancelled"]
+
+
+class JobProgress(BaseModel):
+    """How far a job has got."""
+
+    stage: Literal["queued", "encoding", "meshing", "writing", "done"] = "queued"
+    tiles_done: int | None = Field(None, description="A tiled cloud (a scene): tiles refined.")
+    tiles_total: int | None = Field(None, description="Tiles to refine so far (grows while "
+                                                      "neighbours the surface reaches join).")
+    eta_s: float | None = Field(None, description="Seconds left to mesh, estimated from the "
+                                                  "tiles refined so far; None until one is.")
+
+
+class JobInfo(BaseModel):
+    """A job: what GET /v1/jobs/{id} returns (and POST /v1/jobs, with 202)."""
+
+    id: str
+    state: JobState
+    progress: JobProgress
+    cloud_id: str = Field(description="The cloud's id (as POST /v1/clouds would give it).")
+    points: int
+    parameters: dict = Field(description="The mesh parameters the job runs with.")
+    created_at: float = Field(description="Unix time the job was submitted.")
+    started_at: float | None = None
+    ended_at: float | None = None
+    error: ErrorBody | None = Field(None, description="Why a failed job failed: the body the "
+                                                      "synchronous endpoint would answer.")
+    result: dict | None = Field(None, description="A finished job's mesh: format, bytes, "
+                                                  "vertices, faces; GET .../result has it.")
+
+
 def error_responses(*statuses: int) -> dict[int, dict]:
     """OpenAPI ``responses`` entries for these error statuses, all with the ErrorBody schema."""
     return {status: {"model": ErrorBody} for status in statuses}

@@ -126,6 +126,28 @@ class Settings(BaseSettings):
         16384, ge=1024, description="`surfr serve`: largest request line plus headers, in bytes "
         "(uvicorn's h11_max_incomplete_event_size; 400 above).")
 
+    max_job_points: int = Field(
+        5_000_000, ge=16, description="Most points in a cloud sent to POST /v1/jobs (413 "
+        "above).")
+    max_job_bytes: int = Field(
+        256 * 2**20, ge=1, description="Largest POST /v1/jobs body, in bytes (413 above); "
+        "bodies also count against SURFR_MAX_BODY_BYTES_IN_FLIGHT while they arrive.")
+    job_timeout_s: int = Field(
+        3600, ge=1, description="Seconds a job may run before it is stopped and failed.")
+    job_queued_ttl_s: int = Field(
+        24 * 3600, ge=1, description="Seconds a job may wait in the queue for a worker; "
+                                     "with Redis, one still queued then is discarded.")
+    job_result_ttl_s: int = Field(
+        3600, ge=1, description="Seconds a finished, failed or cancelled job (its state and "
+                                "its mesh file) is kept after it ends.")
+    spool_dir: Path | None = Field(
+        None, description="Folder holding the clouds of jobs and their mesh files; with "
+        "Redis, a folder every API replica and worker shares. None: surfr-spool in the "
+        "system's temporary folder.")
+    spool_bytes: int = Field(
+        8 * 2**30, ge=1, description="Bytes the spool folder may hold (clouds and mesh files); "
+        "a job that would pass it is refused with 503 + Retry-After.")
+
     @property
     def api_key_list(self) -> tuple[str, ...]:
         """The configured API keys (empty: keys are off)."""

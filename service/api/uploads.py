@@ -87,16 +87,19 @@ def _refuse_declared_excess(prefix: bytearray, multipart: bool, limit: int, sett
 
 @asynccontextmanager
 async def received_body(request: Request, settings: Settings, budget: BodyBudget, limit: int,
-                        setting: str) -> AsyncIterator[bytearray]:
+                        setting: str, max_bytes: int | None = None,
+                        bytes_setting: str = "SURFR_MAX_UPLOAD_BYTES"
+                        ) -> AsyncIterator[bytearray]:
     """The whole body while the ``with`` block runs (its bytes stay counted in ``budget`` until
-    the block ends). 413 over SURFR_MAX_UPLOAD_BYTES or when the file's header declares more
-    than ``limit`` points (``setting`` names the limit), 408 when it takes longer than
-    SURFR_BODY_TIMEOUT_S, 503 when the budget is full, 499 when the client goes away."""
-    max_bytes = settings.max_upload_bytes
+    the block ends). 413 over ``max_bytes`` (SURFR_MAX_UPLOAD_BYTES unless given;
+    ``bytes_setting`` names it) or when the file's header declares more than ``limit`` points
+    (``setting`` names the limit), 408 when it takes longer than SURFR_BODY_TIMEOUT_S, 503 when
+    the budget is full, 499 when the client goes away."""
+    max_bytes = settings.max_upload_bytes if max_bytes is None else max_bytes
     declared = request.headers.get("content-length", "")
     if declared.isdigit() and int(declared) > max_bytes:
         raise PayloadTooLarge(f"the body is {int(declared)} bytes; the limit is {max_bytes} "
-                              "(SURFR_MAX_UPLOAD_BYTES)")
+                              f"({bytes_setting})")
     multipart = _is_multipart(request)
     prefix_bytes = MAX_HEADER_BYTES + MULTIPART_HEADROOM
     body, held, header_checked = bytearray(), 0, False
@@ -106,7 +109,7 @@ async def received_body(request: Request, settings: Settings, budget: BodyBudget
                 async for chunk in request.stream():
                     if len(body) + len(chunk) > max_bytes:
                         raise PayloadTooLarge(f"the body exceeds the limit of {max_bytes} bytes "
-                                              "(SURFR_MAX_UPLOAD_BYTES)")
+                                              f"({bytes_setting})")
                     if not budget.take(len(chunk)):
                         raise Saturated(settings.retry_after_s,
                                         "too many request bodies are being received at once")
@@ -152,7 +155,8 @@ def _cloud_format(stated: str | None, filename: str) -> str:
 
 
 def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
-                max_points: int) -> tuple[np.ndarray, str]:
+                max_points: int, points_setting: str = "SURFR_MAX_POINTS"
+                ) -> tuple[np.ndarray, str]:
     """The cloud [P, 3] of an upload's body (the file itself, or a multipart form carrying it)
     and its id; runs in a worker thread.
 
@@ -169,7 +173,7 @@ def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
     try:
         points = read_cloud(data, fmt, max_points)
     except TooManyPoints as error:
-        raise PayloadTooLarge(f"{error} (SURFR_MAX_POINTS)") from None
+        raise PayloadTooLarge(f"{error} ({points_setting})") from None
     except InputError as error:
         raise MalformedFile(f"could not read the {fmt} file: {error}") from None
     check_points(points)
@@ -177,13 +181,21 @@ def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
 
 
 async def read_cloud_upload(request: Request, settings: Settings, budget: BodyBudget,
-                            stated_format: str | None) -> tuple[np.ndarray, str]:
+                            stated_format: str | None, for_job: bool = False
+                            ) -> tuple[np.ndarray, str]:
     """The uploaded cloud [P, 3] in its own coordinates, and its id (see :func:`parse_cloud`
-    for the errors; 415 for an unknown format)."""
-    async with received_body(request, settings, budget, settings.max_points,
-                             "SURFR_MAX_POINTS") as body:
+    for the errors; 415 for an unknown format). ``for_job``: the limits of POST /v1/jobs
+    (SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES) instead of an upload's."""
+    if for_job:
+        points, setting = settings.max_job_points, "SURFR_MAX_JOB_POINTS"
+        max_bytes, bytes_setting = settings.max_job_bytes, "SURFR_MAX_JOB_BYTES"
+    else:
+        points, setting = settings.max_points, "SURFR_MAX_POINTS"
+        max_bytes, bytes_setting = settings.max_upload_bytes, "SURFR_MAX_UPLOAD_BYTES"
+    async with received_body(request, settings, budget, points, setting, max_bytes,
+                             bytes_setting) as body:
         return await run_in_threadpool(parse_cloud, body, request.headers.get("content-type", ""),
-                                       stated_format, settings.max_points)
+                                       stated_format, points, setting)
 
 
 def content_id(points: np.ndarray) -> str:

@@ -35,7 +35,7 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
                            CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
-from surfr.scene.mesh import mesh_tiled
+from surfr.scene.mesh import TileProgress, mesh_tiled
 from surfr.scene.tiles import TiledEncoding, TileValues, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
@@ -276,7 +276,7 @@ class Engine:
     def mesh(self, encoding: Encoding, resolution: int = 128,
              region: Region | Sequence[float] | None = None, ensemble: int = 1,
              meshing: MeshOptions = DEFAULT_MESH, cleanup: CleanupOptions = DEFAULT_CLEANUP,
-             use_cache: bool = True) -> Mesh:
+             use_cache: bool = True, progress: TileProgress | None = None) -> Mesh:
         """A mesh of the encoded cloud, or of ``region`` alone (a Region, or its six numbers
         xmin,ymin,zmin,xmax,ymax,zmax in the input frame), with ``resolution`` voxels along the
         largest side of the box meshed (``surfr.pipeline.mesh_encoding`` has the steps).
@@ -286,7 +286,8 @@ class Engine:
         ones are added there (``use_cache`` False: neither). ``ensemble`` > 1 averages the SDF of
         the cloud and of ``ensemble - 1`` rotated copies of it. InputError for a resolution
         outside 32..512, an ensemble outside 1..MAX_ENSEMBLE or a region outside the cloud;
-        NoSurfaceError when the mesh has no faces.
+        NoSurfaceError when the mesh has no faces. ``progress(done, total)`` is called after
+        each tile of a tiled cloud is refined (the total grows as neighbours join).
         """
         self._check_encoding(encoding)
         if isinstance(encoding, TiledEncoding):
@@ -297,7 +298,7 @@ class Engine:
                 region = Region.parse(region)
             if not use_cache:  # decode afresh, and leave the tiles' values as they were
                 encoding = dataclasses.replace(encoding, values=TileValues())
-            return mesh_tiled(self, encoding, resolution, region, meshing, cleanup)
+            return mesh_tiled(self, encoding, resolution, region, meshing, cleanup, progress)
         return pipeline.mesh_encoding(self, encoding, resolution, region, ensemble, meshing,
                                       cleanup, use_cache)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -41,6 +42,9 @@ last cells end): sign propagation sees past the core's border."""
 KEY_BITS = 20
 """Bits per axis of a lattice edge's key: a million voxels along each axis."""
 
+TileProgress = Callable[[int, int], None]
+"""Called with (tiles refined, tiles to refine so far) after each tile is refined."""
+
 
 def scene_meshing(meshing: MeshOptions) -> MeshOptions:
     """The meshing settings of a tile: the lines-of-sight rules off (a tile's cube is not the
@@ -51,14 +55,15 @@ def scene_meshing(meshing: MeshOptions) -> MeshOptions:
 
 
 def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Region | None,
-               meshing: MeshOptions, cleanup: CleanupOptions) -> Mesh:
+               meshing: MeshOptions, cleanup: CleanupOptions,
+               progress: TileProgress | None = None) -> Mesh:
     """The mesh of a tiled cloud (or of ``region``) at ``resolution`` voxels a tile span (the
-    nearest multiple of 8)."""
+    nearest multiple of 8); ``progress`` hears of each tile refined."""
     resolution = tile_resolution(check_resolution(resolution))
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
     tiles = tiles_meeting(plan, plan.tiles, region)
-    levels = refine_tiles(fields, tiles, resolution, options, timer)         # refine
+    levels = refine_tiles(fields, tiles, resolution, options, timer, progress)  # refine
     with timer.stage("marching_cubes"):                                      # extract
         pieces = [extract_tile(levels, tile, plan, resolution, options)
                   for tile in tiles_meeting(plan, sorted(levels), region)]
@@ -127,14 +132,15 @@ def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: M
 
 
 def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
-                 options: MeshOptions, timer: StageTimer) -> dict[TileIndex, TileLevel]:
+                 options: MeshOptions, timer: StageTimer,
+                 progress: TileProgress | None = None) -> dict[TileIndex, TileLevel]:
     """Every tile of ``tiles`` refined, and every tile next to one whose surface runs into its
     core (its ring there holds both signs), in lattice order; each tile's decoded values are
     committed before the next, which reads them."""
     queue, queued, levels = list(tiles), set(tiles), {}
     heapq.heapify(queue)
     cores = fields.tiled.plan.core_voxels(resolution)
-    progress = tqdm(total=len(queue), desc="tiles", unit="tile", disable=None, leave=False)
+    bar = tqdm(total=len(queue), desc="tiles", unit="tile", disable=None, leave=False)
     while queue:
         tile = heapq.heappop(queue)
         levels[tile] = refine_tile(fields, tile, resolution, options, timer)
@@ -143,9 +149,11 @@ def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
             if neighbour not in queued and fields.tiled.has_points(neighbour):
                 queued.add(neighbour)
                 heapq.heappush(queue, neighbour)
-                progress.total += 1
-        progress.update()
-    progress.close()
+                bar.total += 1
+        bar.update()
+        if progress is not None:
+            progress(len(levels), bar.total)
+    bar.close()
     return levels
 
 

@@ -1,0 +1,243 @@
+"""What a job does, wherever it runs: its cloud from the spool, encoded (or found in the
+encoding cache), meshed exactly as ``POST /v1/reconstruct`` meshes it, the file written back to
+the spool; progress reported as it goes.
+
+The same :func:`run_job` runs in the API process's background thread (no Redis,
+``surfr.api.job_queue.LocalJobs``) and in a ``surfr worker`` process (:func:`rq_job`, called by
+RQ in :class:`SurfrWorker`), so a job's bytes are the synchronous endpoint's bytes.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from surfr.api.errors import ApiError, engine_error_body
+from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
+from surfr.api.schemas import ErrorBody, JobProgress
+from surfr.api.settings import Settings
+from surfr.api.spool import Spool
+from surfr.cache import CacheUnavailable, EncodingCache
+from surfr.cancellation import WorkCancelled, WorkControl, checked
+from surfr.errors import InputError
+from surfr.io.formats import write_mesh
+from surfr.memory import release_memory
+from surfr.model.engine import Engine
+from surfr.options import MeshOptions
+
+log = logging.getLogger("surfr.jobs")
+
+QUEUE_NAME = "surfr"
+"""The RQ queue jobs are sent to and ``surfr worker`` takes them from."""
+
+Report = Callable[[JobProgress], None]
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """A job as submitted: its cloud (in the spool under ``job_id``) and the mesh parameters of
+    ``POST /v1/reconstruct``; ``meshing`` already carries ``surface``."""
+
+    job_id: str
+    cloud_id: str
+    points: int
+    resolution: int
+    fmt: str
+    region: str | None
+    ensemble: int
+    raw: bool
+    surface: str
+    meshing: MeshOptions
+    owner: str | None
+    created_at: float
+
+    def parameters(self) -> dict:
+        return {"resolution": self.resolution, "format": self.fmt, "region": self.region,
+                "ensemble": self.ensemble, "raw": self.raw, "surface": self.surface}
+
+
+class TileClock:
+    """Turns the engine's per-tile callbacks into progress with an ETA (the seconds per tile
+    refined so far, times the tiles left)."""
+
+    def __init__(self, report: Report):
+        self.report = report
+        self.start = time.monotonic()
+        self.done: int | None = None
+        self.total: int | None = None
+
+    def __call__(self, done: int, total: int) -> None:
+        self.done, self.total = done, total
+        per_tile = (time.monotonic() - self.start) / max(done, 1)
+        self.report(JobProgress(stage="meshing", tiles_done=done, tiles_total=total,
+                                eta_s=round(per_tile * (total - done), 1)))
+
+
+def finished_progress(last: JobProgress) -> JobProgress:
+    """A finished job's progress: done, with the tiles its last report counted."""
+    return last.model_copy(update={"stage": "done",
+                                   "eta_s": None if last.tiles_total is None else 0.0})
+
+
+def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: Spool,
+            report: Report) -> dict:
+    """Run one job and write its mesh to the spool; what GET /v1/jobs/{id} shows of the
+    result. Raises what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
+    region = parse_region(spec.region)
+    points = spool.cloud(spec.job_id)
+    report(JobProgress(stage="encoding"))
+    encoding = None
+    if cache is not None:
+        try:
+            encoding = cache.get(spec.cloud_id)
+        except CacheUnavailable:
+            encoding = None
+    if encoding is None:
+        encoding = engine.encode(points)
+        if cache is not None:
+            cache.put(spec.cloud_id, encoding)
+    report(JobProgress(stage="meshing"))
+    cleanup = cleanup_options(spec.raw)
+    held_bytes = encoding.values.nbytes
+    clock = TileClock(report)
+    # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one set
+    # of bytes).
+    mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
+                       ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
+                       use_cache=region is None, progress=clock)
+    if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
+        cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
+    report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total))
+    data = write_mesh(mesh, spec.fmt)
+    spool.put_result(spec.job_id, spec.fmt, data)
+    return {"format": spec.fmt, "bytes": len(data), "vertices": len(mesh.vertices),
+            "faces": len(mesh.faces), "decoder_queries": mesh.decoder_queries,
+            "tiles": mesh.tiles,
+            "etag": mesh_etag(engine, spec.cloud_id, spec.resolution, spec.fmt, region,
+                              spec.ensemble, spec.meshing, cleanup)}
+
+
+def failure_body(error: BaseException, timeout_s: float | None = None) -> ErrorBody:
+    """The error body of a failed job: what the synchronous endpoint answers for the same
+    failure (422 for bad input or no surface), 413 past the job's time limit, else 500."""
+    from rq.timeouts import JobTimeoutException
+
+    if isinstance(error, (InputError, ApiError)):
+        return engine_error_body(error)
+    if isinstance(error, JobTimeoutException):
+        return ErrorBody(status=413, error="too_large",
+                         message=f"the job ran longer than {timeout_s} s (SURFR_JOB_TIMEOUT_S): "
+                                 "ask for a lower resolution, a smaller ensemble or a region")
+    log.error("job failed", exc_info=error)
+    return ErrorBody(status=500, error="internal", message="internal error; it has been logged")
+
+
+def run_controlled(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: Spool,
+                   report: Report, control: WorkControl, trim_memory: bool = True) -> dict:
+    """:func:`run_job` under ``control`` (its ``cancel`` stops the work at the next decoder
+    batch with WorkCancelled); the spool entry is marked ended whatever happens."""
+    try:
+        with checked(control):
+            return run_job(spec, engine, cache, spool, report)
+    finally:
+        spool.end(spec.job_id)
+        if trim_memory:
+            release_memory()
+
+
+# --- The worker side: ``surfr worker`` -------------------------------------------------------
+
+@dataclass
+class WorkerState:
+    """What a worker process loads once and keeps between jobs."""
+
+    settings: Settings
+    engine: Engine
+    cache: EncodingCache | None
+    spool: Spool
+    running: WorkControl | None = None
+
+
+_WORKER: WorkerState | None = None
+
+PROGRESS_SAVE_S = 0.5
+"""A worker writes a job's progress to Redis at most this often (stage changes always)."""
+
+
+def rq_job(spec: JobSpec) -> dict:
+    """The function RQ runs for each job, in a :class:`SurfrWorker` process."""
+    from rq import get_current_job
+
+    state = _WORKER
+    if state is None:
+        raise RuntimeError("SurfR jobs run in `surfr worker` processes")
+    job = get_current_job()
+    saved = {"at": 0.0, "stage": ""}
+    last = [JobProgress()]
+
+    def report(progress: JobProgress) -> None:
+        last[0] = progress
+        now = time.monotonic()
+        if progress.stage == saved["stage"] and now - saved["at"] < PROGRESS_SAVE_S:
+            return
+        saved.update(at=now, stage=progress.stage)
+        job.meta["progress"] = progress.model_dump()
+        job.save_meta()
+
+    state.running = WorkControl()
+    try:
+        result = run_controlled(spec, state.engine, state.cache, state.spool, report,
+                                state.running, state.settings.trim_memory)
+    except WorkCancelled:
+        log.info("job %s cancelled", spec.job_id)
+        raise  # RQ marks it stopped (send_stop_job_command asked for it)
+    except BaseException as error:
+        job.meta["error"] = failure_body(error, state.settings.job_timeout_s).model_dump(
+            exclude_none=True)
+        job.save_meta()
+        raise
+    finally:
+        state.running = None
+    job.meta["progress"] = finished_progress(last[0]).model_dump()
+    job.save_meta()
+    return result
+
+
+def run_worker(settings: Settings, burst: bool = False) -> None:
+    """Load the engine once, then take jobs from the queue on SURFR_REDIS_URL until stopped
+    (``burst``: until the queue is empty)."""
+    global _WORKER
+    from redis import Redis
+
+    from surfr.api.app import build_cache
+
+    if settings.redis_url is None:
+        raise InputError("`surfr worker` needs SURFR_REDIS_URL (redis://host:6379/0); without "
+                         "Redis, `surfr serve` runs jobs in its own process")
+    engine = Engine(settings.artifacts, threads=settings.threads, precision=settings.precision)
+    if settings.warm_up:
+        log.info("engine warmed up in %.2f s", engine.warm_up())
+    cache = build_cache(settings, engine.graphs_id, engine.scales)
+    _WORKER = WorkerState(settings, engine, cache, Spool.from_settings(settings))
+    worker = SurfrWorker([QUEUE_NAME], connection=Redis.from_url(settings.redis_url))
+    log.info("SurfR worker %s: model %s, queue %r on %s, spool %s", worker.name,
+             engine.model_version, QUEUE_NAME, settings.redis_url, _WORKER.spool.folder)
+    worker.work(burst=burst, with_scheduler=False)
+
+
+def _simple_worker():
+    from rq import SimpleWorker
+
+    return SimpleWorker
+
+
+class SurfrWorker(_simple_worker()):
+    """RQ's SimpleWorker (each job in the worker's own process, where the engine stays loaded;
+    no fork per job). RQ "kills the horse" to stop a job (``send_stop_job_command``); here that
+    cancels the running job's work control, which stops it at its next decoder batch."""
+
+    def kill_horse(self, sig=None) -> None:  # noqa: ARG002 - RQ's signature
+        state = _WORKER
+        if state is not None and state.running is not None:
+            state.running.cancel()
