@@ -27,6 +27,8 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
+from training.metrics import EmptySurfaceError, SurfaceSamples
+
 NUM_SAMPLES: int = 400_000
 """Area-weighted samples per mesh."""
 SAMPLE_SEED: int = 0
@@ -44,24 +46,12 @@ def tau_label(tau: float) -> str:
     return f"{tau * CM:g}cm"
 
 
-class EmptySurfaceError(ValueError):
-    """A mesh that cannot be sampled: no faces, zero area or non-finite vertices."""
-
-
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int = NUM_SAMPLES,
                    seed: int = SAMPLE_SEED) -> np.ndarray:
-    """``count`` area-weighted points [count, 3] on a mesh; EmptySurfaceError if it has none."""
-    vertices = np.asarray(vertices, dtype=np.float64)
+    """``count`` area-weighted points [count, 3] on a mesh; EmptySurfaceError if it has none
+    (the object metrics' sampling, ``training.metrics.SurfaceSamples``)."""
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
-    if len(faces) == 0 or len(vertices) == 0:
-        raise EmptySurfaceError("the mesh has no faces")
-    if not np.isfinite(vertices).all():
-        raise EmptySurfaceError("the mesh has non-finite vertices")
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    if not mesh.area > 0.0:
-        raise EmptySurfaceError("the mesh has zero surface area")
-    points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    return np.asarray(points, dtype=np.float64)
+    return SurfaceSamples.from_mesh(vertices, faces, count, seed).points
 
 
 def surface_distance(vertices: np.ndarray, faces: np.ndarray, queries: np.ndarray) -> np.ndarray:
