@@ -8,8 +8,9 @@ enqueue→start latency of jobs sent one at a time to an idle worker (median and
 and the per-job overhead of a burst of ``--jobs`` no-op jobs drained by the one worker (drain
 time / jobs). Each job records the time it started in Redis; nothing is timed inside a library.
 ``rq`` is RQ's SimpleWorker (jobs in the worker process), ``rq-fork`` its default Worker (a
-forked process per job). Last, the SurfR engine's load and warm-up: what a process that cannot
-keep the engine between jobs pays for each.
+forked process per job). Last, the SurfR engine's load and warm-up (what a process that cannot
+keep the engine between jobs pays for each), and small jobs through the SurfR API against
+``POST /v1/reconstruct``, on a ``surfr worker`` and in process (:func:`surfr_jobs`).
 """
 from __future__ import annotations
 
@@ -151,14 +152,70 @@ def engine_start() -> dict[str, float]:
     return {"load_s": round(loaded, 2), "warm_up_s": round(engine.warm_up(), 2)}
 
 
+def surfr_jobs(redis_url: str, count: int = 5) -> dict[str, float]:
+    """Medians over ``count`` fresh 2,000-point spheres at resolution 32: POST /v1/jobs until
+    GET says finished (polled every 10 ms), through a `surfr worker` process on Redis and in
+    process, against POST /v1/reconstruct in the same app."""
+    import io
+
+    from fastapi.testclient import TestClient
+
+    from surfr.api.app import create_app
+    from surfr.api.settings import Settings
+
+    def cloud(seed: int) -> bytes:
+        directions = np.random.default_rng(seed).normal(size=(2000, 3))
+        buffer = io.BytesIO()
+        np.save(buffer, directions / np.linalg.norm(directions, axis=1, keepdims=True))
+        return buffer.getvalue()
+
+    params = {"resolution": 32, "format": "ply", "input_format": "npy"}
+
+    def job(client: TestClient, seed: int) -> float:
+        start = time.perf_counter()
+        job_id = client.post("/v1/jobs", params=params, content=cloud(seed)).json()["id"]
+        while client.get(f"/v1/jobs/{job_id}").json()["state"] not in ("finished", "failed"):
+            time.sleep(0.01)
+        return time.perf_counter() - start
+
+    def direct(client: TestClient, seed: int) -> float:
+        start = time.perf_counter()
+        client.post("/v1/reconstruct", params=params, content=cloud(seed))
+        return time.perf_counter() - start
+
+    spool = tempfile.mkdtemp(prefix="bench-queues-spool-")
+    env = {**os.environ, "SURFR_REDIS_URL": redis_url, "SURFR_SPOOL_DIR": spool,
+           "SURFR_THREADS": "2"}
+    worker = subprocess.Popen([sys.executable, "-m", "surfr.cli", "worker"], cwd=REPO, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rows = {}
+    try:
+        for name, redis_setting in (("rq", redis_url), ("in_process", None)):
+            settings = Settings(threads=2, redis_url=redis_setting, spool_dir=Path(spool))
+            with TestClient(create_app(settings)) as client:
+                job(client, 0)  # the worker has loaded its engine
+                rows[f"{name}_job_s"] = round(float(np.median(
+                    [job(client, 100 + i) for i in range(count)])), 3)
+                rows[f"{name}_reconstruct_s"] = round(float(np.median(
+                    [direct(client, 200 + i) for i in range(count)])), 3)
+    finally:
+        worker.terminate()
+        worker.wait(timeout=30)
+        shutil.rmtree(spool, ignore_errors=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=100)
     parser.add_argument("--single", type=int, default=20,
                         help="jobs sent one at a time for the latency")
     parser.add_argument("--libs", default="rq,rq-fork,dramatiq,celery")
+    parser.add_argument("--no-surfr", dest="surfr", action="store_false",
+                        help="skip the engine's start and the jobs through the SurfR API")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # the TestClient's requests
     folder = tempfile.mkdtemp(prefix="bench-queues-")
     port = 6390 + os.getpid() % 500
     server = subprocess.Popen([shutil.which("redis-server"), "--port", str(port), "--bind",
@@ -178,11 +235,13 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             rows[lib] = json.loads(result.stdout.strip().splitlines()[-1])
             log.info("%s: %s", lib, rows[lib])
+        if args.surfr:
+            log.info("surfr engine: %s", engine_start())
+            log.info("surfr jobs: %s", surfr_jobs(f"redis://127.0.0.1:{port}/1"))
     finally:
         server.terminate()
         server.wait(timeout=10)
         shutil.rmtree(folder, ignore_errors=True)
-    log.info("surfr engine: %s", engine_start())
     print("| library | worker start s | enqueue→start median ms | p95 ms | enqueue ms/job | "
           "per-job overhead ms |")
     print("|---|---|---|---|---|---|")
