@@ -174,6 +174,19 @@ def test_a_tiled_cloud_reports_its_tiles(client):
     assert progress["eta_s"] == 0.0 and done["result"]["tiles"]["tiles"] > 4
 
 
+def test_with_keys_a_job_is_seen_only_by_the_key_that_submitted_it(tmp_path):
+    settings = Settings(threads=2, warm_up=False, spool_dir=tmp_path, api_keys="alice,bob")
+    with TestClient(create_app(settings)) as client:
+        job = client.post("/v1/jobs", params={**PARAMS, "input_format": "ply"},
+                          content=ply_bytes(sphere_cloud(2000, seed=17)),
+                          headers={"X-API-Key": "alice"}).json()["id"]
+        for path in (f"/v1/jobs/{job}", f"/v1/jobs/{job}/result"):
+            answer = client.get(path, headers={"X-API-Key": "bob"})
+            assert answer.status_code == 404 and answer.json()["error"] == "unknown_job"
+        assert client.get(f"/v1/jobs/{job}").status_code == 401
+        assert client.get(f"/v1/jobs/{job}", headers={"X-API-Key": "alice"}).status_code == 200
+
+
 def test_the_spool_refuses_past_its_quota_and_sweeps_expired_entries(tmp_path):
     spool = Spool(tmp_path, max_bytes=60_000, result_ttl_s=10, stale_s=100, retry_after_s=5)
     spool.put_cloud("a" * 32, np.zeros((2000, 3)))

@@ -91,9 +91,10 @@ class LocalJobs:
         return self._info(job)
 
     def _run(self, job: _LocalJob) -> None:
-        if job.control.cancelled:  # cancelled while queued
-            return
-        job.state, job.started_at = "running", time.time()
+        with self._lock:
+            if job.control.cancelled:  # cancelled while queued
+                return
+            job.state, job.started_at = "running", time.time()
 
         def report(progress: JobProgress) -> None:
             job.progress = progress
@@ -125,12 +126,15 @@ class LocalJobs:
         return None if job is None else (self._info(job), job.spec.owner)
 
     def cancel(self, job_id: str) -> None:
-        job = self._jobs.get(job_id)
-        if job is None or job.state in ENDED_STATES:
-            return
-        job.control.cancel()
-        if job.state == "queued":
-            job.state, job.ended_at = "cancelled", time.time()
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None or job.state in ENDED_STATES:
+                return
+            job.control.cancel()  # a running job stops at its next decoder batch
+            queued = job.state == "queued"
+            if queued:
+                job.state, job.ended_at = "cancelled", time.time()
+        if queued:
             self.spool.end(job_id)
 
     def forget(self, job_id: str) -> None:
