@@ -17,6 +17,12 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Protocol
 
+from redis import Redis, RedisError
+from rq import Queue
+from rq.command import send_stop_job_command
+from rq.exceptions import InvalidJobOperation, NoSuchJobError
+from rq.job import Job
+
 from surfr.api.errors import QueueUnavailable
 from surfr.api.job_work import (QUEUE_NAME, JobSpec, failure_body, finished_progress, rq_job,
                                  run_controlled)
@@ -162,27 +168,19 @@ class RqJobs:
     """Jobs on RQ's queue ``surfr`` in SURFR_REDIS_URL, run by ``surfr worker`` processes."""
 
     def __init__(self, settings: Settings, spool: Spool):
-        from redis import Redis
-        from rq import Queue
-
         self.settings, self.spool = settings, spool
         self._redis = Redis.from_url(settings.redis_url, socket_timeout=settings.redis_timeout_s,
                                      socket_connect_timeout=settings.redis_timeout_s)
         self._queue = Queue(QUEUE_NAME, connection=self._redis)
 
     def _call(self, work, *args):
-        from redis import RedisError
-
         try:
             return work(*args)
         except RedisError as error:
             log.warning("job queue unreachable: %s", error)
             raise QueueUnavailable(self.settings.retry_after_s) from None
 
-    def _fetch(self, job_id: str):
-        from rq.exceptions import NoSuchJobError
-        from rq.job import Job
-
+    def _fetch(self, job_id: str) -> Job | None:
         if not JOB_ID.match(job_id):
             return None
         try:
@@ -217,9 +215,6 @@ class RqJobs:
                          _timestamp(job.ended_at), error, result), spec.owner)
 
     def cancel(self, job_id: str) -> None:
-        from rq.command import send_stop_job_command
-        from rq.exceptions import InvalidJobOperation
-
         job = self._fetch(job_id)
         if job is None:
             return

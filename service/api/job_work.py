@@ -13,6 +13,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from redis import Redis, RedisError
+from rq import SimpleWorker, get_current_job
+from rq.timeouts import JobTimeoutException
+
 from surfr.api.errors import ApiError, engine_error_body
 from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
@@ -121,8 +125,6 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
 def failure_body(error: BaseException, timeout_s: float | None = None) -> ErrorBody:
     """The error body of a failed job: what the synchronous endpoint answers for the same
     failure (422 for bad input or no surface), 413 past the job's time limit, else 500."""
-    from rq.timeouts import JobTimeoutException
-
     if isinstance(error, (InputError, ApiError)):
         return engine_error_body(error)
     if isinstance(error, JobTimeoutException):
@@ -167,8 +169,6 @@ PROGRESS_SAVE_S = 0.5
 
 def rq_job(spec: JobSpec) -> dict:
     """The function RQ runs for each job, in a :class:`SurfrWorker` process."""
-    from rq import get_current_job
-
     state = _WORKER
     if state is None:
         raise RuntimeError("SurfR jobs run in `surfr worker` processes")
@@ -208,9 +208,7 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     """Load the engine once, then take jobs from the queue on SURFR_REDIS_URL until stopped
     (``burst``: until the queue is empty)."""
     global _WORKER
-    from redis import Redis
-
-    from surfr.api.app import build_cache
+    from surfr.api.app import build_cache  # the app module builds an app: only when needed
 
     if settings.redis_url is None:
         raise InputError("`surfr worker` needs SURFR_REDIS_URL (redis://host:6379/0); without "
@@ -220,19 +218,19 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
         log.info("engine warmed up in %.2f s", engine.warm_up())
     cache = build_cache(settings, engine.graphs_id, engine.scales)
     _WORKER = WorkerState(settings, engine, cache, Spool.from_settings(settings))
-    worker = SurfrWorker([QUEUE_NAME], connection=Redis.from_url(settings.redis_url))
+    connection = Redis.from_url(settings.redis_url)
+    try:
+        connection.ping()
+    except RedisError as error:
+        raise InputError(f"cannot reach Redis at SURFR_REDIS_URL={settings.redis_url}: "
+                         f"{error}") from None
+    worker = SurfrWorker([QUEUE_NAME], connection=connection)
     log.info("SurfR worker %s: model %s, queue %r on %s, spool %s", worker.name,
              engine.model_version, QUEUE_NAME, settings.redis_url, _WORKER.spool.folder)
     worker.work(burst=burst, with_scheduler=False)
 
 
-def _simple_worker():
-    from rq import SimpleWorker
-
-    return SimpleWorker
-
-
-class SurfrWorker(_simple_worker()):
+class SurfrWorker(SimpleWorker):
     """RQ's SimpleWorker (each job in the worker's own process, where the engine stays loaded;
     no fork per job). RQ "kills the horse" to stop a job (``send_stop_job_command``); here that
     cancels the running job's work control, which stops it at its next decoder batch."""
