@@ -107,6 +107,7 @@ def test_result_before_done_is_409_and_cancel_stops_queued_and_running_jobs(clie
         assert early.status_code == 409 and early.json()["error"] == "job_not_finished"
         queued = submit(client, ply_bytes(sphere_cloud(2000, seed=13))).json()["id"]
         assert client.get(f"/v1/jobs/{queued}").json()["state"] == "queued"
+        assert "surfr_jobs_waiting 1.0" in client.get("/metrics").text
         cancelled = client.delete(f"/v1/jobs/{queued}")
         assert cancelled.status_code == 200 and cancelled.json()["state"] == "cancelled"
         assert client.delete(f"/v1/jobs/{running}").status_code == 200
@@ -230,6 +231,7 @@ def test_a_job_runs_on_a_real_worker_with_the_bytes_of_the_in_process_one(client
             assert remote.delete(f"/v1/jobs/{slow_id}").status_code == 200
             assert wait_for_job(remote, slow_id, timeout_s=30)["state"] == "cancelled"
             assert remote.get("/v1/jobs/" + "2" * 32).status_code == 404
+            assert "surfr_jobs_waiting 0.0" in remote.get("/metrics").text
     finally:
         worker.terminate()
         try:

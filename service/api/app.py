@@ -15,7 +15,7 @@ from starlette.middleware.cors import CORSMiddleware
 
 from surfr.options import DEFAULT_MESH
 from surfr.api.auth import ApiKeyMiddleware, cors_options
-from surfr.api.errors import install_error_handlers
+from surfr.api.errors import QueueUnavailable, install_error_handlers
 from surfr.api.job_queue import build_job_queue
 from surfr.api.jobs import JobRunner
 from surfr.api.metrics import Metrics, MetricsMiddleware
@@ -98,6 +98,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                   memory_bytes)
     metrics.watch("surfr_cache_backend_failures", "Redis calls that failed since start.",
                   lambda: getattr(getattr(app.state, "cache", None), "failures", 0))
+
+    def jobs_waiting() -> float:
+        queue = getattr(app.state, "job_queue", None)
+        try:
+            return queue.waiting() if queue is not None else 0
+        except QueueUnavailable:
+            return float("nan")
+
+    metrics.watch("surfr_jobs_waiting", "Jobs of POST /v1/jobs queued, waiting for a worker "
+                  "(NaN while Redis is unreachable).", jobs_waiting)
     install_error_handlers(app)
     # Innermost first: the rate limit needs the caller the key check found; metrics count
     # the 401s and 429s too; CORS answers browsers' preflights before any key is asked for.

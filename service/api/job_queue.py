@@ -62,6 +62,9 @@ class JobQueue(Protocol):
     def forget(self, job_id: str) -> None:
         """Remove an ended job and its mesh now."""
 
+    def waiting(self) -> int:
+        """Jobs queued now, waiting for a worker."""
+
     def close(self) -> None: ...
 
 
@@ -147,6 +150,9 @@ class LocalJobs:
         with self._lock:
             self._jobs.pop(job_id, None)
         self.spool.remove(job_id)
+
+    def waiting(self) -> int:
+        return sum(job.state == "queued" for job in list(self._jobs.values()))
 
     def close(self) -> None:
         for job in list(self._jobs.values()):
@@ -236,6 +242,9 @@ class RqJobs:
         if job is not None:
             self._call(job.delete)
         self.spool.remove(job_id)
+
+    def waiting(self) -> int:
+        return self._call(lambda: self._queue.count)
 
     def close(self) -> None:
         self._redis.close()
