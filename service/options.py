@@ -145,14 +145,18 @@ class TileOptions(_Identified):
     """When a cloud is reconstructed in tiles, and how big they are. A cloud of more than
     ``tile_above_points`` points, or whose spacing in one cube's model frame is below
     ``min_model_spacing`` (the median distance to the ``spacing_neighbour``-th nearest point, on
-    ``spacing_sample`` points), is cut into cubic tiles whose span puts that spacing at
+    ``spacing_sample`` points), or a flat one (its least principal spread below
+    ``max_flatness`` of its largest: a ground, a façade) of more than ``flat_above_points``
+    points, is cut into cubic tiles whose span puts that spacing at
     ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
     ``margin_share`` of the span on each side as context, and a tile keeps at most
     ``max_tile_points`` points (an order-independent sample) where the scan is denser. Tiles
     are kept encoded up to ``max_encoded_bytes`` (least recently used first out)."""
 
-    tile_above_points: int = 64_000
+    tile_above_points: int = 500_000
     min_model_spacing: float = 0.0075
+    flat_above_points: int = 64_000
+    max_flatness: float = 0.1
     target_model_spacing: float = 0.03
     spacing_neighbour: int = 8
     spacing_sample: int = 20_000

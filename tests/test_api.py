@@ -169,7 +169,7 @@ def test_region_mesh_stays_in_its_box(client, cloud_id):
     assert response.status_code == 200, response.text
     vertices = load_mesh(response.content, "ply").vertices
     expected = client.app.state.engine.mesh(client.app.state.cache.get(cloud_id), resolution=32,
-                                            region=tuple(box))
+                                            region=tuple(box), use_cache=False)  # as served
     assert len(vertices) == len(expected.vertices)
     assert vertices[:, 2].max() <= box[5] + 0.1 * (hi[2] - lo[2])
 

@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 
 from surfr.core.features import MODEL_EXTENT, Normalisation, bounds
 from surfr.core.sampling import hashed_sample
+from surfr.prepare.checks import principal_spread
 from surfr.options import TileOptions
 
 TileIndex = tuple[int, int, int]
@@ -88,13 +89,23 @@ def cloud_spacing(points: np.ndarray, options: TileOptions) -> float:
     return float(np.median(distance[:, -1]))
 
 
+def is_flat_and_dense(points: np.ndarray, options: TileOptions) -> bool:
+    """A ground or a façade rather than an object: more than ``flat_above_points`` points whose
+    least principal spread is below ``max_flatness`` of the largest."""
+    if len(points) <= options.flat_above_points:
+        return False
+    spread = principal_spread(points[hashed_sample(points, options.spacing_sample)])
+    return bool(spread[0] < options.max_flatness * spread[2])
+
+
 def plan_tiles(points: np.ndarray, options: TileOptions) -> TilePlan | None:
     """The tile plan of an input-frame cloud [P, 3], or None when one cube fits it (it is then
     reconstructed exactly as an object)."""
     lo, hi = bounds(points)
     spacing = cloud_spacing(points, options)
     model_spacing = spacing * MODEL_EXTENT / float((hi - lo).max())
-    if len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing:
+    if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
+            and not is_flat_and_dense(points, options)):
         return None
     span = spacing * MODEL_EXTENT / options.target_model_spacing
     core = span * (1.0 - 2.0 * options.margin_share)
