@@ -256,3 +256,43 @@ def test_cli_shards_load_into_batches_and_are_deterministic(tmp_path):
         with np.load(again) as copy:
             for key in shard.files:
                 np.testing.assert_array_equal(shard[key], copy[key])
+
+
+def test_scene_validation_scores_signs_per_kind_and_inside():
+    """``validate_scenes`` judges the unambiguous queries: a field that is right everywhere
+    scores 1, one that calls everything outside scores the outside share and 0 inside."""
+    import torch
+
+    from training import scene_validation
+    from training.model import SurfR
+    from training.scene_validation import SceneCrop, validate_scenes
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-0.9, 0.9, (2048, 3)).astype(np.float32)
+    points[:, 2] = 0.0  # a flat ground through the origin of the tile
+    queries = rng.uniform(-0.9, 0.9, (400, 3)).astype(np.float32)
+    crop = SceneCrop("yard", points, queries, queries[:, 2].astype(np.float32))
+
+    class Field:
+        def __init__(self, model, points):
+            pass
+
+        def __call__(self, q):
+            return answer(q)
+
+    original = scene_validation.TorchSDF
+    scene_validation.TorchSDF = Field
+    try:
+        answer = lambda q: q[:, 2]  # noqa: E731 (the truth)
+        right = validate_scenes(SurfR(), [crop])
+        answer = lambda q: np.abs(q[:, 2]) + 0.1  # noqa: E731 (a thin sheet: all outside)
+        sheet = validate_scenes(SurfR(), [crop])
+    finally:
+        scene_validation.TorchSDF = original
+    assert right["val_scene_sign"] == right["val_scene_sign_yard"] == 1.0
+    assert right["val_scene_sign_inside"] == 1.0
+    judged = np.abs(queries[:, 2]) >= scene_validation.MIN_DISTANCE
+    outside_share = float((queries[judged, 2] > 0).mean())
+    assert sheet["val_scene_sign"] == pytest.approx(outside_share)
+    assert sheet["val_scene_sign_inside"] == 0.0
+    assert torch.is_grad_enabled()  # validation leaves autograd as it found it

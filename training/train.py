@@ -38,6 +38,7 @@ from training import allocator, parallel
 from training.dataset import Batch, ShardSet
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss, unscanned_query_weight
 from training.samples import DEFAULT_VAL_MESHES
+from training.scene_validation import build_scene_validation, validate_scenes
 from training.validation import build_validation, validate
 
 log = logging.getLogger("surfr.train")
@@ -63,6 +64,7 @@ class TrainConfig:
     val_every_s: float = 600.0
     refresh_every_s: float = 120.0    # pick up shards that generation wrote meanwhile
     ema_decay: float = 0.0            # per-step weight EMA, validated and shipped (0: off)
+    scene_validation: bool = True     # sign accuracy on scene crops (training.scene_validation)
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -255,6 +257,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     if lead:
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
         val = build_validation(Path(cfg.val_meshes))
+        scene_val = build_scene_validation() if cfg.scene_validation else []
         log.info("%d training samples (point counts %s), %d validation clouds, %d parameters, "
                  "%d process(es)", len(data), sorted(data.groups), len(val),
                  sum(p.numel() for p in model.parameters()), cfg.processes)
@@ -322,7 +325,10 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                 if batches.refresh() and lead:
                     log.info("now %d training samples", len(data))
             if validate_now and lead:
-                figures = validate(ema.module if ema is not None else model, val)
+                validated = ema.module if ema is not None else model
+                figures = validate(validated, val)
+                if scene_val:
+                    figures.update(validate_scenes(validated, scene_val))
                 log_file.write(json.dumps({"samples_seen": state["samples_seen"],
                                            "elapsed_s": round(state["elapsed_s"], 1),
                                            **figures}) + "\n")
@@ -360,14 +366,17 @@ def main(argv: list[str] | None = None) -> None:
                              "(training.model.unscanned_query_weight)")
     parser.add_argument("--feature-transform", action="store_true",
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
+    parser.add_argument("--no-scene-validation", action="store_true",
+                        help="validate on the object shapes alone (no scene crops)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss",
-             "unscanned_weight")
+             "unscanned_weight", "no_scene_validation")
     options = {k: v for k, v in vars(args).items() if k not in flags}
     loss = LossWeights(expected=args.expected_loss, unscanned=args.unscanned_weight)
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
                       augment=not args.no_augment, loss=loss,
+                      scene_validation=not args.no_scene_validation,
                       model=SurfRConfig(feature_transform=args.feature_transform))
     if cfg.bf16 and not native_bf16():
         log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "
