@@ -106,17 +106,20 @@ def run_poisson(points: np.ndarray, stations: np.ndarray, resolution: int
             {"api": f"open3d {o3d.__version__}"})
 
 
-def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int
+def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int,
+              artifacts: Path | None = None, tile_above_points: int | None = None
               ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """SurfR through its public Python API, from the points alone."""
+    """SurfR through its public Python API, from the points alone (``artifacts``: another
+    exported model; ``tile_above_points``: tile smaller clouds than the default)."""
     import surfr
-    reconstruct = getattr(surfr, "reconstruct", None)
-    if reconstruct is not None:
-        mesh, api = reconstruct(points, resolution=resolution), "surfr.reconstruct"
+    if artifacts is None and tile_above_points is None:
+        mesh, api = surfr.reconstruct(points, resolution=resolution), "surfr.reconstruct"
     else:
-        from surfr.engine import Engine
-        engine = Engine()
-        mesh, api = engine.mesh(engine.encode(points), resolution), "surfr.engine.Engine"
+        tiles = surfr.TileOptions()
+        if tile_above_points is not None:
+            tiles = tiles.replace(tile_above_points=tile_above_points)
+        engine = surfr.Engine(artifacts=artifacts, tiles=tiles)
+        mesh, api = engine.mesh(engine.encode(points), resolution), "surfr.Engine"
     return (np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, np.int64),
             {"api": api})
 
@@ -124,12 +127,14 @@ def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int
 RUNNERS = {"poisson": run_poisson, "surfr": run_surfr}
 
 
-def child_main(method: str, cloud: Path, mesh_out: Path, resolution: int) -> int:
+def child_main(method: str, cloud: Path, mesh_out: Path, resolution: int,
+               surfr_options: dict) -> int:
     """Load the cloud, run one method, write its mesh, seconds and peak memory."""
     data = np.load(cloud)
     points, stations = data["points"], data["stations"]
     start = time.perf_counter()
-    vertices, faces, extra = RUNNERS[method](points, stations, resolution)
+    options = surfr_options if method == "surfr" else {}
+    vertices, faces, extra = RUNNERS[method](points, stations, resolution, **options)
     seconds = time.perf_counter() - start
     np.savez(mesh_out, vertices=vertices, faces=faces, seconds=seconds,
              api=extra["api"], ru_maxrss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
@@ -138,12 +143,13 @@ def child_main(method: str, cloud: Path, mesh_out: Path, resolution: int) -> int
 
 # --- the parent --------------------------------------------------------------------------------
 
-def run_child(method: str, cloud: Path, folder: Path, resolution: int, timeout: float) -> dict:
+def run_child(method: str, cloud: Path, folder: Path, resolution: int, timeout: float,
+              extra_args: tuple[str, ...] = ()) -> dict:
     """One method in a fresh process: its mesh and figures, or a failure reason."""
     mesh_out = folder / f"{method}_mesh.npz"
     stderr_path = folder / f"{method}.stderr"
     command = [sys.executable, "-m", "bench.scenes", "--child", method, "--cloud", str(cloud),
-               "--mesh-out", str(mesh_out), "--resolution", str(resolution)]
+               "--mesh-out", str(mesh_out), "--resolution", str(resolution), *extra_args]
     start = time.perf_counter()
     with open(stderr_path, "wb") as stderr:
         child = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=stderr)
@@ -231,13 +237,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--timeout", type=float, default=CHILD_TIMEOUT_S,
                         help="seconds one method may run")
+    parser.add_argument("--artifacts", type=Path, default=None,
+                        help="SurfR: another exported model's folder")
+    parser.add_argument("--tile-above-points", type=int, default=None,
+                        help="SurfR: tile clouds of more points than this (TileOptions)")
     parser.add_argument("--child", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--cloud", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--mesh-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    surfr_options = {"artifacts": args.artifacts, "tile_above_points": args.tile_above_points}
+    extra_args = tuple(arg for name, value in surfr_options.items() if value is not None
+                       for arg in (f"--{name.replace('_', '-')}", str(value)))
     if args.child:
-        return child_main(args.child, args.cloud, args.mesh_out, args.resolution)
+        return child_main(args.child, args.cloud, args.mesh_out, args.resolution, surfr_options)
     from training import scene_metrics
 
     names = [s for s in args.scenes.split(",") if s]
@@ -262,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             scene_info[name]["seen_truth_samples"] = len(truth.seen)
             for method in methods:
                 progress.set_postfix_str(f"{name} {method}")
-                result = run_child(method, cloud, folder, args.resolution, args.timeout)
+                result = run_child(method, cloud, folder, args.resolution, args.timeout,
+                                   extra_args)
                 if "failure" in result:
                     scores = scene_metrics.SceneScores.failed_because(result["failure"])
                 else:
