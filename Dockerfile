@@ -9,7 +9,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
 # Runtime dependencies only: `pip install .` without extras (no torch, no training packages).
-# The ONNX graphs and model.json are package data of model_artifacts, so the installed package
+# The ONNX graphs and model.json are package data of surfr.model_artifacts, so the installed package
 # carries the model; the build folder is removed afterwards.
 COPY pyproject.toml README.md /tmp/build/
 COPY service /tmp/build/service
