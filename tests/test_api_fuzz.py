@@ -72,7 +72,9 @@ def job_id(client, cloud_id) -> str:
 def cloud_file(draw, valid: bool) -> tuple[bytes, str]:
     """A small cloud file and its format; unless ``valid``, maybe truncated or corrupted."""
     fmt = draw(st.sampled_from(CLOUD_FORMATS))
-    cloud = sphere_cloud(draw(st.integers(16, 60)), radius=draw(st.floats(1e-3, 1e3)),
+    # a valid cloud lies inside the schema's example region, so that region can be meshed
+    radius = draw(st.floats(1e-3, 0.45) if valid else st.floats(1e-3, 1e3))
+    cloud = sphere_cloud(draw(st.integers(16, 60)), radius=radius,
                          centre=(0.0, 0.0, 0.0), seed=draw(st.integers(0, 9)))
     data = WRITERS[fmt](cloud)
     damage = "none" if valid else draw(st.sampled_from(["none", "truncate", "flip", "random"]))
@@ -113,8 +115,8 @@ def requests(draw, path: str, method: str, cloud_id: str, job_id: str) -> dict:
     operation = SPEC["paths"][path][method]
     valid = draw(st.booleans())
 
-    def keep() -> bool:  # keep this valid part, or replace it (1 in 8)
-        return valid and draw(st.integers(0, 7)) > 0
+    def keep() -> bool:  # keep this valid part, or replace it (1 in 16: an operation with many
+        return valid and draw(st.integers(0, 15)) > 0  # parameters still has whole valid requests)
 
     body_types = list(operation.get("requestBody", {}).get("content", {}))
     body = draw(cloud_file(valid=keep())) if body_types else None

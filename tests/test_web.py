@@ -153,10 +153,11 @@ def test_vendored_versions_and_licences():
 
 
 def test_package_data_ships_every_web_file():
-    """pyproject's package-data globs for service.api cover every file under the web folder."""
+    """pyproject's package-data globs for surfr.api cover every file of the checkout's web
+    folder (the tests may import an installed copy, which holds only what the globs ship)."""
     config = tomllib.loads((REPO / "pyproject.toml").read_text())
     patterns = config["tool"]["setuptools"]["package-data"]["surfr.api"]
     package = REPO / "service" / "api"
     shipped = {path for pattern in patterns for path in package.glob(pattern) if path.is_file()}
-    files = {path for path in WEB_DIR.rglob("*") if path.is_file()}
+    files = {path for path in (package / "web").rglob("*") if path.is_file()}
     assert files and files <= shipped, sorted(str(p) for p in files - shipped)
