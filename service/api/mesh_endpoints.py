@@ -143,8 +143,10 @@ def distance_box(encoding: Encoding | TiledEncoding, queries: np.ndarray
     if isinstance(encoding, TiledEncoding):
         plan = encoding.plan
         cores = plan.origin + np.array(plan.tiles) * plan.core_side
-        owners = np.floor((queries - plan.origin) / plan.core_side).astype(np.int64).tolist()
-        bound = sum(1 for owner in owners if not encoding.has_points(tuple(owner)))
+        owners, count = np.unique(np.floor((queries - plan.origin) / plan.core_side)
+                                  .astype(np.int64), axis=0, return_counts=True)
+        bound = int(sum(n for owner, n in zip(owners.tolist(), count)
+                        if not encoding.has_points(tuple(owner))))
         return bound, (cores.min(axis=0), cores.max(axis=0) + plan.core_side)
     inside = in_model_cube(encoding.normalisation, queries)
     return int((~inside).sum()), model_cube_bounds(encoding.normalisation)
