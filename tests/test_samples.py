@@ -105,6 +105,25 @@ def test_shards_record_their_contract_and_vary_point_counts(tmp_path):
     assert len(ShardSet(tmp_path)) == 4
 
 
+def test_folder_weights_set_the_share_of_batches(tmp_path):
+    """A folder weighted 3 against 1 gives about three in four batches whatever its size."""
+    cfg = SampleConfig(point_counts=(800,), point_count_weights=(1.0,), num_queries=50,
+                       family_weights=(("csg", 1.0),))
+    for folder, shards in (("objects", 1), ("scenes", 3)):
+        (tmp_path / folder).mkdir()
+        for shard in range(shards):
+            write_shard(tmp_path / folder, "train", 5 + shard, shard, 1, cfg, [])
+    data = ShardSet([tmp_path / "objects", tmp_path / "scenes"], weights=[9.0, 1.0])
+    assert sorted(data.groups) == [(0, 800), (1, 800)]
+    objects = data.groups[(0, 800)]["points"]
+    rng = np.random.default_rng(0)
+    drawn = [data.sample_batch(rng, 1, augment=False).points[0].numpy() for _ in range(400)]
+    share = np.mean([np.array_equal(d, objects[0]) for d in drawn])
+    assert 0.65 < share < 0.85    # odds 9 x 1 against 1 x 3
+    with pytest.raises(ValueError, match="one positive weight per data folder"):
+        ShardSet([tmp_path / "objects"], weights=[1.0, 2.0])
+
+
 def test_loader_refuses_shards_of_another_contract(tmp_path):
     cfg = SampleConfig(point_counts=(800,), point_count_weights=(1.0,), num_queries=100,
                        family_weights=(("csg", 1.0),))

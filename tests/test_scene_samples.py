@@ -242,7 +242,7 @@ def test_cli_shards_load_into_batches_and_are_deterministic(tmp_path):
     config = json.loads((out / "train-config.json").read_text())
     assert config["seed"] == 5 and config["scene_sample_config"]["tiles_per_scan"] == 2
     data = ShardSet(out)
-    assert len(data) == 6 and sorted(data.groups) == [POINTS]
+    assert len(data) == 6 and sorted(data.groups) == [(0, POINTS)]
     batch = data.sample_batch(np.random.default_rng(0), 4)
     q = CHEAP.num_queries
     assert batch.points.shape == (4, POINTS, 3) and batch.queries.shape == (4, q, 3)

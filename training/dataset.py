@@ -43,24 +43,33 @@ def symmetry_transform(points: np.ndarray, symmetry: np.ndarray) -> np.ndarray:
 
 
 class ShardSet:
-    """All samples of the shards in one or more folders, grouped by point count."""
+    """All samples of the shards in one or more folders, grouped by folder and point count.
 
-    def __init__(self, folders: list[Path] | Path, split: str = "train"):
+    ``weights`` (one per folder, default 1) scale how often a folder's samples are drawn: a
+    batch comes from a group with odds of its weight times its size, so object and scene data
+    can be mixed in a chosen share whatever their sample counts."""
+
+    def __init__(self, folders: list[Path] | Path, split: str = "train",
+                 weights: list[float] | None = None):
         self.folders = [Path(f) for f in (folders if isinstance(folders, list) else [folders])]
+        self.weights = [1.0] * len(self.folders) if weights is None else [float(w) for w in weights]
+        if len(self.weights) != len(self.folders) or min(self.weights) <= 0:
+            raise ValueError(f"one positive weight per data folder: {len(self.folders)} folders, "
+                             f"weights {self.weights}")
         self.split = split
         self.paths: list[Path] = []
-        self.groups: dict[int, dict[str, np.ndarray]] = {}
+        self.groups: dict[tuple[int, int], dict[str, np.ndarray]] = {}
         self.refresh()
 
     def refresh(self) -> int:
         """Load shards written since the last call (generation may still be running)."""
-        new = [p for folder in self.folders
+        new = [(index, p) for index, folder in enumerate(self.folders)
                for p in sorted(folder.glob(f"{self.split}-?????.npz")) if p not in self.paths]
-        parts: dict[int, dict[str, list[np.ndarray]]] = {}
-        for path in new:
+        parts: dict[tuple[int, int], dict[str, list[np.ndarray]]] = {}
+        for index, path in new:
             with np.load(path) as shard:
                 check_shard_contract(path, shard)
-                group = parts.setdefault(int(shard["points"].shape[1]), {})
+                group = parts.setdefault((index, int(shard["points"].shape[1])), {})
                 for key in ARRAYS:
                     group.setdefault(key, []).append(shard[key])
             self.paths.append(path)
@@ -79,14 +88,15 @@ class ShardSet:
 
     def sample_batch(self, rng: np.random.Generator, batch_size: int,
                      augment: bool = True, count_rng: np.random.Generator | None = None) -> Batch:
-        """``batch_size`` random samples of one point count (chosen in proportion to how many
-        samples have it, with ``count_rng`` when given: data-parallel processes share it, so
-        their batches have the same point count and their steps take alike), each under a
-        random cube symmetry when ``augment``."""
-        counts = sorted(self.groups)
-        sizes = np.array([len(self.groups[c]["points"]) for c in counts], dtype=np.float64)
+        """``batch_size`` random samples of one folder and point count (chosen in proportion to
+        the group's size times its folder's weight, with ``count_rng`` when given: data-parallel
+        processes share it, so their batches have the same point count and their steps take
+        alike), each under a random cube symmetry when ``augment``."""
+        keys = sorted(self.groups)
+        odds = np.array([self.weights[f] * len(self.groups[(f, c)]["points"]) for f, c in keys],
+                        dtype=np.float64)
         chooser = rng if count_rng is None else count_rng
-        group = self.groups[counts[int(chooser.choice(len(counts), p=sizes / sizes.sum()))]]
+        group = self.groups[keys[int(chooser.choice(len(keys), p=odds / odds.sum()))]]
         index = np.sort(rng.choice(len(group["points"]), batch_size,
                                    replace=len(group["points"]) < batch_size))
         arrays = {key: group[key][index] for key in ARRAYS}

@@ -47,6 +47,7 @@ log = logging.getLogger("surfr.train")
 @dataclass
 class TrainConfig:
     data: str = "data/train-mix"      # comma-separated shard folders
+    data_weights: str = ""            # comma-separated draw weight per folder (empty: all 1)
     val_meshes: str = str(DEFAULT_VAL_MESHES)
     out: str = "runs/v2"
     init_from: str = ""               # checkpoint to warm-start the weights from
@@ -253,7 +254,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     del checkpoint
     if parallel_run:
         parallel.broadcast_parameters(model)
-    data = ShardSet([Path(p) for p in cfg.data.split(",")])
+    data = ShardSet([Path(p) for p in cfg.data.split(",")],
+                    weights=[float(w) for w in cfg.data_weights.split(",")] if cfg.data_weights else None)
     if lead:
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
         val = build_validation(Path(cfg.val_meshes))
@@ -351,7 +353,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
 def main(argv: list[str] | None = None) -> None:
     defaults = TrainConfig()
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    for name in ("data", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
+    for name in ("data", "data_weights", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
                  "min_lr", "warmup_steps", "threads", "processes", "seed", "val_every_s",
                  "ema_decay"):
         value = getattr(defaults, name)

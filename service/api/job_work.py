@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from redis import Redis, RedisError
-from rq import SimpleWorker, get_current_job
+from rq import Queue, SimpleWorker, Worker, get_current_job
 from rq.timeouts import JobTimeoutException
 
 from surfr.api.errors import ApiError, engine_error_body
@@ -22,6 +22,7 @@ from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
 from surfr.api.settings import Settings
 from surfr.api.spool import Spool
+from surfr.api.tile_work import TileBoard, TileHelp, TileRefiner, help_with_tiles, shared_rounds
 from surfr.cache import CacheUnavailable, EncodingCache
 from surfr.cancellation import WorkCancelled, WorkControl, checked
 from surfr.errors import InputError
@@ -29,6 +30,9 @@ from surfr.io.formats import write_mesh
 from surfr.memory import release_memory
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
+from surfr.scene.mesh import RefineRound
+from surfr.scene.plan import tile_resolution
+from surfr.scene.tiles import TiledEncoding
 
 log = logging.getLogger("surfr.jobs")
 
@@ -70,12 +74,44 @@ class TileClock:
         self.start = time.monotonic()
         self.done: int | None = None
         self.total: int | None = None
+        self.workers: dict[str, int] | None = None
 
-    def __call__(self, done: int, total: int) -> None:
-        self.done, self.total = done, total
+    def __call__(self, done: int, total: int, workers: dict[str, int] | None = None) -> None:
+        self.done, self.total, self.workers = done, total, workers or self.workers
         per_tile = (time.monotonic() - self.start) / max(done, 1)
         self.report(JobProgress(stage="meshing", tiles_done=done, tiles_total=total,
-                                eta_s=round(per_tile * (total - done), 1)))
+                                eta_s=round(per_tile * (total - done), 1),
+                                workers=self.workers))
+
+
+@dataclass(frozen=True)
+class TileSharing:
+    """How a job on a worker shares its scene's tiles: the queue's Redis and this worker's
+    name (``surfr.api.tile_work``)."""
+
+    redis: Redis
+    worker: str
+    lease_s: float
+    ttl_s: int
+
+
+def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: TiledEncoding,
+                clock: TileClock) -> tuple[RefineRound, TileBoard]:
+    """Ask every other worker on the queue to help (helper jobs at the queue's front) and the
+    way this job's rounds of tiles are refined with them."""
+    board = TileBoard(sharing.redis, spec.job_id, tile_resolution(spec.resolution),
+                      sharing.ttl_s)
+    queue = Queue(QUEUE_NAME, connection=sharing.redis)
+    help_spec = TileHelp(job_id=spec.job_id, cloud_id=spec.cloud_id,
+                         resolution=spec.resolution, meshing=spec.meshing,
+                         lease_s=sharing.lease_s, ttl_s=sharing.ttl_s)
+    board.open(3 * sharing.lease_s)
+    for _ in range(max(0, min(Worker.count(queue=queue) - 1, len(tiled.plan.tiles) - 1))):
+        queue.enqueue(rq_tile_help, help_spec, at_front=True, job_timeout=sharing.ttl_s,
+                      result_ttl=600, failure_ttl=600,
+                      description=f"tiles of job {spec.job_id}")
+    refiner = TileRefiner(engine, tiled, spec.resolution, spec.meshing)
+    return shared_rounds(board, refiner, sharing.worker, sharing.lease_s, clock), board
 
 
 def finished_progress(last: JobProgress) -> JobProgress:
@@ -85,9 +121,10 @@ def finished_progress(last: JobProgress) -> JobProgress:
 
 
 def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: Spool,
-            report: Report) -> dict:
+            report: Report, sharing: TileSharing | None = None) -> dict:
     """Run one job and write its mesh to the spool; what GET /v1/jobs/{id} shows of the
-    result. Raises what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
+    result. With ``sharing``, a scene's tiles are refined by every worker on the queue. Raises
+    what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
     region = parse_region(spec.region)
     points = spool.cloud(spec.job_id)
     report(JobProgress(stage="encoding"))
@@ -105,14 +142,22 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     cleanup = cleanup_options(spec.raw)
     held_bytes = encoding.values.nbytes
     clock = TileClock(report)
-    # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one set
-    # of bytes).
-    mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
-                       ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
-                       use_cache=region is None, progress=clock)
+    refine_round, board = None, None
+    if sharing is not None and isinstance(encoding, TiledEncoding):
+        refine_round, board = share_tiles(sharing, spec, engine, encoding, clock)
+    try:
+        # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one
+        # set of bytes).
+        mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
+                           ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
+                           use_cache=region is None, progress=clock, refine_round=refine_round)
+    finally:
+        if board is not None:
+            board.close()  # helpers stop; the levels stay until they expire (a retry reuses them)
     if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
         cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
-    report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total))
+    report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total,
+                       workers=clock.workers))
     data = write_mesh(mesh, spec.fmt)
     spool.put_result(spec.job_id, spec.fmt, data)
     return {"format": spec.fmt, "bytes": len(data), "vertices": len(mesh.vertices),
@@ -136,12 +181,13 @@ def failure_body(error: BaseException, timeout_s: float | None = None) -> ErrorB
 
 
 def run_controlled(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: Spool,
-                   report: Report, control: WorkControl, trim_memory: bool = True) -> dict:
+                   report: Report, control: WorkControl, trim_memory: bool = True,
+                   sharing: TileSharing | None = None) -> dict:
     """:func:`run_job` under ``control`` (its ``cancel`` stops the work at the next decoder
     batch with WorkCancelled); the spool entry is marked ended whatever happens."""
     try:
         with checked(control):
-            return run_job(spec, engine, cache, spool, report)
+            return run_job(spec, engine, cache, spool, report, sharing)
     finally:
         spool.end(spec.job_id)
         if trim_memory:
@@ -158,6 +204,8 @@ class WorkerState:
     engine: Engine
     cache: EncodingCache | None
     spool: Spool
+    redis: Redis | None = None
+    name: str = ""
     running: WorkControl | None = None
 
 
@@ -186,9 +234,11 @@ def rq_job(spec: JobSpec) -> dict:
         job.save_meta()
 
     state.running = WorkControl()
+    sharing = None if state.redis is None else TileSharing(
+        state.redis, state.name, state.settings.tile_lease_s, state.settings.job_timeout_s)
     try:
         result = run_controlled(spec, state.engine, state.cache, state.spool, report,
-                                state.running, state.settings.trim_memory)
+                                state.running, state.settings.trim_memory, sharing)
     except WorkCancelled:
         log.info("job %s cancelled", spec.job_id)
         raise  # RQ marks it stopped (send_stop_job_command asked for it)
@@ -202,6 +252,36 @@ def rq_job(spec: JobSpec) -> dict:
     job.meta["progress"] = finished_progress(last[0]).model_dump()
     job.save_meta()
     return result
+
+
+def rq_tile_help(help_spec: TileHelp) -> int:
+    """The function RQ runs for a helper: refine tiles of another worker's job (its cloud from
+    the encoding cache, else from the spool) until that job's board closes."""
+    state = _WORKER
+    if state is None or state.redis is None:
+        raise RuntimeError("SurfR jobs run in `surfr worker` processes")
+    tiled = None
+    if state.cache is not None:
+        try:
+            tiled = state.cache.get(help_spec.cloud_id)
+        except CacheUnavailable:
+            tiled = None
+    if not isinstance(tiled, TiledEncoding):
+        try:
+            points = state.spool.cloud(help_spec.job_id)
+        except (FileNotFoundError, InputError):
+            return 0  # the job has ended
+        tiled = state.engine.encode(points)
+    if not isinstance(tiled, TiledEncoding):
+        return 0
+    state.running = WorkControl()
+    try:
+        with checked(state.running):
+            return help_with_tiles(help_spec, state.engine, tiled, state.redis, state.name)
+    except WorkCancelled:
+        return 0
+    finally:
+        state.running = None
 
 
 def run_worker(settings: Settings, burst: bool = False) -> None:
@@ -225,6 +305,7 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
         raise InputError(f"cannot reach Redis at SURFR_REDIS_URL={settings.redis_url}: "
                          f"{error}") from None
     worker = SurfrWorker([QUEUE_NAME], connection=connection)
+    _WORKER.redis, _WORKER.name = connection, worker.name
     log.info("SurfR worker %s: model %s, queue %r on %s, spool %s", worker.name,
              engine.model_version, QUEUE_NAME, settings.redis_url, _WORKER.spool.folder)
     worker.work(burst=burst, with_scheduler=False)

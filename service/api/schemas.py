@@ -113,6 +113,9 @@ class JobProgress(BaseModel):
                                                       "neighbours the surface reaches join).")
     eta_s: float | None = Field(None, description="Seconds left to mesh, estimated from the "
                                                   "tiles refined so far; None until one is.")
+    workers: dict[str, int] | None = Field(
+        None, description="With workers on a queue: tiles refined by each worker so far (the "
+                          "tiles of one scene are shared by every worker).")
 
 
 class JobInfo(BaseModel):

@@ -134,6 +134,9 @@ class Settings(BaseSettings):
         "bodies also count against SURFR_MAX_BODY_BYTES_IN_FLIGHT while they arrive.")
     job_timeout_s: int = Field(
         3600, ge=1, description="Seconds a job may run before it is stopped and failed.")
+    tile_lease_s: float = Field(
+        30.0, gt=0, description="Seconds a worker may hold one tile of a shared scene job "
+        "before the tile is given to another worker (its own worker presumed lost).")
     job_queued_ttl_s: int = Field(
         24 * 3600, ge=1, description="Seconds a job may wait in the queue for a worker; "
                                      "with Redis, one still queued then is discarded.")

@@ -35,7 +35,7 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
                            CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
-from surfr.scene.mesh import TileProgress, mesh_tiled
+from surfr.scene.mesh import RefineRound, TileProgress, mesh_tiled
 from surfr.scene.tiles import TiledEncoding, TileValues, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
@@ -276,7 +276,8 @@ class Engine:
     def mesh(self, encoding: Encoding, resolution: int = 128,
              region: Region | Sequence[float] | None = None, ensemble: int = 1,
              meshing: MeshOptions = DEFAULT_MESH, cleanup: CleanupOptions = DEFAULT_CLEANUP,
-             use_cache: bool = True, progress: TileProgress | None = None) -> Mesh:
+             use_cache: bool = True, progress: TileProgress | None = None,
+             refine_round: RefineRound | None = None) -> Mesh:
         """A mesh of the encoded cloud, or of ``region`` alone (a Region, or its six numbers
         xmin,ymin,zmin,xmax,ymax,zmax in the input frame), with ``resolution`` voxels along the
         largest side of the box meshed (``surfr.pipeline.mesh_encoding`` has the steps).
@@ -287,7 +288,8 @@ class Engine:
         the cloud and of ``ensemble - 1`` rotated copies of it. InputError for a resolution
         outside 32..512, an ensemble outside 1..MAX_ENSEMBLE or a region outside the cloud;
         NoSurfaceError when the mesh has no faces. ``progress(done, total)`` is called after
-        each tile of a tiled cloud is refined (the total grows as neighbours join).
+        each tile of a tiled cloud is refined (the total grows as neighbours join);
+        ``refine_round`` refines each round of its tiles (a job's: on every worker).
         """
         self._check_encoding(encoding)
         if isinstance(encoding, TiledEncoding):
@@ -298,7 +300,8 @@ class Engine:
                 region = Region.parse(region)
             if not use_cache:  # decode afresh, and leave the tiles' values as they were
                 encoding = dataclasses.replace(encoding, values=TileValues())
-            return mesh_tiled(self, encoding, resolution, region, meshing, cleanup, progress)
+            return mesh_tiled(self, encoding, resolution, region, meshing, cleanup, progress,
+                              refine_round)
         return pipeline.mesh_encoding(self, encoding, resolution, region, ensemble, meshing,
                                       cleanup, use_cache)
 

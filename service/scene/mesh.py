@@ -9,7 +9,6 @@ cells whose lower corner the core holds; then join → trim (open surfaces) → 
 """
 from __future__ import annotations
 
-import heapq
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
 from surfr.scene.plan import TileIndex, TilePlan, tile_resolution
-from surfr.scene.tiles import OwnedField, TiledEncoding, TileFields
+from surfr.scene.tiles import TiledEncoding, TileFields
 from surfr.timing import StageTimer
 
 if TYPE_CHECKING:
@@ -56,14 +55,18 @@ def scene_meshing(meshing: MeshOptions) -> MeshOptions:
 
 def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Region | None,
                meshing: MeshOptions, cleanup: CleanupOptions,
-               progress: TileProgress | None = None) -> Mesh:
+               progress: TileProgress | None = None,
+               refine_round: RefineRound | None = None) -> Mesh:
     """The mesh of a tiled cloud (or of ``region``) at ``resolution`` voxels a tile span (the
-    nearest multiple of 8); ``progress`` hears of each tile refined."""
+    nearest multiple of 8); ``progress`` hears of each tile refined; ``refine_round`` refines
+    each round of tiles (default: here, one after the other; a job spreads them over workers).
+    """
     resolution = tile_resolution(check_resolution(resolution))
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
     tiles = tiles_meeting(plan, plan.tiles, region)
-    levels = refine_tiles(fields, tiles, resolution, options, timer, progress)  # refine
+    levels = refine_tiles(fields, tiles, resolution, options, timer, progress,   # refine
+                          refine_round)
     with timer.stage("marching_cubes"):                                      # extract
         pieces = [extract_tile(levels, tile, plan, resolution, options)
                   for tile in tiles_meeting(plan, sorted(levels), region)]
@@ -115,44 +118,68 @@ class TileLevel:
         return self.first, self.first + np.asarray(self.grid.shape) - 1
 
 
-def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: MeshOptions,
-                timer: StageTimer) -> TileLevel:
-    """The tile's finest level: its core and a ring of ``SCENE_RING`` voxels (one more above,
-    where the core's last cells end), refined coarse to fine with signs propagated inside the
-    tile (no border assumed outside) and values decoded by their voxels' own tiles."""
-    plan = fields.tiled.plan
-    encoding, _ = fields.tiled.tile_encoding(fields.engine, tile, timer)
+def tile_grid(plan: TilePlan, tile: TileIndex, resolution: int,
+              options: MeshOptions) -> tuple[list[Grid], np.ndarray]:
+    """The levels (finest first) of the tile's grid, its core and a ring of ``SCENE_RING``
+    voxels (one more above, where the core's last cells end), and the global lattice index of
+    the finest grid's voxel (0, 0, 0)."""
     cores = plan.core_voxels(resolution)
     first = np.full(3, -(cores // 2) - SCENE_RING)
     last = np.full(3, cores // 2 - 1 + SCENE_RING + 1)
-    levels = tile_levels(resolution, first, last, options)
-    values, _ = coarse_to_fine_grid(levels, encoding.points, OwnedField(fields, tile, resolution),
-                                    False, timer, options)
-    return TileLevel(levels[0], values, plan.centre_voxel(tile, resolution) + first)
+    return (tile_levels(resolution, first, last, options),
+            plan.centre_voxel(tile, resolution) + first)
+
+
+def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: MeshOptions,
+                timer: StageTimer) -> TileLevel:
+    """The tile's finest level, refined coarse to fine with signs propagated inside the tile (no
+    border assumed outside) and every value decoded by the tile itself: what one tile gives
+    depends on that tile alone, so tiles refine in any order, on any worker, to the same
+    values. (Where tiles overlap, the mesh takes each voxel's value from its owner:
+    ``take_owners_values``.)"""
+    encoding, _ = fields.tiled.tile_encoding(fields.engine, tile, timer)
+    levels, first = tile_grid(fields.tiled.plan, tile, resolution, options)
+    values, _ = coarse_to_fine_grid(levels, encoding.points, fields[tile], False, timer,
+                                    options)
+    fields.commit()
+    return TileLevel(levels[0], values, first)
+
+
+RefineRound = Callable[[list[TileIndex]], dict[TileIndex, TileLevel]]
+"""Refines a round of tiles (``refine_tile`` each, here or on other workers)."""
 
 
 def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
                  options: MeshOptions, timer: StageTimer,
-                 progress: TileProgress | None = None) -> dict[TileIndex, TileLevel]:
-    """Every tile of ``tiles`` refined, and every tile next to one whose surface runs into its
-    core (its ring there holds both signs), in lattice order; each tile's decoded values are
-    committed before the next, which reads them."""
-    queue, queued, levels = list(tiles), set(tiles), {}
-    heapq.heapify(queue)
+                 progress: TileProgress | None = None,
+                 refine_round: RefineRound | None = None) -> dict[TileIndex, TileLevel]:
+    """Every tile of ``tiles`` refined, then, round after round, every tile next to a refined
+    one whose surface runs into its core (its ring there holds both signs) and whose span has
+    points. ``refine_round`` refines one round (default: one tile after the other, here)."""
     cores = fields.tiled.plan.core_voxels(resolution)
-    bar = tqdm(total=len(queue), desc="tiles", unit="tile", disable=None, leave=False)
-    while queue:
-        tile = heapq.heappop(queue)
-        levels[tile] = refine_tile(fields, tile, resolution, options, timer)
-        fields.commit()
-        for neighbour in reached_neighbours(levels[tile], tile, cores):
-            if neighbour not in queued and fields.tiled.has_points(neighbour):
-                queued.add(neighbour)
-                heapq.heappush(queue, neighbour)
-                bar.total += 1
-        bar.update()
-        if progress is not None:
-            progress(len(levels), bar.total)
+    bar = tqdm(total=len(tiles), desc="tiles", unit="tile", disable=None, leave=False)
+    levels: dict[TileIndex, TileLevel] = {}
+
+    def refine_here(round_tiles: list[TileIndex]) -> dict[TileIndex, TileLevel]:
+        refined = {}
+        for tile in round_tiles:
+            refined[tile] = refine_tile(fields, tile, resolution, options, timer)
+            bar.update()
+            if progress is not None:
+                progress(len(levels) + len(refined), bar.total)
+        return refined
+
+    pending, queued = sorted(tiles), set(tiles)
+    while pending:
+        levels.update((refine_round or refine_here)(pending))
+        reached = {neighbour for tile in pending
+                   for neighbour in reached_neighbours(levels[tile], tile, cores)
+                   if neighbour not in queued and fields.tiled.has_points(neighbour)}
+        pending = sorted(reached)
+        queued.update(reached)
+        bar.total += len(pending)
+        bar.n = len(levels)
+        bar.refresh()
     bar.close()
     return levels
 

@@ -12,18 +12,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from surfr.core.features import MODEL_EXTENT
 from surfr.core.sampling import hashed_sample
 from surfr.errors import InputError
-from surfr.mesh.grid import Grid
-from surfr.model.lattice import CachedEvaluator, ValueLattice, pack_keys
+from surfr.model.lattice import CachedEvaluator, ValueLattice
 from surfr.options import TileOptions
 from surfr.prepare.checks import MIN_POINTS
 from surfr.scene.plan import TileIndex, TilePlan
 from surfr.timing import StageTimer
 
 if TYPE_CHECKING:
-    from surfr.model.encoding import Encoding
     from surfr.model.engine import Engine
 
 
@@ -193,37 +190,6 @@ class TileFields:
     @property
     def decoded(self) -> int:
         return sum(f.decoded for f in self.fields.values())
-
-
-class OwnedField:
-    """What meshing one tile asks of the decoder (an ``Evaluate`` on that tile's grids): each
-    voxel answered by the tile whose core holds it, on that tile's lattice, so a voxel has one
-    value whichever tile's mesh needs it. All tiles share the scale, so the values need no
-    conversion."""
-
-    def __init__(self, fields: TileFields, tile: TileIndex, resolution: int):
-        self.fields, self.tile, self.resolution = fields, tile, resolution
-        self.plan = fields.tiled.plan
-        self.centre = self.plan.centre_voxel(tile, resolution)
-
-    def __call__(self, grid: Grid, flat_index: np.ndarray) -> np.ndarray:
-        step = grid.family // self.resolution  # lattice units per voxel of this resolution
-        coordinates = grid._lattice_coordinates(np.asarray(flat_index))
-        voxels = self.centre + coordinates // step
-        owners = np.floor_divide(voxels, self.plan.core_voxels(self.resolution))
-        values = np.empty(len(voxels), dtype=np.float32)
-        unit = MODEL_EXTENT / grid.family
-        for owner in np.unique(owners, axis=0):
-            rows = np.flatnonzero(np.all(owners == owner, axis=1))
-            owner = tuple(int(i) for i in owner)
-            local = (voxels[rows] - self.plan.centre_voxel(owner, self.resolution)) * step
-            positions = (local * unit).astype(np.float32)
-            if owner != self.tile and not self.fields.tiled.has_points(owner):
-                owner, local = self.tile, coordinates[rows]  # nothing there to encode
-                positions = (local * unit).astype(np.float32)
-            values[rows] = self.fields[owner]._answer(grid.family, pack_keys(local),
-                                                      lambda r, p=positions: p[r])
-        return values
 
 
 def tiled_sdf(engine: Engine, tiled: TiledEncoding, queries: np.ndarray) -> np.ndarray:

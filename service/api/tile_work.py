@@ -1,0 +1,244 @@
+"""The tiles of one job's scene refined by every worker on the queue, not by the one that took
+the job: a board in Redis lists the round's tiles, any worker claims one at a time for a lease,
+and writes the tile's refined level back.
+
+A tile's level depends on that tile alone (``surfr.scene.mesh.refine_tile``), so whoever refines
+it, in whatever order, the job's mesh has the same bytes. The worker that took the job posts each
+round, refines tiles itself like any helper, puts back tiles whose claim ran out (a helper killed
+mid-tile) and assembles the mesh. Helpers are RQ jobs (:func:`rq_tile_help`) put at the front of
+the queue for the workers that are there; one that starts after the board closed returns at once.
+"""
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from redis import Redis
+
+from surfr.options import MeshOptions
+from surfr.scene.mesh import RefineRound, TileLevel, refine_tile, scene_meshing, tile_grid
+from surfr.scene.plan import TileIndex, tile_resolution
+from surfr.scene.tiles import TiledEncoding, TileFields, TileValues
+from surfr.timing import StageTimer
+
+log = logging.getLogger("surfr.jobs")
+
+POLL_S = 0.05
+"""How often a worker with nothing to take looks at the board again."""
+
+
+def level_bytes(level: TileLevel) -> bytes:
+    """A refined tile level as bytes: its first voxel's global index and its values (int8,
+    mostly one voxel's magnitude away from the surface: they compress about twentyfold)."""
+    return (np.asarray(level.first, dtype=np.int64).tobytes()
+            + level.values.dtype.str.encode().ljust(8)
+            + zlib.compress(np.ascontiguousarray(level.values).tobytes(), 1))
+
+
+def level_from_bytes(data: bytes, tiled: TiledEncoding, tile: TileIndex, resolution: int,
+                     options: MeshOptions) -> TileLevel:
+    """What :func:`level_bytes` wrote, on the tile's own grid."""
+    levels, first = tile_grid(tiled.plan, tile, resolution, options)
+    stored_first = np.frombuffer(data[:24], dtype=np.int64)
+    if not np.array_equal(stored_first, first):
+        raise ValueError(f"tile {tile}'s stored level is of another grid")
+    dtype = np.dtype(data[24:32].decode().strip())
+    values = np.frombuffer(zlib.decompress(data[32:]), dtype=dtype).reshape(levels[0].shape)
+    return TileLevel(levels[0], values.copy(), first)
+
+
+def tile_key(tile: TileIndex) -> str:
+    return ",".join(str(int(i)) for i in tile)
+
+
+def key_tile(key: bytes | str) -> TileIndex:
+    text = key.decode() if isinstance(key, bytes) else key
+    return tuple(int(i) for i in text.split(","))  # type: ignore[return-value]
+
+
+class TileBoard:
+    """One job's tile work in Redis: the tiles to take, their claims (worker and deadline), the
+    levels refined and who refined each; every key expires ``ttl_s`` after its last write."""
+
+    def __init__(self, redis: Redis, job_id: str, resolution: int, ttl_s: int):
+        self.redis, self.ttl_s = redis, ttl_s
+        base = f"surfr:tiles:{job_id}:{resolution}"
+        self.todo, self.claims, self.done = f"{base}:todo", f"{base}:claims", f"{base}:done"
+        self.by, self.open_key = f"{base}:by", f"{base}:open"
+
+    def _touch(self, pipe) -> None:
+        for key in (self.todo, self.claims, self.done, self.by):
+            pipe.expire(key, self.ttl_s)
+
+    def open(self, lease_s: float) -> None:
+        """Mark the board open for ``lease_s`` (renewed while the job's worker is alive)."""
+        self.redis.set(self.open_key, b"1", px=int(lease_s * 1000))
+
+    def is_open(self) -> bool:
+        return bool(self.redis.exists(self.open_key))
+
+    def close(self) -> None:
+        self.redis.delete(self.open_key, self.todo, self.claims)
+
+    def forget(self) -> None:
+        self.redis.delete(self.open_key, self.todo, self.claims, self.done, self.by)
+
+    def post(self, tiles: list[TileIndex]) -> None:
+        """Put the tiles not yet refined on the board."""
+        done = self.redis.hkeys(self.done)
+        known = {key_tile(k) for k in done}
+        todo = [tile_key(t) for t in tiles if t not in known]
+        if todo:
+            with self.redis.pipeline() as pipe:
+                pipe.rpush(self.todo, *todo)
+                self._touch(pipe)
+                pipe.execute()
+
+    def take(self, worker: str, lease_s: float) -> TileIndex | None:
+        """The next tile on the board, claimed by ``worker`` for ``lease_s``; None: none left."""
+        key = self.redis.lpop(self.todo)
+        if key is None:
+            return None
+        self.redis.hset(self.claims, key, f"{worker} {time.time() + lease_s:.3f}")
+        return key_tile(key)
+
+    def finish(self, tile: TileIndex, worker: str, data: bytes) -> None:
+        key = tile_key(tile)
+        with self.redis.pipeline() as pipe:
+            pipe.hset(self.done, key, data)
+            pipe.hset(self.by, key, worker)
+            pipe.hdel(self.claims, key)
+            self._touch(pipe)
+            pipe.execute()
+
+    def finished(self, tiles: list[TileIndex]) -> set[TileIndex]:
+        """The tiles of ``tiles`` refined (whether each is there: the levels stay in Redis)."""
+        with self.redis.pipeline() as pipe:
+            for tile in tiles:
+                pipe.hexists(self.done, tile_key(tile))
+            present = pipe.execute()
+        return {tile for tile, there in zip(tiles, present) if there}
+
+    def put_back_lost(self, tiles: list[TileIndex]) -> int:
+        """Tiles of ``tiles`` neither refined, nor on the board, nor claimed within their lease
+        (their worker was killed, or lost the tile between taking and claiming it) go back on
+        the board; how many."""
+        done = {key_tile(k) for k in self.redis.hkeys(self.done)}
+        waiting = {key_tile(k) for k in self.redis.lrange(self.todo, 0, -1)}
+        claims = {key_tile(k): float(v.split()[-1])
+                  for k, v in ((k, v.decode()) for k, v in self.redis.hgetall(self.claims).items())}
+        now = time.time()
+        lost = [t for t in tiles if t not in done and t not in waiting
+                and claims.get(t, 0.0) < now]
+        if lost:
+            for tile in lost:
+                log.info("tile %s lost by its worker: back on the board", tile)
+            self.redis.hdel(self.claims, *[tile_key(t) for t in lost])
+            self.redis.rpush(self.todo, *[tile_key(t) for t in lost])
+        return len(lost)
+
+    def levels(self, tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
+        values = self.redis.hmget(self.done, [tile_key(t) for t in tiles]) if tiles else []
+        return {t: v for t, v in zip(tiles, values) if v is not None}
+
+    def tiles_by_worker(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for name in self.redis.hvals(self.by):
+            counts[name.decode()] = counts.get(name.decode(), 0) + 1
+        return counts
+
+    def refined(self) -> int:
+        return int(self.redis.hlen(self.done))
+
+
+@dataclass(frozen=True)
+class TileHelp:
+    """What a helper needs to refine a job's tiles: where the cloud is and how it is meshed."""
+
+    job_id: str
+    cloud_id: str
+    resolution: int
+    meshing: MeshOptions
+    lease_s: float
+    ttl_s: int
+
+
+class TileRefiner:
+    """Refines tiles of one tiled encoding on this worker, values decoded afresh (no cache:
+    the same values whoever refines the tile)."""
+
+    def __init__(self, engine, tiled: TiledEncoding, resolution: int, meshing: MeshOptions):
+        import dataclasses
+
+        self.tiled = dataclasses.replace(tiled, values=TileValues())
+        self.resolution = tile_resolution(resolution)
+        self.options = scene_meshing(meshing)
+        self.timer = StageTimer()
+        self.fields = TileFields(engine, self.tiled, self.timer)
+
+    def __call__(self, tile: TileIndex) -> bytes:
+        level = refine_tile(self.fields, tile, self.resolution, self.options, self.timer)
+        self.tiled.values.pop(tile, None)  # a tile is refined once: keep no values
+        self.fields.fields.pop(tile, None)
+        return level_bytes(level)
+
+
+def work_board(board: TileBoard, refine: Callable[[TileIndex], bytes], worker: str,
+               lease_s: float, keep_going: Callable[[], bool]) -> int:
+    """Take and refine tiles from the board while ``keep_going()``; the number refined."""
+    refined = 0
+    while keep_going():
+        tile = board.take(worker, lease_s)
+        if tile is None:
+            time.sleep(POLL_S)
+            continue
+        board.finish(tile, worker, refine(tile))
+        refined += 1
+    return refined
+
+
+def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: float,
+                  progress: Callable[[int, int, dict[str, int]], None]) -> RefineRound:
+    """The job's worker's way of refining a round: post it, refine tiles like any helper, put
+    back lost ones, and return the round's levels once all are on the board."""
+    seen_total = [0]
+
+    def refine_round(tiles: list[TileIndex]) -> dict[TileIndex, TileLevel]:
+        board.open(3 * lease_s)
+        board.post(tiles)
+        seen_total[0] += len(tiles)
+        while True:
+            board.open(3 * lease_s)
+            tile = board.take(worker, lease_s)
+            if tile is not None:
+                board.finish(tile, worker, refiner(tile))
+            elif len(board.finished(tiles)) == len(tiles):
+                break
+            else:
+                board.put_back_lost(tiles)
+                time.sleep(POLL_S)
+            progress(board.refined(), seen_total[0], board.tiles_by_worker())
+        stored = board.levels(tiles)
+        for tile in tiles:  # evicted from Redis meanwhile: refine it here
+            if tile not in stored:
+                stored[tile] = refiner(tile)
+        return {tile: level_from_bytes(stored[tile], refiner.tiled, tile, refiner.resolution,
+                                       refiner.options) for tile in tiles}
+
+    return refine_round
+
+
+def help_with_tiles(help_spec: TileHelp, engine, tiled: TiledEncoding, redis: Redis,
+                    worker: str) -> int:
+    """A helper's work: refine the job's tiles until its board closes, or until it has been
+    left open and empty past the lease by a job's worker that is gone; tiles refined."""
+    board = TileBoard(redis, help_spec.job_id, tile_resolution(help_spec.resolution),
+                      help_spec.ttl_s)
+    refiner = TileRefiner(engine, tiled, help_spec.resolution, help_spec.meshing)
+    refined = work_board(board, refiner, worker, help_spec.lease_s, board.is_open)
+    log.info("helped job %s with %d tiles", help_spec.job_id, refined)
+    return refined

@@ -1,0 +1,139 @@
+"""The tiles of one scene job shared by every worker on the queue: two real `surfr worker`
+processes on a real redis-server both refine tiles of one job, the mesh has the bytes of the
+same job run in one process, and a worker killed (SIGKILL) mid-job loses nothing."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from rq import Worker
+from rq.job import Job
+
+from api_support import REPO, RedisServer, npy_bytes, wait_until
+from surfr.api.app import create_app
+from surfr.api.settings import Settings
+from surfr.api.tile_work import TileBoard, level_bytes, level_from_bytes
+from surfr.model.engine import Engine
+from surfr.options import DEFAULT_MESH
+from surfr.scene.mesh import refine_tile, scene_meshing
+from surfr.scene.tiles import TileFields
+from surfr.timing import StageTimer
+from test_tiles import scanned_ground
+
+pytestmark = pytest.mark.skipif(RedisServer.binary is None, reason="redis-server is not installed")
+
+PARAMS = {"resolution": 48, "format": "ply", "input_format": "npy"}
+LEASE_S = 2.0
+
+
+def wait_for_job(client, job_id: str, timeout_s: float = 120) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        body = client.get(f"/v1/jobs/{job_id}").json()
+        if body["state"] in ("finished", "failed", "cancelled"):
+            return body
+        time.sleep(0.05)
+    raise TimeoutError(f"job {job_id} did not end: {body}")
+
+
+def start_worker(env: dict, log_path) -> subprocess.Popen:
+    log = open(log_path, "wb")
+    return subprocess.Popen([sys.executable, "-m", "surfr.cli", "worker"], cwd=REPO, env=env,
+                            stdout=log, stderr=subprocess.STDOUT)
+
+
+def stop(process: subprocess.Popen) -> None:
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+def test_a_tile_level_survives_bytes():
+    engine = Engine(threads=2)
+    tiled = engine.encode(scanned_ground(70_000))
+    options = scene_meshing(DEFAULT_MESH)
+    tile = tiled.plan.tiles[0]
+    level = refine_tile(TileFields(engine, tiled, StageTimer()), tile, 48, options, StageTimer())
+    data = level_bytes(level)
+    assert len(data) < level.values.nbytes / 4  # mostly one voxel's magnitude: it compresses
+    back = level_from_bytes(data, tiled, tile, 48, options)
+    assert back.values.dtype == level.values.dtype
+    np.testing.assert_array_equal(back.values, level.values)
+    np.testing.assert_array_equal(back.first, level.first)
+    with pytest.raises(ValueError, match="another grid"):
+        level_from_bytes(data, tiled, tiled.plan.tiles[1], 48, options)
+
+
+def test_a_lost_claim_goes_back_on_the_board():
+    server = RedisServer().start()
+    try:
+        board = TileBoard(server.client(), "a" * 32, 48, 60)
+        board.post([(0, 0, 0), (1, 0, 0)])
+        assert board.take("w1", lease_s=0.2) == (0, 0, 0)
+        assert board.put_back_lost([(0, 0, 0), (1, 0, 0)]) == 0  # claimed, on the board
+        time.sleep(0.3)
+        assert board.put_back_lost([(0, 0, 0), (1, 0, 0)]) == 1  # the claim ran out
+        assert board.take("w2", 5) == (1, 0, 0) and board.take("w2", 5) == (0, 0, 0)
+        board.finish((0, 0, 0), "w2", b"level")
+        assert board.finished([(0, 0, 0), (1, 0, 0)]) == {(0, 0, 0)}
+        assert board.tiles_by_worker() == {"w2": 1}
+    finally:
+        server.close()
+
+
+def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
+    cloud = npy_bytes(scanned_ground(70_000))
+    settings = Settings(threads=1, warm_up=False, spool_dir=tmp_path / "local")
+    with TestClient(create_app(settings)) as local:
+        job = local.post("/v1/jobs", params=PARAMS, content=cloud).json()
+        done = wait_for_job(local, job["id"])
+        assert done["state"] == "finished", done
+        one_process = local.get(f"/v1/jobs/{job['id']}/result").content
+    assert done["result"]["tiles"]["tiles"] >= 8
+
+    server = RedisServer().start()
+    env = {**os.environ, "SURFR_REDIS_URL": server.url, "SURFR_SPOOL_DIR": str(tmp_path),
+           "SURFR_THREADS": "1", "SURFR_WARM_UP": "false", "SURFR_TILE_LEASE_S": str(LEASE_S)}
+    workers = [start_worker(env, tmp_path / f"worker-{i}.log") for i in range(2)]
+    redis = server.client()
+    try:
+        wait_until(lambda: Worker.count(connection=redis) == 2, 60, "two workers")
+        remote_settings = Settings(threads=1, warm_up=False, redis_url=server.url,
+                                   spool_dir=tmp_path)
+        with TestClient(create_app(remote_settings)) as remote:
+            job = remote.post("/v1/jobs", params=PARAMS, content=cloud)
+            assert job.status_code == 202, job.text
+            done = wait_for_job(remote, job.json()["id"])
+            logs = "".join(p.read_text() for p in tmp_path.glob("worker-*.log"))
+            assert done["state"] == "finished", (done, logs)
+            shared = done["progress"]["workers"]
+            assert len(shared) == 2 and min(shared.values()) >= 1, shared
+            assert sum(shared.values()) == done["progress"]["tiles_total"]
+            assert remote.get(f"/v1/jobs/{done['id']}/result").content == one_process
+
+            # the same job again; the worker that did not take it is killed mid-job
+            job_id = remote.post("/v1/jobs", params=PARAMS, content=cloud).json()["id"]
+            wait_until(lambda: (remote.get(f"/v1/jobs/{job_id}").json()["progress"]
+                                .get("tiles_done") or 0) >= 2, 60, "two tiles refined")
+            owner = Job.fetch(job_id, connection=redis).worker_name
+            helper = next(w for w in Worker.all(connection=redis) if w.name != owner)
+            os.kill(helper.pid, signal.SIGKILL)
+            done = wait_for_job(remote, job_id)
+            assert done["state"] == "finished", done
+            assert remote.get(f"/v1/jobs/{job_id}/result").content == one_process
+            logs = "".join(p.read_text() for p in tmp_path.glob("worker-*.log"))
+            assert "lost by its worker: back on the board" in logs  # it died holding a tile
+    finally:
+        for process in workers:
+            stop(process)
+        server.close()
