@@ -23,6 +23,36 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, SURFA
 
 log = logging.getLogger("surfr.cli")
 
+PROGRESS_DELAY_S = 2.0
+"""Seconds of work before the progress bar appears (short work shows none)."""
+
+
+class ProgressBar:
+    """The command's progress on a terminal (tqdm, on standard error): the stage, and the
+    tiles of a scene as they are refined; shown once the work has taken PROGRESS_DELAY_S,
+    never when quiet or not a terminal."""
+
+    def __init__(self, quiet: bool):
+        from tqdm import tqdm
+
+        self.started = time.monotonic()
+        self.bar = tqdm(total=None, unit="tile", delay=PROGRESS_DELAY_S, leave=False,
+                        disable=True if quiet else None, dynamic_ncols=True,
+                        bar_format="{desc} [{elapsed}]")
+
+    def stage(self, name: str) -> None:
+        self.bar.set_description_str(name, refresh=False)
+        if time.monotonic() - self.started >= PROGRESS_DELAY_S:
+            self.bar.refresh()
+
+    def tiles(self, done: int, total: int) -> None:
+        self.bar.bar_format = "{l_bar}{bar}| {n_fmt}/{total_fmt} tiles [{elapsed}<{remaining}]"
+        self.bar.total = total
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
+
 
 def _region(text: str) -> Region:
     """``--region``: parsed once into the engine's Region; argparse reports what is wrong."""
@@ -74,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="folder with encoder.onnx, decoder.onnx, model.json "
                           "(default: the graphs shipped with the package)")
     rec.add_argument("--verbose", action="store_true", help="log the time of each stage")
+    rec.add_argument("--quiet", action="store_true",
+                     help="no progress bar (it shows on a terminal once work takes over "
+                          f"{PROGRESS_DELAY_S:g} s)")
 
     info = commands.add_parser("info", help="print the model card")
     info.add_argument("--artifacts", type=Path, default=None)
@@ -98,16 +131,7 @@ def options_of(args: argparse.Namespace) -> tuple[PrepareOptions, MeshOptions, C
 
 
 def reconstruct(args: argparse.Namespace) -> None:
-    from surfr.model.engine import Engine
-    from surfr.scene.tiles import TiledEncoding
-    from surfr.io.formats import (
-        MESH_FORMATS,
-        READ_FORMATS,
-        format_from_name,
-        read_cloud_file,
-        write_mesh,
-    )
-    from surfr.pipeline import colour_mesh
+    from surfr.io.formats import MESH_FORMATS, READ_FORMATS, format_from_name
 
     in_format, out_format = format_from_name(args.input.name), format_from_name(args.output.name)
     if in_format not in READ_FORMATS:
@@ -116,28 +140,52 @@ def reconstruct(args: argparse.Namespace) -> None:
     if out_format not in MESH_FORMATS:
         raise InputError(f"{args.output} is not a mesh file name: use .glb, .ply, .obj or .stl")
 
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    progress = ProgressBar(args.quiet)
+    try:
+        with logging_redirect_tqdm():  # --verbose lines print above the bar, not through it
+            run_reconstruct(args, out_format, progress)
+    finally:
+        progress.close()
+
+
+def run_reconstruct(args: argparse.Namespace, out_format: str, progress: ProgressBar) -> None:
+    """read → load graphs → encode → mesh (tiles) → colour → write, each stage on the bar."""
+    from surfr.io.formats import read_cloud_file, write_mesh
+    from surfr.model.engine import Engine
+    from surfr.pipeline import colour_mesh
+    from surfr.scene.tiles import TiledEncoding
+
+    progress.stage("read")
     start = time.perf_counter()
     cloud = read_cloud_file(args.input)  # before the graphs load: a bad file fails at once
     points = cloud.points
     log.info("read %d points%s: %.3f s", len(points),
              "" if cloud.colors is None else " with colours", time.perf_counter() - start)
+    progress.stage("load graphs")
     start = time.perf_counter()
     prepare, meshing, cleanup = options_of(args)
     engine = Engine(artifacts=args.artifacts, threads=args.threads,
                     precision=args.precision, prepare=prepare)
     log.info("load graphs: %.3f s", time.perf_counter() - start)
+    progress.stage("encode")
     encoding = engine.encode(points)
     log.info("encode: %.3f s", encoding.timings["encode"])
     if isinstance(encoding, TiledEncoding):
         log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))
     else:
         log.info("tiles: none (one cube)")
+    progress.stage("mesh")
     mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
-                       ensemble=args.ensemble, meshing=meshing, cleanup=cleanup)
+                       ensemble=args.ensemble, meshing=meshing, cleanup=cleanup,
+                       progress=progress.tiles)
     if cloud.colors is not None:
+        progress.stage("colour")
         colour_mesh(mesh, points, cloud.colors, args.threads)
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)
+    progress.stage("write")
     start = time.perf_counter()
     out = write_mesh(mesh, out_format)
     args.output.write_bytes(out)

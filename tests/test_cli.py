@@ -146,3 +146,43 @@ def test_tampered_graph_exits_1(tmp_path, capsys, cloud):
                  "--artifacts", str(artifacts)]) == 1
     assert "sha256" in capsys.readouterr().err
     assert main(["info", "--artifacts", str(artifacts)]) == 1
+
+
+def run_in_terminal(args: list[str]) -> tuple[int, str]:
+    """``surfr`` with its standard streams on a pseudo-terminal; exit status and what it drew."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import termios
+
+    main_end, child_end = pty.openpty()
+    fcntl.ioctl(child_end, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # 100 wide
+    process = subprocess.Popen([sys.executable, "-m", "surfr.cli", *args], cwd=REPO,
+                               stdin=child_end, stdout=child_end, stderr=child_end)
+    os.close(child_end)
+    drawn = b""
+    while True:
+        try:
+            chunk = os.read(main_end, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        drawn += chunk
+    os.close(main_end)
+    return process.wait(), drawn.decode(errors="replace")
+
+
+def test_a_terminal_sees_the_stages_and_tiles_and_quiet_sees_nothing(tmp_path):
+    from test_tiles import scanned_ground
+
+    source = tmp_path / "ground.npy"
+    np.save(source, scanned_ground(70_000))
+    command = ["reconstruct", str(source), "-o", str(tmp_path / "ground.ply"),
+               "--resolution", "48", "--threads", "2"]
+    status, drawn = run_in_terminal(command)
+    assert status == 0, drawn
+    assert "mesh:" in drawn and "tile" in drawn and "/16 " in drawn, drawn  # tiles done / all
+    status, drawn = run_in_terminal(command + ["--quiet"])
+    assert status == 0 and drawn.strip() == "", drawn

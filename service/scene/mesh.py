@@ -157,7 +157,9 @@ def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
     one whose surface runs into its core (its ring there holds both signs) and whose span has
     points. ``refine_round`` refines one round (default: one tile after the other, here)."""
     cores = fields.tiled.plan.core_voxels(resolution)
-    bar = tqdm(total=len(tiles), desc="tiles", unit="tile", disable=None, leave=False)
+    # a bar of its own on a terminal, unless the caller shows progress itself
+    bar = tqdm(total=len(tiles), desc="tiles", unit="tile", leave=False,
+               disable=True if progress is not None else None)
     levels: dict[TileIndex, TileLevel] = {}
 
     def refine_here(round_tiles: list[TileIndex]) -> dict[TileIndex, TileLevel]:
