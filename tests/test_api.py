@@ -268,7 +268,7 @@ BAD_UPLOADS = {
                                                              content=b"v 0 0 0\n")),
     "no format": (415, "unsupported_format", dict(content=ply_bytes(CLOUD))),
     "unknown file name": (415, "unsupported_format", dict(files={"file": ("c.docx", b"1 2 3")})),
-    "survey file name": (415, "unsupported_format", dict(files={"file": ("s.laz", b"LASF")})),
+    "broken survey file": (400, "malformed_file", dict(files={"file": ("s.laz", b"LASF")})),
     "NaN": (422, "invalid_input", dict(params={"format": "npy"}, content=npy_bytes(
         np.vstack([CLOUD[:100], [[np.nan, 0.0, 0.0]]])))),
     "inf": (422, "invalid_input", dict(params={"format": "xyz"}, content=xyz_bytes(

@@ -137,3 +137,32 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
         for process in workers:
             stop(process)
         server.close()
+
+
+def test_redis_killed_mid_job_fails_cleanly_and_serves_no_half_result(tmp_path):
+    server = RedisServer().start()
+    env = {**os.environ, "SURFR_REDIS_URL": server.url, "SURFR_SPOOL_DIR": str(tmp_path),
+           "SURFR_THREADS": "1", "SURFR_WARM_UP": "false"}
+    worker = start_worker(env, tmp_path / "worker.log")
+    try:
+        wait_until(lambda: Worker.count(connection=server.client()) == 1, 60, "the worker")
+        settings = Settings(threads=1, warm_up=False, redis_url=server.url, spool_dir=tmp_path,
+                            redis_timeout_s=0.5)
+        with TestClient(create_app(settings)) as client:
+            job_id = client.post("/v1/jobs", params=PARAMS,
+                                 content=npy_bytes(scanned_ground(70_000))).json()["id"]
+            wait_until(lambda: (client.get(f"/v1/jobs/{job_id}").json()["progress"]
+                                .get("tiles_done") or 0) >= 1, 60, "a tile refined")
+            server._process.kill()  # Redis dies mid-job, its memory with it
+            server._process.wait()
+            down = client.get(f"/v1/jobs/{job_id}")
+            assert down.status_code == 503 and down.headers.get("retry-after"), down.text
+            server.start()  # back, empty
+            gone = client.get(f"/v1/jobs/{job_id}")
+            assert gone.status_code == 404 and gone.json()["error"] == "unknown_job"
+            assert client.get(f"/v1/jobs/{job_id}/result").status_code == 404
+            time.sleep(2.0)  # the worker has met the dead connection by now
+            assert not list(tmp_path.glob(f"{job_id}/result.*"))  # no half result anywhere
+    finally:
+        stop(worker)
+        server.close()

@@ -30,6 +30,7 @@ from surfr.io.formats import write_mesh
 from surfr.memory import release_memory
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
+from surfr.pipeline import colour_mesh
 from surfr.scene.mesh import RefineRound
 from surfr.scene.plan import tile_resolution
 from surfr.scene.tiles import TiledEncoding
@@ -126,7 +127,7 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     result. With ``sharing``, a scene's tiles are refined by every worker on the queue. Raises
     what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
     region = parse_region(spec.region)
-    points = spool.cloud(spec.job_id)
+    points, colours = spool.cloud(spec.job_id), spool.colours(spec.job_id)
     report(JobProgress(stage="encoding"))
     encoding = None
     if cache is not None:
@@ -156,6 +157,8 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
             board.close()  # helpers stop; the levels stay until they expire (a retry reuses them)
     if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
         cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
+    if colours is not None:
+        colour_mesh(mesh, points, colours, engine.workers)
     report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total,
                        workers=clock.workers))
     data = write_mesh(mesh, spec.fmt)

@@ -20,11 +20,13 @@ from surfr.model.encoding import Encoding
 from surfr.model.far_field import in_model_cube, model_cube_bounds
 from surfr.scene.tiles import TiledEncoding
 from surfr.core.features import bounds
+from surfr.io.cloud import Cloud
 from surfr.io.formats import MESH_MEDIA_TYPES, write_mesh
 from surfr.mesh.grid import MAX_RESOLUTION, MIN_RESOLUTION
 from surfr.model.engine import Engine
 from surfr.model.ensemble import MAX_ENSEMBLE
 from surfr.options import DEFAULT_CLEANUP, CleanupOptions, MeshOptions
+from surfr.pipeline import colour_mesh
 from surfr.mesh.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
@@ -184,11 +186,13 @@ def mesh_cost(resolution: int, ensemble: int) -> int:
 async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encoding: Encoding,
                         cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
                         meshing: MeshOptions, cache: EncodingCache | None = None,
-                        ensemble: int = 1, raw: bool = False) -> Response:
+                        ensemble: int = 1, raw: bool = False,
+                        colours: Cloud | None = None) -> Response:
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
     ``Server-Timing`` header (milliseconds), the decoder queries that ran to
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
-    values (and levels built) are stored in ``cache`` beside the encoding."""
+    values (and levels built) are stored in ``cache`` beside the encoding. ``colours``: the
+    uploaded cloud, whose colours (when it has them) colour the mesh's vertices."""
 
     cleanup = cleanup_options(raw)
 
@@ -197,6 +201,8 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         # values decoded for a region would change later meshes that the same ETag names.
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
                              meshing=meshing, cleanup=cleanup, use_cache=region is None)
+        if colours is not None and colours.colors is not None:
+            colour_mesh(result, colours.points, colours.colors, engine.workers)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start

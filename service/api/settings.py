@@ -130,8 +130,12 @@ class Settings(BaseSettings):
         5_000_000, ge=16, description="Most points in a cloud sent to POST /v1/jobs (413 "
         "above).")
     max_job_bytes: int = Field(
-        256 * 2**20, ge=1, description="Largest POST /v1/jobs body, in bytes (413 above); "
-        "bodies also count against SURFR_MAX_BODY_BYTES_IN_FLIGHT while they arrive.")
+        4 * 2**30, ge=1, description="Largest POST /v1/jobs body, in bytes (413 above). A raw "
+        "body is streamed to the spool as it arrives (never held in memory); a multipart form "
+        "is held, and counts against SURFR_MAX_BODY_BYTES_IN_FLIGHT.")
+    job_body_timeout_s: float = Field(
+        3600.0, gt=0, description="Seconds a client has to send a POST /v1/jobs body (408 "
+        "after).")
     job_timeout_s: int = Field(
         3600, ge=1, description="Seconds a job may run before it is stopped and failed.")
     tile_lease_s: float = Field(

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+from pathlib import Path
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Annotated
@@ -26,19 +27,22 @@ from surfr.api.errors import (BodyTimeout, ClientClosedRequest, MalformedFile,
                                 PayloadTooLarge, Saturated, UnsupportedFormat)
 from surfr.api.multipart import form_file
 from surfr.api.settings import Settings
+from surfr.api.spool import Spool
 from surfr.prepare.checks import check_points
 from surfr.errors import InputError
-from surfr.io.formats import (CLOUD_FORMATS, MAX_HEADER_BYTES, SURVEY_FORMATS, TooManyPoints,
-                             declared_point_count, format_from_name, read_cloud)
+from surfr.io.cloud import Cloud
+from surfr.io.formats import (MAX_HEADER_BYTES, READ_FORMATS, SURVEY_FORMATS, TooManyPoints,
+                             declared_point_count, format_from_name, read_cloud,
+                             read_cloud_with_colours)
 from surfr.io.json_points import MalformedJson, TooManyRows, read_points_json
 
 UPLOAD_FIELD = "file"
 """Name of the multipart field that carries the cloud."""
 
 CloudFormat = Annotated[str | None, Query(
-    description=f"Format of the cloud: {', '.join(CLOUD_FORMATS)} (415 for any other); needed "
+    description=f"Format of the cloud: {', '.join(READ_FORMATS)} (415 for any other); needed "
                 "for a raw body, optional for a multipart upload whose file name says it.",
-    json_schema_extra={"enum": list(CLOUD_FORMATS)})]
+    json_schema_extra={"enum": list(READ_FORMATS)})]
 
 NPY_MEDIA_TYPES = ("application/octet-stream", "application/x-npy")
 
@@ -132,33 +136,29 @@ async def received_body(request: Request, settings: Settings, budget: BodyBudget
 def _cloud_format(stated: str | None, filename: str) -> str:
     if stated:
         fmt = stated.lower().lstrip(".")
-        if fmt not in CLOUD_FORMATS:
+        if fmt not in READ_FORMATS:
             raise UnsupportedFormat(f"unknown cloud format {stated!r}; use one of "
-                                    f"{', '.join(CLOUD_FORMATS)}")
+                                    f"{', '.join(READ_FORMATS)}")
         return fmt
     if filename:
         try:
             fmt = format_from_name(filename)
         except InputError as error:
             raise UnsupportedFormat(str(error)) from None
-        if fmt in SURVEY_FORMATS:
-            raise UnsupportedFormat(f"{filename!r}: LAS and LAZ are read by the command line "
-                                    "and the library, not uploaded yet; upload one of "
-                                    f"{', '.join(CLOUD_FORMATS)}")
-        if fmt not in CLOUD_FORMATS:
+        if fmt not in READ_FORMATS:
             raise UnsupportedFormat(f"{filename!r} is a mesh file; upload a point cloud: "
-                                    f"{', '.join(CLOUD_FORMATS)}")
+                                    f"{', '.join(READ_FORMATS)}")
         return fmt
     raise UnsupportedFormat("say which format the body is in: ?format= one of "
-                            f"{', '.join(CLOUD_FORMATS)}, or upload a multipart form whose "
+                            f"{', '.join(READ_FORMATS)}, or upload a multipart form whose "
                             f"{UPLOAD_FIELD!r} field has a file name with that extension")
 
 
 def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
                 max_points: int, points_setting: str = "SURFR_MAX_POINTS"
-                ) -> tuple[np.ndarray, str]:
-    """The cloud [P, 3] of an upload's body (the file itself, or a multipart form carrying it)
-    and its id; runs in a worker thread.
+                ) -> tuple[Cloud, str]:
+    """The cloud of an upload's body (the file itself, or a multipart form carrying it): its
+    points [P, 3] and, when the file has them, colours; runs in a worker thread.
 
     400 when it cannot be parsed, 413 over the point limit, 415 for an unknown format, 422 (the
     engine's check, made here before any job slot is taken) when the model cannot use it:
@@ -170,39 +170,114 @@ def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
     fmt = _cloud_format(stated_format, filename)
     if not data:
         raise MalformedFile("the upload is empty")
+    return checked_cloud(lambda: read_cloud_with_colours(data, fmt, max_points), fmt,
+                         points_setting)
+
+
+def checked_cloud(read, fmt: str, points_setting: str) -> tuple[Cloud, str]:
+    """``read()``'s cloud, its errors as the API's (400, 413), checked for the model (422)."""
     try:
-        points = read_cloud(data, fmt, max_points)
+        cloud = read()
     except TooManyPoints as error:
         raise PayloadTooLarge(f"{error} ({points_setting})") from None
     except InputError as error:
         raise MalformedFile(f"could not read the {fmt} file: {error}") from None
-    check_points(points)
-    return points, content_id(points)
+    check_points(cloud.points)
+    return cloud, content_id(cloud.points, cloud.colors)
+
+
+def upload_limits(settings: Settings, for_job: bool) -> tuple[int, str, int, str]:
+    """The point limit, its setting, the byte limit and its setting of an upload or a job."""
+    if for_job:
+        return (settings.max_job_points, "SURFR_MAX_JOB_POINTS", settings.max_job_bytes,
+                "SURFR_MAX_JOB_BYTES")
+    return (settings.max_points, "SURFR_MAX_POINTS", settings.max_upload_bytes,
+            "SURFR_MAX_UPLOAD_BYTES")
 
 
 async def read_cloud_upload(request: Request, settings: Settings, budget: BodyBudget,
                             stated_format: str | None, for_job: bool = False
-                            ) -> tuple[np.ndarray, str]:
-    """The uploaded cloud [P, 3] in its own coordinates, and its id (see :func:`parse_cloud`
-    for the errors; 415 for an unknown format). ``for_job``: the limits of POST /v1/jobs
-    (SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES) instead of an upload's."""
-    if for_job:
-        points, setting = settings.max_job_points, "SURFR_MAX_JOB_POINTS"
-        max_bytes, bytes_setting = settings.max_job_bytes, "SURFR_MAX_JOB_BYTES"
-    else:
-        points, setting = settings.max_points, "SURFR_MAX_POINTS"
-        max_bytes, bytes_setting = settings.max_upload_bytes, "SURFR_MAX_UPLOAD_BYTES"
+                            ) -> tuple[Cloud, str]:
+    """The uploaded cloud (points [P, 3] in its own coordinates, colours when it has them) and
+    its id (see :func:`parse_cloud` for the errors; 415 for an unknown format). ``for_job``:
+    the limits of POST /v1/jobs (SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES) instead of an
+    upload's."""
+    points, setting, max_bytes, bytes_setting = upload_limits(settings, for_job)
     async with received_body(request, settings, budget, points, setting, max_bytes,
                              bytes_setting) as body:
         return await run_in_threadpool(parse_cloud, body, request.headers.get("content-type", ""),
                                        stated_format, points, setting)
 
 
-def content_id(points: np.ndarray) -> str:
-    """The cloud's id: sha256 of its parsed coordinates (float64, little-endian, row-major),
-    so the same cloud gets the same id whatever file it came in and however often it comes."""
-    canonical = np.ascontiguousarray(points, dtype="<f8")
-    return hashlib.sha256(canonical.tobytes()).hexdigest()
+async def spool_cloud_upload(request: Request, settings: Settings, spool: Spool, job_id: str,
+                             stated_format: str | None) -> tuple[Cloud, str]:
+    """A job's raw body streamed into its spool entry (SURFR_MAX_JOB_BYTES, the spool's quota,
+    SURFR_JOB_BODY_TIMEOUT_S), then read from there: LAS and LAZ in chunks, never whole in
+    memory. The cloud and its id; on any error the entry is removed (the errors of
+    :func:`parse_cloud`, 408 past the deadline, 503 when the spool has no room now)."""
+    fmt = _cloud_format(stated_format, "")
+    _, points_setting, max_bytes, bytes_setting = upload_limits(settings, for_job=True)
+    declared = request.headers.get("content-length", "")
+    try:
+        async with asyncio.timeout(settings.job_body_timeout_s):
+            path = await spool.receive(job_id, fmt, _header_checked(request.stream(),
+                                                                     settings.max_job_points,
+                                                                     points_setting),
+                                       int(declared) if declared.isdigit() else None,
+                                       max_bytes, bytes_setting)
+    except TimeoutError:
+        spool.remove(job_id)
+        raise BodyTimeout(f"the body did not arrive within {settings.job_body_timeout_s:g} s "
+                          "(SURFR_JOB_BODY_TIMEOUT_S)") from None
+    except ClientDisconnect:
+        spool.remove(job_id)
+        raise ClientClosedRequest("the client disconnected while sending its body") from None
+
+    def read() -> tuple[Cloud, str]:
+        if path.stat().st_size == 0:
+            raise MalformedFile("the upload is empty")
+        return checked_cloud(lambda: read_cloud_path(path, fmt, settings.max_job_points), fmt,
+                             points_setting)
+    try:
+        return await run_in_threadpool(read)
+    except BaseException:
+        spool.remove(job_id)
+        raise
+
+
+async def _header_checked(chunks: AsyncIterator[bytes], limit: int, setting: str
+                          ) -> AsyncIterator[bytes]:
+    """The chunks, refused (413) as soon as the file's header declares more than ``limit``
+    points (PLY, NPY, LAS/LAZ)."""
+    prefix, checked = bytearray(), False
+    async for chunk in chunks:
+        if not checked:
+            prefix += chunk[:MAX_HEADER_BYTES]
+            _refuse_declared_excess(prefix, False, limit, setting)
+            checked = len(prefix) >= MAX_HEADER_BYTES
+        yield chunk
+
+
+def read_cloud_path(path: Path, fmt: str, max_points: int) -> Cloud:
+    """The cloud in the file at ``path`` in format ``fmt`` (whatever its name)."""
+    if fmt in SURVEY_FORMATS:
+        from surfr.io.las import read_las
+
+        return read_las(path, max_points, colours=True)
+    return read_cloud_with_colours(path.read_bytes(), fmt, max_points)
+
+
+def content_id(points: np.ndarray, colors: np.ndarray | None = None) -> str:
+    """The cloud's id: sha256 of its parsed coordinates (float64, little-endian, row-major)
+    and, when it has them, of its colours as 16-bit values, so the same cloud gets the same id
+    whatever file it came in and however often it comes (a coloured cloud's mesh differs from
+    the same points' without colours, so it has another id)."""
+    digest = hashlib.sha256(memoryview(np.ascontiguousarray(points, dtype="<f8")).cast("B"))
+    if colors is not None:
+        stored = np.round(np.clip(colors, 0.0, 1.0) * 65535).astype("<u2")
+        digest.update(b"colours")
+        digest.update(memoryview(np.ascontiguousarray(stored)).cast("B"))
+    return digest.hexdigest()
 
 
 def _parse_queries(body: bytearray, content_type: str, max_queries: int) -> np.ndarray:

@@ -127,9 +127,11 @@ def _read(data: bytes | bytearray, fmt: str, max_points: int | None, colours: bo
 
 
 def declared_point_count(prefix: bytes) -> int | None:
-    """The point count a PLY or NPY header at the start of ``prefix`` declares, or None (another
-    format, or a header not complete or not valid: the full parse reports that)."""
+    """The point count a PLY, NPY or LAS/LAZ header at the start of ``prefix`` declares, or
+    None (another format, or a header not complete or not valid: the full parse reports that)."""
     try:
+        if prefix.startswith(b"LASF"):
+            return _las_declared_count(prefix)
         if prefix.startswith(b"ply"):
             return _ply_header(prefix).vertex.count
         if prefix.startswith(NPY_MAGIC):
@@ -138,6 +140,18 @@ def declared_point_count(prefix: bytes) -> int | None:
     except InputError:
         return None
     return None
+
+
+def _las_declared_count(prefix: bytes) -> int | None:
+    """A LAS header's point count: the legacy 32-bit field (offset 107), or from LAS 1.4 the
+    64-bit one (offset 247) when the legacy field is 0."""
+    if len(prefix) < 111:
+        return None
+    legacy = int.from_bytes(prefix[107:111], "little")
+    version = (prefix[24], prefix[25])
+    if legacy == 0 and version >= (1, 4) and len(prefix) >= 255:
+        return int.from_bytes(prefix[247:255], "little")
+    return legacy
 
 
 # --- PLY ------------------------------------------------------------------------------------

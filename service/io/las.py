@@ -4,7 +4,8 @@ Points are read in chunks of :data:`LAS_CHUNK_POINTS` (``laspy.open(...).chunk_i
 one float64 array sized from the header, so a survey of millions of points is never held twice
 (its records and its points); x, y, z come scaled and offset as LAS stores them, so UTM
 coordinates keep their millimetres. Colours are read when the point format has them (formats
-2, 3, 5, 7, 8, 10): 16-bit, or 8-bit stored in the 16-bit fields (``surfr.colour.unit_colours``).
+2, 3, 5, 7, 8, 10): 16-bit, or 8-bit stored in the 16-bit fields (``surfr.colour.unit_colours``);
+fields that are all zero (never filled) count as no colours.
 
 A header is checked against the file before anything is allocated: a LAS (uncompressed) file
 must hold exactly the records its header declares, and a LAZ stream that ends before them is
@@ -88,6 +89,8 @@ def _read_points(reader, size: int, max_points: int | None, colours: bool) -> Cl
     if filled != count:
         raise InputError(f"the {kind} file is truncated: its header declares {count} points, "
                          f"{filled} were read")
+    if stored is not None and not stored.any():
+        stored = None  # a point format with RGB fields that nobody filled: no colours
     log.debug("read %d %s points%s", count, kind, " with colours" if stored is not None else "")
     return Cloud(points, None if stored is None else unit_colours(stored, 65535))
 

@@ -24,7 +24,7 @@ from surfr.api.mesh_endpoints import (MESH_CACHE_CONTROL, Ensemble, MeshFormat, 
 from surfr.api.routers.clouds import (CLOUD_BODY, BudgetDep, MeshOptionsDep, OwnerDep,
                                       OwnershipDep, SettingsDep)
 from surfr.api.schemas import JobInfo, error_responses
-from surfr.api.uploads import CloudFormat, read_cloud_upload
+from surfr.api.uploads import CloudFormat, read_cloud_upload, spool_cloud_upload
 from surfr.io.formats import MESH_MEDIA_TYPES
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -60,16 +60,27 @@ async def submit_job(request: Request, settings: SettingsDep, budget: BudgetDep,
                      input_format: CloudFormat = None, ensemble: Ensemble = 1, raw: Raw = False,
                      surface: Surface = "auto") -> JSONResponse:
     """Submit a reconstruction: the body and parameters of ``POST /v1/reconstruct`` (limits:
-    SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES). 202 with the job and its ``Location``."""
+    SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES); LAS and LAZ surveys too. A raw body is
+    streamed to the job spool as it arrives (SURFR_SPOOL_BYTES). 202 with the job and its
+    ``Location``; the mesh's vertices are coloured when the cloud has colours."""
     fmt = mesh_format(format)
     parse_region(region)  # a region that is not a box: 422 now, not a failed job
-    points, cloud_id = await read_cloud_upload(request, settings, budget, input_format,
-                                               for_job=True)
-    spec = JobSpec(job_id=uuid.uuid4().hex, cloud_id=cloud_id, points=len(points),
+    job_id = uuid.uuid4().hex
+    if request.headers.get("content-type", "").startswith("multipart/form-data"):
+        cloud, cloud_id = await read_cloud_upload(request, settings, budget, input_format,
+                                                  for_job=True)
+    else:  # streamed to the spool as it arrives
+        cloud, cloud_id = await spool_cloud_upload(request, settings, queue.spool, job_id,
+                                                   input_format)
+    spec = JobSpec(job_id=job_id, cloud_id=cloud_id, points=len(cloud.points),
                    resolution=resolution, fmt=fmt, region=region, ensemble=ensemble, raw=raw,
                    surface=surface, meshing=meshing.replace(surface=surface), owner=owner,
                    created_at=time.time())
-    await run_in_threadpool(queue.spool.put_cloud, spec.job_id, points)
+    try:
+        await run_in_threadpool(queue.spool.put_cloud, spec.job_id, cloud.points, cloud.colors)
+    except BaseException:
+        await run_in_threadpool(queue.spool.remove, spec.job_id)
+        raise
     try:
         info = await run_in_threadpool(queue.submit, spec)
     except BaseException:

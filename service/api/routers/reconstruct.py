@@ -28,17 +28,18 @@ async def reconstruct(request: Request, settings: SettingsDep, engine: EngineDep
                       region: Region = None, input_format: CloudFormat = None,
                       ensemble: Ensemble = 1, raw: Raw = False,
                       surface: Surface = "auto") -> Response:
-    """One shot: upload a cloud and get its mesh. The encoding is cached as an upload's would
-    be (its id is in the ``X-Cloud-Id`` header), so later re-meshes skip the encoder. 422
-    ``no_surface`` when the cloud has no surface to mesh."""
+    """One shot: upload a cloud and get its mesh, its vertices coloured from the points' colours
+    when the file has them (PLY red/green/blue, LAS/LAZ RGB, text columns r,g,b). The encoding
+    is cached as an upload's would be (its id is in the ``X-Cloud-Id`` header), so later
+    re-meshes skip the encoder. 422 ``no_surface`` when the cloud has no surface to mesh."""
     fmt = mesh_format(format)
     box = parse_region(region)
     meshing = meshing.replace(surface=surface)
-    points, cloud_id = await read_cloud_upload(request, settings, budget, input_format)
-    encoding, _, _ = await encoding_for(cloud_id, points, cache, flights, jobs, engine, metrics,
+    cloud, cloud_id = await read_cloud_upload(request, settings, budget, input_format)
+    encoding, _, _ = await encoding_for(cloud_id, cloud.points, cache, flights, jobs, engine, metrics,
                                         settings.encode_lock_s, "reconstruct",
                                         settings.encode_claim_lease_s)
     if owner is not None:
         await run_in_threadpool(ownership.claim, cloud_id, owner)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               meshing, cache=cache, ensemble=ensemble, raw=raw)
+                               meshing, cache=cache, ensemble=ensemble, raw=raw, colours=cloud)
