@@ -294,6 +294,46 @@ def test_a_scene_is_shown_z_up_and_the_link_keeps_the_choice(scene_service, brow
     assert severe_console_entries(browser) == []
 
 
+def test_a_coloured_survey_runs_as_a_job_with_progress_and_its_link_reopens(scene_service,
+                                                                           browser, tmp_path):
+    """A LAZ with RGB dropped on the page goes to POST /v1/jobs: the page shows the job's stages
+    and tiles, then the mesh in the scan's colours; the link names the job, and opening it in
+    a fresh page draws the same mesh."""
+    import numpy as np
+
+    from test_survey_io import las_bytes
+    from test_tiles import scanned_ground
+
+    ground = scanned_ground(70_000) + [512000.0, 4210000.0, 80.0]  # UTM-sized coordinates
+    colours = np.zeros((len(ground), 3), dtype=np.uint16)
+    colours[:, 1] = 40000  # green
+    survey = tmp_path / "yard.laz"
+    survey.write_bytes(las_bytes(ground, colours, compress=True))
+    browser.get(f"{scene_service.url}/?resolution=48")
+    browser.find_element(By.ID, "file-input").send_keys(str(survey))
+    seen = set()
+
+    def done(d):
+        data = viewer(d)
+        if data.get("state") == "error":
+            raise AssertionError(d.find_element(By.ID, "error").text)
+        seen.add(d.find_element(By.ID, "job-progress").text)
+        return data if data.get("state") == "mesh" else False
+
+    data = WebDriverWait(browser, WAIT_S).until(done)
+    assert data["job"] and data["jobState"] == "finished" and data["coloured"] == "true"
+    assert "meshing" in data["jobStages"].split(",")
+    assert any("tiles" in text for text in seen), seen  # tiles done / total while it ran
+    assert f"job={data['job']}" in browser.current_url
+    faces = int(data["faces"])
+    assert faces > 1000
+    screenshot(browser, "survey-job")
+    browser.get(browser.current_url)  # leave, and come back with the link
+    again = WebDriverWait(browser, WAIT_S).until(done)
+    assert again["job"] == data["job"] and int(again["faces"]) == faces
+    assert severe_console_entries(browser) == []
+
+
 REFUSED_UPLOADS = {
     "txt": ("notes.txt", lambda: b"not a point cloud\n", 415),
     "too-few-points": ("five.ply", lambda: ply_bytes(sphere_cloud(5), ascii=True), 422),

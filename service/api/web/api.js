@@ -66,10 +66,10 @@ export async function call(path, { method = "GET", headers = {}, body, signal } 
   }
 }
 
-function uploadOnce(file, onProgress) {
+function uploadOnce(file, onProgress, path = "v1/clouds", raw = false) {
   return new Promise((resolve, reject) => {
     const request = new XMLHttpRequest();
-    request.open("POST", "v1/clouds");
+    request.open("POST", path);
     for (const [name, value] of Object.entries(withKey())) request.setRequestHeader(name, value);
     request.upload.onprogress = (event) => {
       if (event.lengthComputable) onProgress(event.loaded / event.total);
@@ -78,6 +78,11 @@ function uploadOnce(file, onProgress) {
     request.onload = () => resolve(request);
     request.onerror = () => reject(new ApiError(0, "network_error",
       "the service did not answer (is it running, and is the body within its upload limit?)"));
+    if (raw) {
+      request.setRequestHeader("Content-Type", "application/octet-stream");
+      request.send(file);  // streamed to the job spool as it arrives
+      return;
+    }
     const form = new FormData();
     form.append("file", file, file.name);
     request.send(form);
@@ -86,8 +91,24 @@ function uploadOnce(file, onProgress) {
 
 /** POST /v1/clouds with upload progress (0..1); resolves to {id, points, outliers, bounds, encode_ms, cached, …}. */
 export async function uploadCloud(file, onProgress) {
+  return await sendFile(file, onProgress, "v1/clouds", false);
+}
+
+/** The file's cloud format from its name ("survey.LAZ" → "laz"). */
+export function cloudFormat(name) {
+  return (/\.([a-z0-9]+)$/i.exec(name) || ["", ""])[1].toLowerCase();
+}
+
+/** POST /v1/jobs with the file as the raw body (upload progress 0..1); resolves to the job. */
+export async function submitJob(file, { resolution, format = "glb" }, onProgress) {
+  const query = new URLSearchParams({ resolution: String(resolution), format,
+    input_format: cloudFormat(file.name) });
+  return await sendFile(file, onProgress, `v1/jobs?${query}`, true);
+}
+
+async function sendFile(file, onProgress, path, raw) {
   for (;;) {
-    const request = await uploadOnce(file, onProgress);
+    const request = await uploadOnce(file, onProgress, path, raw);
     if (request.status === 401 && await askForKey()) continue;
     if (request.status < 200 || request.status >= 300) {
       throw errorFrom(request.status, request.statusText, request.responseText);
@@ -113,4 +134,13 @@ export function parseServerTiming(header) {
     const duration = params.map((p) => p.trim()).find((p) => p.startsWith("dur="));
     return [name.trim(), duration ? Number(duration.slice(4)) : NaN];
   }).filter(([name]) => name);
+}
+
+/** GET /v1/jobs/{id}: {id, state, progress: {stage, tiles_done, tiles_total, eta_s}, error, …}. */
+export async function jobInfo(jobId) {
+  return await (await call(`v1/jobs/${encodeURIComponent(jobId)}`)).json();
+}
+
+export function jobResultPath(jobId) {
+  return `v1/jobs/${encodeURIComponent(jobId)}/result`;
 }

@@ -3,12 +3,14 @@
 // API key on a 401.
 //
 // Deep link: /?cloud=<id>&resolution=<n>[&ensemble=2|4][&region=xmin,ymin,zmin,xmax,ymax,zmax]
-// opens a cloud the service already holds. #viewer carries data-state
-// (empty|uploading|meshing|mesh|error), data-faces, data-vertices, data-resolution,
-// data-ensemble and data-mesh-requests for scripts and tests.
+// opens a cloud the service already holds; /?job=<id> follows a job (POST /v1/jobs: surveys
+// and scenes, with progress) to its mesh, so a page can be left and come back to. #viewer
+// carries data-state (empty|uploading|meshing|mesh|error), data-faces, data-vertices,
+// data-resolution, data-ensemble, data-mesh-requests, data-coloured and, for a job, data-job,
+// data-job-state and data-job-stages (every stage seen) for scripts and tests.
 
-import { ApiError, call, forgetKey, meshPath, onKeyNeeded, parseServerTiming, storedKey,
-  storeKey, uploadCloud } from "./api.js";
+import { ApiError, call, cloudFormat, forgetKey, jobInfo, jobResultPath, meshPath, onKeyNeeded,
+  parseServerTiming, storedKey, storeKey, submitJob, uploadCloud } from "./api.js";
 import { boundsOf, readCloud } from "./clouds.js";
 import { Viewer } from "./viewer.js";
 
@@ -22,7 +24,10 @@ const slider = $("#resolution");
 const ensembleSelect = $("#ensemble");
 const upSelect = $("#up-axis");
 const regionInputs = ["min", "max"].flatMap((end) => AXES.map((axis) => $(`#region-${axis}${end}`)));
-const state = { cloudId: null, bounds: null, encodeMs: 0, meshAbort: null, meshRequests: 0 };
+const state = { cloudId: null, bounds: null, encodeMs: 0, meshAbort: null, meshRequests: 0,
+  jobId: null };
+const JOB_POLL_MS = 500;
+const SURVEY_FORMATS = ["las", "laz"];  // always sent as jobs
 
 function setState(name) {
   viewerElement.dataset.state = name;
@@ -73,7 +78,9 @@ function enableControls(enabled) {
 /** Forget the shown cloud (a new upload starts): controls off until the API accepts it. */
 function clearCloud() {
   state.meshAbort?.abort();
-  state.cloudId = state.bounds = null;
+  state.cloudId = state.bounds = state.jobId = null;
+  $("#job-progress").hidden = true;
+  for (const key of ["job", "jobState", "jobStages"]) delete viewerElement.dataset[key];
   state.encodeMs = 0;
   enableControls(false);
   $("#cloud-info").hidden = $("#mesh-stats").hidden = true;
@@ -168,7 +175,7 @@ async function remesh() {
       : "cache: hit (encoding reused)";
     $("#mesh-stats").hidden = false;
     Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices, resolution,
-      ensemble });
+      ensemble, coloured: drawn.coloured });
     setState("mesh");
     setStatus(`Mesh at ${resolution}${totalMs === null ? "" : ` in ${Math.round(totalMs)} ms`}.`);
     updateLink();
@@ -180,9 +187,89 @@ async function remesh() {
   }
 }
 
+/** "job running · meshing · 12/40 tiles · about 30 s left" and the bar, from GET /v1/jobs/{id}. */
+function showJobProgress(info) {
+  const progress = info.progress || {};
+  const parts = [`job ${info.state}`, progress.stage];
+  if (progress.tiles_total) parts.push(`${progress.tiles_done}/${progress.tiles_total} tiles`);
+  if (info.state === "running" && progress.eta_s != null) {
+    parts.push(`about ${Math.round(progress.eta_s)} s left`);
+  }
+  if (progress.workers) parts.push(`${Object.keys(progress.workers).length} worker(s)`);
+  $("#job-progress").textContent = parts.filter(Boolean).join(" · ");
+  $("#job-progress").hidden = false;
+  const bar = $("#upload-progress");
+  bar.hidden = false;
+  if (progress.tiles_total) bar.value = progress.tiles_done / progress.tiles_total;
+  else bar.removeAttribute("value");
+  const stages = new Set((viewerElement.dataset.jobStages || "").split(",").filter(Boolean));
+  stages.add(progress.stage || info.state);
+  Object.assign(viewerElement.dataset, { jobState: info.state, jobStages: [...stages].join(",") });
+}
+
+/** Poll the job until it ends, then draw its mesh; the link names the job meanwhile. */
+async function followJob(jobId) {
+  state.jobId = jobId;
+  viewerElement.dataset.job = jobId;
+  history.replaceState(null, "", `?${new URLSearchParams({ job: jobId })}`);
+  setState("meshing");
+  setStatus("The job is running; this page can be closed and the link opened later.");
+  let info;
+  for (;;) {
+    info = await jobInfo(jobId);
+    if (state.jobId !== jobId) return;  // another file was opened meanwhile
+    showJobProgress(info);
+    if (info.state === "finished") break;
+    if (info.state === "failed" || info.state === "cancelled") {
+      throw new ApiError(info.error?.status || 0, info.error?.error || info.state,
+        info.error?.message || `the job was ${info.state}`);
+    }
+    await new Promise((resolve) => { setTimeout(resolve, JOB_POLL_MS); });
+  }
+  const response = await call(jobResultPath(jobId));
+  const drawn = await viewer.showMesh(await response.arrayBuffer());
+  if (state.jobId !== jobId) return;
+  state.info = { bounds: drawn.bounds, tiles: info.result?.tiles };
+  viewer.setUp(upAxis(state.info), drawn.bounds);  // nothing was shown before: frame the mesh
+  $("#upload-progress").hidden = true;
+  $("#mesh-faces").textContent = drawn.faces.toLocaleString("en");
+  $("#mesh-vertices").textContent = drawn.vertices.toLocaleString("en");
+  $("#mesh-cache").textContent = drawn.coloured ? "coloured from the scan" : "from the job";
+  $("#mesh-stats").hidden = false;
+  Object.assign(viewerElement.dataset, { faces: drawn.faces, vertices: drawn.vertices,
+    coloured: drawn.coloured });
+  document.querySelector('#downloads button[data-format="glb"]').disabled = false;
+  setState("mesh");
+  setStatus("The job's mesh.");
+}
+
+async function openJob(file) {
+  const progress = $("#upload-progress");
+  progress.hidden = false;
+  progress.value = 0;
+  setState("uploading");
+  setStatus(`Uploading ${file.name} as a job…`);
+  try {
+    const job = await submitJob(file, { resolution: Number(slider.value) }, (share) => {
+      progress.value = share;
+    });
+    await followJob(job.id);
+  } catch (error) {
+    progress.hidden = true;
+    setState("error");
+    setStatus(`The job for ${file.name} did not give a mesh.`);
+    showError(error);
+  }
+}
+
 async function openFile(file) {
   clearError();
   clearCloud();
+  if (SURVEY_FORMATS.includes(cloudFormat(file.name))) $("#as-job").checked = true;
+  if ($("#as-job").checked) {
+    await openJob(file);
+    return;
+  }
   const progress = $("#upload-progress");
   progress.hidden = false;
   progress.value = 0;
@@ -266,8 +353,8 @@ function showKeyState() {
 async function download(format) {
   clearError();
   try {
-    const response = await call(meshPath(state.cloudId, { resolution: slider.value, format,
-      region: region(), ensemble: ensembleSelect.value }));
+    const response = await call(state.cloudId ? meshPath(state.cloudId, { resolution: slider.value,
+      format, region: region(), ensemble: ensembleSelect.value }) : jobResultPath(state.jobId));
     const name = /filename="([^"]+)"/.exec(response.headers.get("Content-Disposition") || "");
     const link = document.createElement("a");
     link.href = URL.createObjectURL(await response.blob());
@@ -337,6 +424,13 @@ function start() {
     ensembleSelect.value = params.get("ensemble");
   }
   if (params.get("cloud")) openDeepLink(params);
+  else if (params.get("job")) {
+    followJob(params.get("job")).catch((error) => {
+      setState("error");
+      setStatus("The linked job could not be followed (finished long ago, or unknown).");
+      showError(error);
+    });
+  }
 }
 
 start();

@@ -31,6 +31,11 @@ export class Viewer {
       color: 0xc9d3e3, roughness: 0.6, metalness: 0.0, side: THREE.DoubleSide,
       polygonOffset: true, polygonOffsetFactor: 1, polygonOffsetUnits: 1,  // wireframe on top
     });
+    // a mesh whose GLB has vertex colours (COLOR_0: the scan's colours) is drawn in them
+    this.colourMaterial = new THREE.MeshStandardMaterial({
+      vertexColors: true, roughness: 0.75, metalness: 0.0, side: THREE.DoubleSide,
+      polygonOffset: true, polygonOffsetFactor: 1, polygonOffsetUnits: 1,
+    });
     this.wireMaterial = new THREE.MeshBasicMaterial({
       color: 0x16213a, wireframe: true, transparent: true, opacity: 0.5,
     });
@@ -107,24 +112,35 @@ export class Viewer {
     this.points = null;
   }
 
-  /** Replace the mesh with the one in a GLB; resolves to {faces, vertices} as drawn. */
+  /** Replace the mesh with the one in a GLB; resolves to {faces, vertices, coloured, bounds}
+   * as drawn (bounds: {min, max} of the mesh). */
   async showMesh(glb) {
     const gltf = await new GLTFLoader().parseAsync(glb, "");
-    const geometries = [];
     gltf.scene.updateMatrixWorld(true);
-    gltf.scene.traverse((node) => {
-      if (node.isMesh) geometries.push(node.geometry.clone().applyMatrix4(node.matrixWorld));
-    });
-    if (!geometries.length) throw new Error("the GLB holds no mesh");
-    const geometry = geometries[0];  // the API writes one mesh per GLB
+    let source = null;
+    gltf.scene.traverse((node) => { if (node.isMesh && !source) source = node; });
+    if (!source) throw new Error("the GLB holds no mesh");
+    // The API writes one mesh per GLB, float32 positions about a float64 node translation
+    // (georeferenced clouds): the translation stays in the object's matrix, where three.js
+    // cancels it against the camera in double precision, not baked into float32 vertices.
+    const geometry = source.geometry.clone();
+    const matrix = source.matrixWorld.clone();
     if (!geometry.getAttribute("normal")) geometry.computeVertexNormals();
     this.clearMesh();
-    this.mesh = new THREE.Mesh(geometry, this.meshMaterial);
+    const coloured = Boolean(geometry.getAttribute("color"));
+    this.mesh = new THREE.Mesh(geometry, coloured ? this.colourMaterial : this.meshMaterial);
     this.wire = new THREE.Mesh(geometry, this.wireMaterial);
+    for (const object of [this.mesh, this.wire]) {
+      object.matrixAutoUpdate = false;
+      object.matrix.copy(matrix);
+    }
     this.scene.add(this.mesh, this.wire);
     this.setVisible(this.visible);
     const vertices = geometry.getAttribute("position").count;
-    return { vertices, faces: geometry.index ? geometry.index.count / 3 : vertices / 3 };
+    geometry.computeBoundingBox();
+    const { min, max } = geometry.boundingBox.clone().applyMatrix4(matrix);
+    return { vertices, faces: geometry.index ? geometry.index.count / 3 : vertices / 3, coloured,
+      bounds: { min: min.toArray(), max: max.toArray() } };
   }
 
   clearMesh() {
