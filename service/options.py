@@ -127,8 +127,8 @@ class MeshOptions(_Identified):
     min_coverage_gain: float = 0.15
     thin_part_level: float = 0.5
     surface: str = "auto"
-    trim_spacings: float = 4.0
-    trim_voxels: float = 2.0
+    trim_spacings: float = 1.0
+    trim_voxels: float = 1.0
 
     def __post_init__(self):
         if self.surface not in SURFACES:
