@@ -17,6 +17,11 @@ same with headers that lie (declaring 400k vertices, body 2.3M lines). Reported:
 the slowest ``/healthz`` answer while they ran and the server's peak RSS.
 
     python -m bench.chaos hardening [--out bench/results/chaos_hardening.json]
+    python -m bench.chaos survey [--out bench/results/chaos_survey.json]
+
+``survey``: a 10 GB chunked ``POST /v1/jobs`` body, sent over a raw socket to a real
+``surfr serve`` with a 1 GiB spool: the 413 and when it came, the bytes sent by then, what the
+spool holds afterwards (nothing) and the server's RSS growth.
 
 ``hardening``: real ``surfr serve`` processes (and a real ``redis-server``), one table.
 *parse*: hostile bodies within the upload limit (a 60 MB XYZ that is one line, alone and three
@@ -35,6 +40,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import math
 import multiprocessing
 import os
 import shutil
@@ -553,6 +559,62 @@ COLUMNS = ("scenario", "case", "statuses", "seconds", "healthz_max_s", "rss_abov
            "recover_s")
 
 
+def survey_upload(gigabytes: float = 10.0, quota_mib: int = 1024) -> dict:
+    """A chunked ``POST /v1/jobs`` body of ``gigabytes`` sent over a raw socket to a real
+    ``surfr serve`` whose spool holds ``quota_mib``: the answer, when it came, the bytes sent
+    until then, the spool afterwards and the server's RSS growth."""
+    spool = tempfile.mkdtemp(prefix="chaos-survey-spool-")
+    process, url = hardened_replica({"SURFR_SPOOL_DIR": spool,
+                                     "SURFR_SPOOL_BYTES": str(quota_mib * 2**20),
+                                     "SURFR_MAX_JOB_BYTES": str(64 * 2**30)})
+    port = int(url.rsplit(":", 1)[1])
+    block = b"512345.125 4212345.250 150.375\n" * 32768  # 1 MiB of XYZ lines
+    chunk = f"{len(block):x}\r\n".encode() + block + b"\r\n"
+    idle_rss = rss_mib(process.pid)
+    answer: dict = {}
+    sent = 0
+    start = time.perf_counter()
+    with socket.create_connection(("127.0.0.1", port)) as connection:
+        connection.sendall(b"POST /v1/jobs?input_format=xyz&resolution=64 HTTP/1.1\r\n"
+                           b"Host: localhost\r\nTransfer-Encoding: chunked\r\n"
+                           b"Content-Type: application/octet-stream\r\n\r\n")
+
+        def read_answer() -> None:
+            data = b""
+            while b"\r\n\r\n" not in data:
+                part = connection.recv(65536)
+                if not part:
+                    break
+                data += part
+            answer.update(at=time.perf_counter() - start, head=data.split(b"\r\n")[0].decode(),
+                          body=data.split(b"\r\n\r\n", 1)[-1][:300].decode(errors="replace"))
+
+        reader = threading.Thread(target=read_answer, daemon=True)
+        reader.start()
+        peak = idle_rss
+        try:
+            while sent < gigabytes * 2**30 and reader.is_alive():
+                connection.sendall(chunk)
+                sent += len(block)
+                if sent % (256 * 2**20) == 0:
+                    peak = max(peak, rss_mib(process.pid))
+        except OSError as error:  # the server closed the connection after answering
+            answer.setdefault("send_error", type(error).__name__)
+        reader.join(timeout=30)
+    time.sleep(0.5)
+    left = sum(f.stat().st_size for f in Path(spool).rglob("*") if f.is_file())
+    row = {"case": f"{gigabytes:g} GB chunked job body, {quota_mib} MiB spool",
+           "status": answer.get("head", "no answer"), "seconds": round(answer.get("at", math.nan), 2),
+           "sent_mib": round(sent / 2**20), "spool_bytes_left": left,
+           "rss_growth_mib": round(peak - idle_rss, 1), "message": answer.get("body", "")}
+    stop(process)
+    shutil.rmtree(spool, ignore_errors=True)
+    text = "\n".join(["| " + " | ".join(row) + " |", "|" + "---|" * len(row),
+                      "| " + " | ".join(str(v) for v in row.values()) + " |"])
+    return {"rows": [row], "table": text,
+            "failed": not row["status"].startswith("HTTP/1.1 413") or left > 0}
+
+
 def table(rows: list[dict]) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for row in rows:
@@ -567,7 +629,7 @@ def hardening() -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scenario", choices=["redis", "oversize", "hardening"])
+    parser.add_argument("scenario", choices=["redis", "oversize", "hardening", "survey"])
     parser.add_argument("--seconds", type=float, default=60)
     parser.add_argument("--clients", type=int, default=4)
     parser.add_argument("--uploads", type=int, default=3)
@@ -577,6 +639,8 @@ def main(argv: list[str] | None = None) -> int:
         report = redis_chaos(args.seconds, args.clients)
     elif args.scenario == "hardening":
         report = hardening()
+    elif args.scenario == "survey":
+        report = survey_upload()
     else:
         report = oversize(args.uploads)
     text = json.dumps(report, indent=1)
