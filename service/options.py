@@ -96,7 +96,8 @@ class MeshOptions(_Identified):
     of ``coverage_levels`` (voxels) covering most is meshed if it gains ``min_coverage_gain``;
     an empty whole-cloud mesh falls back to the ``thin_part_level`` shell. Surfaces: ``surface``
     "closed" keeps the watertight mesh, "open" trims faces farther from every point than
-    ``trim_spacings`` local point spacings (and ``trim_voxels`` voxels), "auto" is closed for a
+    ``trim_spacings`` local point spacings (and ``trim_voxels`` voxels) and faces whose nearest
+    point lies more than ``trim_behind_voxels`` voxels behind them, "auto" is closed for a
     cloud meshed in one cube (an object) and open for one meshed in tiles (a scene)."""
 
     padding: int = 3
@@ -129,6 +130,7 @@ class MeshOptions(_Identified):
     surface: str = "auto"
     trim_spacings: float = 1.0
     trim_voxels: float = 1.0
+    trim_behind_voxels: float = 0.5
 
     def __post_init__(self):
         if self.surface not in SURFACES:

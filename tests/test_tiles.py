@@ -155,6 +155,29 @@ def test_an_open_ground_comes_back_as_one_sheet_without_holes(exact_ground):
     assert np.percentile(np.abs(ground_sdf(opened.vertices)), 99) < 0.5 * encoding.plan.voxel(64)
 
 
+def test_the_underside_of_a_thin_slab_is_trimmed_as_behind_the_points():
+    """A field that closes the scanned ground as a slab 6 cm thick (as a scene-trained network
+    tends to): its underside lies within the trim's reach of the points, but behind them, so an
+    open mesh has the top alone; without that rule the underside stays."""
+    def thin_slab(x):
+        box = np.max(np.abs(x - [0.0, 0.0, 0.2]) - 0.2, axis=1)
+        return np.minimum(np.abs(x[:, 2] + 0.03) - 0.03, box)
+
+    engine = Engine(threads=2)
+    exact_decoder(engine, thin_slab)
+    encoding = engine.encode(scanned_ground())
+    no_rule = MeshOptions(trim_spacings=10.0, trim_voxels=10.0, trim_behind_voxels=np.inf)
+    kept = engine.mesh(encoding, 128, meshing=no_rule)
+    def under_the_scan(mesh):  # vertices under the scanned area, not the skirt past its edge
+        return mesh.vertices[np.all(np.abs(mesh.vertices[:, :2]) < 2.9, axis=1)]
+
+    assert np.mean(under_the_scan(kept)[:, 2] < -0.045) > 0.3  # the underside, 6 cm down
+    opened = engine.mesh(encoding, 128, meshing=no_rule.replace(trim_behind_voxels=0.5))
+    assert np.mean(under_the_scan(opened)[:, 2] < -0.045) < 0.01
+    gap, _ = cKDTree(opened.to_trimesh().triangles_center).query(encoding.points[::7])
+    assert gap.max() < 3 * encoding.plan.spacing  # the top has no holes
+
+
 def test_surface_closed_keeps_objects_watertight(engine, sphere):
     closed = engine.mesh(engine.encode(sphere.points), 48)
     opened = engine.mesh(engine.encode(sphere.points), 48, meshing=MeshOptions(surface="open"))

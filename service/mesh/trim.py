@@ -19,15 +19,38 @@ def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
                    options: MeshOptions) -> np.ndarray:
     """The faces of an open surface: those whose centroid lies within ``trim_spacings`` local
     point spacings (the nearest point's distance to its 8th neighbour, on an order-independent
-    sample) or ``trim_voxels`` voxels of a point."""
+    sample) or ``trim_voxels`` voxels of a point, and whose nearest point does not lie more than
+    ``trim_behind_voxels`` voxels behind them (inside the solid: the underside of a ground
+    closed as a slab, the outer side of a wall scanned from within)."""
     if not len(faces):
         return faces
     sample = points[hashed_sample(points, TRIM_SAMPLE)]
     tree = cKDTree(sample)
     spacing = tree.query(sample, 9, workers=-1)[0][:, -1]
-    distance, nearest = tree.query(vertices[faces].mean(axis=1), 1, workers=-1)
+    corners = vertices[faces]
+    centroids = corners.mean(axis=1)
+    distance, nearest = tree.query(centroids, 1, workers=-1)
     reach = np.maximum(options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
-    return without_crumbs(vertices, faces[distance <= reach])
+    behind = behind_the_points(vertices, faces, tree, sample, options.trim_behind_voxels * voxel)
+    return without_crumbs(vertices, faces[(distance <= reach) & ~behind])
+
+
+def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
+                      sample: np.ndarray, depth: float) -> np.ndarray:
+    """Boolean [F]: faces with two or more vertices farther than ``depth`` from every point
+    whose nearest point lies behind them (more than 60° from the vertex normal's side). Vertex
+    normals (area-weighted) rather than face normals, so a staircase of propagated signs counts
+    by its slope, not by each riser."""
+    corners = vertices[faces]
+    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = np.zeros_like(vertices)
+    for corner in range(3):
+        np.add.at(normals, faces[:, corner], face_normals)
+    distance, nearest = tree.query(vertices, 1, workers=-1)
+    towards = np.sum((sample[nearest] - vertices) * normals, axis=1)
+    vertex_behind = (towards < -0.5 * distance * np.linalg.norm(normals, axis=1)) & (
+        distance > depth)
+    return vertex_behind[faces].sum(axis=1) >= 2
 
 
 def without_crumbs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
