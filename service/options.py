@@ -153,7 +153,9 @@ class TileOptions(_Identified):
     ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
     ``margin_share`` of the span on each side as context, and a tile keeps at most
     ``max_tile_points`` points (an order-independent sample) where the scan is denser. Tiles
-    are kept encoded up to ``max_encoded_bytes`` (least recently used first out)."""
+    are kept encoded up to ``max_encoded_bytes`` (least recently used first out; a tile is
+    refined with its own encoding alone, so one mesh needs one at a time, and a re-mesh encodes
+    again what was let go)."""
 
     tile_above_points: int = 500_000
     min_model_spacing: float = 0.0075
@@ -164,7 +166,7 @@ class TileOptions(_Identified):
     spacing_sample: int = 20_000
     margin_share: float = 0.125
     max_tile_points: int = 32_768
-    max_encoded_bytes: int = 768 * 2 ** 20
+    max_encoded_bytes: int = 128 * 2 ** 20
 
 
 @dataclass(frozen=True)

@@ -18,9 +18,10 @@ from rq.job import Job
 from api_support import REPO, RedisServer, npy_bytes, wait_until
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
-from surfr.api.tile_work import TileBoard, level_bytes, level_from_bytes
+from surfr.api.tile_work import TileBoard
 from surfr.model.engine import Engine
 from surfr.options import DEFAULT_MESH
+from surfr.scene.levels import level_bytes, level_from_bytes
 from surfr.scene.mesh import refine_tile, scene_meshing
 from surfr.scene.tiles import TileFields
 from surfr.timing import StageTimer
@@ -66,12 +67,12 @@ def test_a_tile_level_survives_bytes():
     level = refine_tile(TileFields(engine, tiled, StageTimer()), tile, 48, options, StageTimer())
     data = level_bytes(level)
     assert len(data) < level.values.nbytes / 4  # mostly one voxel's magnitude: it compresses
-    back = level_from_bytes(data, tiled, tile, 48, options)
+    back = level_from_bytes(data, tiled.plan, tile, 48, options)
     assert back.values.dtype == level.values.dtype
     np.testing.assert_array_equal(back.values, level.values)
     np.testing.assert_array_equal(back.first, level.first)
     with pytest.raises(ValueError, match="another grid"):
-        level_from_bytes(data, tiled, tiled.plan.tiles[1], 48, options)
+        level_from_bytes(data, tiled.plan, tiled.plan.tiles[1], 48, options)
 
 
 def test_a_lost_claim_goes_back_on_the_board():

@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import logging
 import time
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 from redis import Redis
 
 from surfr.options import MeshOptions
-from surfr.scene.mesh import RefineRound, TileLevel, refine_tile, scene_meshing, tile_grid
+from surfr.scene.levels import level_bytes
+from surfr.scene.mesh import RefineRound, refine_tile, scene_meshing
 from surfr.scene.plan import TileIndex, tile_resolution
 from surfr.scene.tiles import TiledEncoding, TileFields, TileValues
 from surfr.timing import StageTimer
@@ -29,26 +28,6 @@ log = logging.getLogger("surfr.jobs")
 
 POLL_S = 0.05
 """How often a worker with nothing to take looks at the board again."""
-
-
-def level_bytes(level: TileLevel) -> bytes:
-    """A refined tile level as bytes: its first voxel's global index and its values (int8,
-    mostly one voxel's magnitude away from the surface: they compress about twentyfold)."""
-    return (np.asarray(level.first, dtype=np.int64).tobytes()
-            + level.values.dtype.str.encode().ljust(8)
-            + zlib.compress(np.ascontiguousarray(level.values).tobytes(), 1))
-
-
-def level_from_bytes(data: bytes, tiled: TiledEncoding, tile: TileIndex, resolution: int,
-                     options: MeshOptions) -> TileLevel:
-    """What :func:`level_bytes` wrote, on the tile's own grid."""
-    levels, first = tile_grid(tiled.plan, tile, resolution, options)
-    stored_first = np.frombuffer(data[:24], dtype=np.int64)
-    if not np.array_equal(stored_first, first):
-        raise ValueError(f"tile {tile}'s stored level is of another grid")
-    dtype = np.dtype(data[24:32].decode().strip())
-    values = np.frombuffer(zlib.decompress(data[32:]), dtype=dtype).reshape(levels[0].shape)
-    return TileLevel(levels[0], values.copy(), first)
 
 
 def tile_key(tile: TileIndex) -> str:
@@ -207,7 +186,7 @@ def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: 
     back lost ones, and return the round's levels once all are on the board."""
     seen_total = [0]
 
-    def refine_round(tiles: list[TileIndex]) -> dict[TileIndex, TileLevel]:
+    def refine_round(tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
         board.open(3 * lease_s)
         board.post(tiles)
         seen_total[0] += len(tiles)
@@ -226,8 +205,7 @@ def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: 
         for tile in tiles:  # evicted from Redis meanwhile: refine it here
             if tile not in stored:
                 stored[tile] = refiner(tile)
-        return {tile: level_from_bytes(stored[tile], refiner.tiled, tile, refiner.resolution,
-                                       refiner.options) for tile in tiles}
+        return stored
 
     return refine_round
 

@@ -10,8 +10,7 @@ cells whose lower corner the core holds; then join → trim (open surfaces) → 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,12 +19,13 @@ from tqdm import tqdm
 from surfr.cleanup import clean_up
 from surfr.errors import NoSurfaceError
 from surfr.mesh.extract import marching_cubes_indexed
-from surfr.mesh.grid import Grid, check_resolution, tile_levels
+from surfr.mesh.grid import check_resolution
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
 from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
+from surfr.scene.levels import StoredLevels, TileLevel, level_bytes, planes_of_tiles, tile_grid
 from surfr.scene.plan import TileIndex, TilePlan, tile_resolution
 from surfr.scene.tiles import TiledEncoding, TileFields
 from surfr.timing import StageTimer
@@ -35,9 +35,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("surfr.scene")
 
-SCENE_RING = 2
-"""Voxels of context meshed beyond a tile's core on each side (one more above, where the core's
-last cells end): sign propagation sees past the core's border."""
 KEY_BITS = 20
 """Bits per axis of a lattice edge's key: a million voxels along each axis."""
 
@@ -104,32 +101,6 @@ def tiles_meeting(plan: TilePlan, tiles, region: Region | None) -> list[TileInde
     return [tile for tile, keep in zip(tiles, meets) if keep]
 
 
-@dataclass(frozen=True)
-class TileLevel:
-    """A tile's finest level after refinement: its grid, its values, and the global lattice
-    index of its voxel (0, 0, 0)."""
-
-    grid: Grid
-    values: np.ndarray
-    first: np.ndarray
-
-    def box(self) -> tuple[np.ndarray, np.ndarray]:
-        """Global lattice indices of the grid's first and last voxel per axis."""
-        return self.first, self.first + np.asarray(self.grid.shape) - 1
-
-
-def tile_grid(plan: TilePlan, tile: TileIndex, resolution: int,
-              options: MeshOptions) -> tuple[list[Grid], np.ndarray]:
-    """The levels (finest first) of the tile's grid, its core and a ring of ``SCENE_RING``
-    voxels (one more above, where the core's last cells end), and the global lattice index of
-    the finest grid's voxel (0, 0, 0)."""
-    cores = plan.core_voxels(resolution)
-    first = np.full(3, -(cores // 2) - SCENE_RING)
-    last = np.full(3, cores // 2 - 1 + SCENE_RING + 1)
-    return (tile_levels(resolution, first, last, options),
-            plan.centre_voxel(tile, resolution) + first)
-
-
 def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: MeshOptions,
                 timer: StageTimer) -> TileLevel:
     """The tile's finest level, refined coarse to fine with signs propagated inside the tile (no
@@ -145,27 +116,29 @@ def refine_tile(fields: TileFields, tile: TileIndex, resolution: int, options: M
     return TileLevel(levels[0], values, first)
 
 
-RefineRound = Callable[[list[TileIndex]], dict[TileIndex, TileLevel]]
-"""Refines a round of tiles (``refine_tile`` each, here or on other workers)."""
+RefineRound = Callable[[list[TileIndex]], dict[TileIndex, bytes]]
+"""Refines a round of tiles (``refine_tile`` each, here or on other workers): their levels as
+``level_bytes``."""
 
 
 def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
                  options: MeshOptions, timer: StageTimer,
                  progress: TileProgress | None = None,
-                 refine_round: RefineRound | None = None) -> dict[TileIndex, TileLevel]:
+                 refine_round: RefineRound | None = None) -> StoredLevels:
     """Every tile of ``tiles`` refined, then, round after round, every tile next to a refined
     one whose surface runs into its core (its ring there holds both signs) and whose span has
-    points. ``refine_round`` refines one round (default: one tile after the other, here)."""
-    cores = fields.tiled.plan.core_voxels(resolution)
-    # a bar of its own on a terminal, unless the caller shows progress itself
+    points. ``refine_round`` refines one round (default: one tile after the other, here). The
+    levels are kept compressed (``surfr.scene.levels``)."""
+    plan = fields.tiled.plan
+    cores = plan.core_voxels(resolution)
     bar = tqdm(total=len(tiles), desc="tiles", unit="tile", leave=False,
                disable=True if progress is not None else None)
-    levels: dict[TileIndex, TileLevel] = {}
+    levels = StoredLevels(plan, resolution, options, planes_of_tiles(plan))
 
-    def refine_here(round_tiles: list[TileIndex]) -> dict[TileIndex, TileLevel]:
+    def refine_here(round_tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
         refined = {}
         for tile in round_tiles:
-            refined[tile] = refine_tile(fields, tile, resolution, options, timer)
+            refined[tile] = level_bytes(refine_tile(fields, tile, resolution, options, timer))
             bar.update()
             if progress is not None:
                 progress(len(levels) + len(refined), bar.total)
@@ -173,7 +146,8 @@ def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
 
     pending, queued = sorted(tiles), set(tiles)
     while pending:
-        levels.update((refine_round or refine_here)(pending))
+        for tile, data in (refine_round or refine_here)(pending).items():
+            levels.put(tile, data)
         reached = {neighbour for tile in pending
                    for neighbour in reached_neighbours(levels[tile], tile, cores)
                    if neighbour not in queued and fields.tiled.has_points(neighbour)}
@@ -212,7 +186,7 @@ def reached_neighbours(level: TileLevel, tile: TileIndex, cores: int) -> list[Ti
     return reached
 
 
-def take_owners_values(levels: dict[TileIndex, TileLevel], tile: TileIndex, cores: int
+def take_owners_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int
                        ) -> np.ndarray:
     """``tile``'s values with every voxel that another refined tile's core holds replaced by
     that tile's own value: each voxel has one value in every grid that holds it, so the cells
@@ -230,7 +204,7 @@ def take_owners_values(levels: dict[TileIndex, TileLevel], tile: TileIndex, core
     return values
 
 
-def extract_tile(levels: dict[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
+def extract_tile(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
                  resolution: int, options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
     """The faces of the cells whose lower corner ``tile``'s core holds: vertices as global
     lattice coordinates (float64 [V, 3], voxels from the plan's origin) and faces [F, 3]."""
