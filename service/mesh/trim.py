@@ -13,6 +13,8 @@ MIN_PIECE_FACES = 16
 """Pieces smaller than this left by the trim are dropped."""
 TRIM_SAMPLE = 200_000
 """Points the trim measures distances and local spacings on (an order-independent sample)."""
+TRIM_CHUNK = 500_000
+"""Faces measured at once (bounded temporaries on a scene's mesh of millions of faces)."""
 
 
 def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, voxel: float,
@@ -27,12 +29,15 @@ def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
     sample = points[hashed_sample(points, TRIM_SAMPLE)]
     tree = cKDTree(sample)
     spacing = tree.query(sample, 9, workers=-1)[0][:, -1]
-    corners = vertices[faces]
-    centroids = corners.mean(axis=1)
-    distance, nearest = tree.query(centroids, 1, workers=-1)
-    reach = np.maximum(options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
+    near = np.empty(len(faces), dtype=bool)
+    for begin in range(0, len(faces), TRIM_CHUNK):  # chunks: a scene's mesh has millions
+        chunk = faces[begin:begin + TRIM_CHUNK]
+        centroids = (vertices[chunk[:, 0]] + vertices[chunk[:, 1]] + vertices[chunk[:, 2]]) / 3
+        distance, nearest = tree.query(centroids, 1, workers=-1)
+        near[begin:begin + TRIM_CHUNK] = distance <= np.maximum(
+            options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
     behind = behind_the_points(vertices, faces, tree, sample, options.trim_behind_voxels * voxel)
-    return without_crumbs(vertices, faces[(distance <= reach) & ~behind])
+    return without_crumbs(vertices, faces[near & ~behind])
 
 
 def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
@@ -41,11 +46,13 @@ def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
     whose nearest point lies behind them (more than 60° from the vertex normal's side). Vertex
     normals (area-weighted) rather than face normals, so a staircase of propagated signs counts
     by its slope, not by each riser."""
-    corners = vertices[faces]
-    face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], face_normals)
+    for begin in range(0, len(faces), TRIM_CHUNK):
+        chunk = faces[begin:begin + TRIM_CHUNK]
+        first = vertices[chunk[:, 0]]
+        face_normals = np.cross(vertices[chunk[:, 1]] - first, vertices[chunk[:, 2]] - first)
+        for corner in range(3):
+            np.add.at(normals, chunk[:, corner], face_normals)
     distance, nearest = tree.query(vertices, 1, workers=-1)
     towards = np.sum((sample[nearest] - vertices) * normals, axis=1)
     vertex_behind = (towards < -0.5 * distance * np.linalg.norm(normals, axis=1)) & (
