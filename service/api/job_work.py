@@ -154,7 +154,7 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
                            use_cache=region is None, progress=clock, refine_round=refine_round)
     finally:
         if board is not None:
-            board.close()  # helpers stop; the levels stay until they expire (a retry reuses them)
+            board.forget()  # helpers stop; the levels go (a 1,000-tile scene holds ~50 MB)
     if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
         cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
     if colours is not None:
