@@ -66,6 +66,28 @@ def wait_until(check, timeout_s: float, what: str) -> None:
     raise TimeoutError(f"{what} not ready within {timeout_s} s")
 
 
+def wait_for_job(client, job_id: str, timeout_s: float = 120) -> dict:
+    """GET /v1/jobs/{id} until the job has ended (finished, failed, cancelled); its body."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        body = client.get(f"/v1/jobs/{job_id}").json()
+        if body["state"] in ("finished", "failed", "cancelled"):
+            return body
+        time.sleep(0.05)
+    raise TimeoutError(f"job {job_id} did not end: {body}")
+
+
+def stop_process(process: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 15 s: a worker finishes its job first."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 class RedisServer:
     """A throwaway ``redis-server`` on a loopback port, no persistence."""
 

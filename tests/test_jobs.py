@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from api_support import REPO, RedisServer, npy_bytes, ply_bytes, sphere_cloud, wait_until
+from api_support import (REPO, RedisServer, npy_bytes, ply_bytes, sphere_cloud, stop_process,
+                         wait_for_job, wait_until)
 from surfr import cancellation
 from surfr.api.app import create_app
 from surfr.api.errors import Saturated
@@ -34,16 +35,6 @@ def client(spool_dir):
     settings = Settings(threads=2, warm_up=False, spool_dir=spool_dir)
     with TestClient(create_app(settings)) as client:
         yield client
-
-
-def wait_for_job(client, job_id: str, timeout_s: float = 60) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        body = client.get(f"/v1/jobs/{job_id}").json()
-        if body["state"] in ("finished", "failed", "cancelled"):
-            return body
-        time.sleep(0.05)
-    raise TimeoutError(f"job {job_id} did not end: {body}")
 
 
 def direct_type(client) -> str:
@@ -233,11 +224,6 @@ def test_a_job_runs_on_a_real_worker_with_the_bytes_of_the_in_process_one(client
             assert remote.get("/v1/jobs/" + "2" * 32).status_code == 404
             assert "surfr_jobs_waiting 0.0" in remote.get("/metrics").text
     finally:
-        worker.terminate()
-        try:
-            worker.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            worker.kill()
-            worker.wait()
+        stop_process(worker)
         log.close()
         server.close()

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
+from api_support import wait_for_job
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from test_survey_io import UTM, halves_colours, las_bytes, sphere_cloud
@@ -34,18 +35,6 @@ def client(tmp_path):
 
 def spool_entries(client) -> list:
     return sorted(p.name for p in client.app.state.job_queue.spool.folder.iterdir())
-
-
-def wait_for_job(client, job_id: str, timeout_s: float = 120) -> dict:
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        body = client.get(f"/v1/jobs/{job_id}").json()
-        if body["state"] in ("finished", "failed", "cancelled"):
-            return body
-        time.sleep(0.05)
-    raise TimeoutError(body)
 
 
 def coloured_ply(data: bytes) -> trimesh.Trimesh:

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 from rq import Worker
 from rq.job import Job
 
-from api_support import REPO, RedisServer, npy_bytes, wait_until
+from api_support import REPO, RedisServer, npy_bytes, stop_process, wait_for_job, wait_until
 from surfr.api.app import create_app
 from surfr.api.settings import Settings
 from surfr.api.tile_work import TileBoard
@@ -33,30 +33,10 @@ PARAMS = {"resolution": 48, "format": "ply", "input_format": "npy"}
 LEASE_S = 2.0
 
 
-def wait_for_job(client, job_id: str, timeout_s: float = 120) -> dict:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        body = client.get(f"/v1/jobs/{job_id}").json()
-        if body["state"] in ("finished", "failed", "cancelled"):
-            return body
-        time.sleep(0.05)
-    raise TimeoutError(f"job {job_id} did not end: {body}")
-
-
 def start_worker(env: dict, log_path) -> subprocess.Popen:
     log = open(log_path, "wb")
     return subprocess.Popen([sys.executable, "-m", "surfr.cli", "worker"], cwd=REPO, env=env,
                             stdout=log, stderr=subprocess.STDOUT)
-
-
-def stop(process: subprocess.Popen) -> None:
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def test_a_tile_level_survives_bytes():
@@ -136,7 +116,7 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
             assert "lost by its worker: back on the board" in logs  # it died holding a tile
     finally:
         for process in workers:
-            stop(process)
+            stop_process(process)
         server.close()
 
 
@@ -165,5 +145,5 @@ def test_redis_killed_mid_job_fails_cleanly_and_serves_no_half_result(tmp_path):
             time.sleep(2.0)  # the worker has met the dead connection by now
             assert not list(tmp_path.glob(f"{job_id}/result.*"))  # no half result anywhere
     finally:
-        stop(worker)
+        stop_process(worker)
         server.close()

@@ -10,6 +10,7 @@ the queue for the workers that are there; one that starts after the board closed
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -60,9 +61,6 @@ class TileBoard:
     def is_open(self) -> bool:
         return bool(self.redis.exists(self.open_key))
 
-    def close(self) -> None:
-        self.redis.delete(self.open_key, self.todo, self.claims)
-
     def forget(self) -> None:
         self.redis.delete(self.open_key, self.todo, self.claims, self.done, self.by)
 
@@ -102,11 +100,12 @@ class TileBoard:
             present = pipe.execute()
         return {tile for tile, there in zip(tiles, present) if there}
 
-    def put_back_lost(self, tiles: list[TileIndex]) -> int:
-        """Tiles of ``tiles`` neither refined, nor on the board, nor claimed within their lease
-        (their worker was killed, or lost the tile between taking and claiming it) go back on
-        the board; how many."""
-        done = {key_tile(k) for k in self.redis.hkeys(self.done)}
+    def put_back_lost(self, tiles: list[TileIndex],
+                      refined: set[TileIndex] | None = None) -> int:
+        """Tiles of ``tiles`` neither refined (``refined``, when the caller has just read it),
+        nor on the board, nor claimed within their lease (their worker was killed, or lost the
+        tile between taking and claiming it) go back on the board; how many."""
+        done = self.finished(tiles) if refined is None else refined
         waiting = {key_tile(k) for k in self.redis.lrange(self.todo, 0, -1)}
         claims = {key_tile(k): float(v.split()[-1])
                   for k, v in ((k, v.decode()) for k, v in self.redis.hgetall(self.claims).items())}
@@ -151,8 +150,6 @@ class TileRefiner:
     the same values whoever refines the tile)."""
 
     def __init__(self, engine, tiled: TiledEncoding, resolution: int, meshing: MeshOptions):
-        import dataclasses
-
         self.tiled = dataclasses.replace(tiled, values=TileValues())
         self.resolution = tile_resolution(resolution)
         self.options = scene_meshing(meshing)
@@ -190,17 +187,27 @@ def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: 
         board.open(3 * lease_s)
         board.post(tiles)
         seen_total[0] += len(tiles)
+        reported = [-1]
+
+        def report() -> None:  # idle polls that saw nothing new report nothing
+            refined = board.refined()
+            if refined != reported[0]:
+                progress(refined, seen_total[0], board.tiles_by_worker())
+                reported[0] = refined
+
         while True:
             board.open(3 * lease_s)
             tile = board.take(worker, lease_s)
             if tile is not None:
                 board.finish(tile, worker, refiner(tile))
-            elif len(board.finished(tiles)) == len(tiles):
-                break
             else:
-                board.put_back_lost(tiles)
+                finished = board.finished(tiles)
+                if len(finished) == len(tiles):
+                    break
+                board.put_back_lost(tiles, finished)
                 time.sleep(POLL_S)
-            progress(board.refined(), seen_total[0], board.tiles_by_worker())
+            report()
+        report()
         stored = board.levels(tiles)
         for tile in tiles:  # evicted from Redis meanwhile: refine it here
             if tile not in stored:

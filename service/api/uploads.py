@@ -155,10 +155,10 @@ def _cloud_format(stated: str | None, filename: str) -> str:
 
 
 def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
-                max_points: int, points_setting: str = "SURFR_MAX_POINTS"
-                ) -> tuple[Cloud, str]:
+                max_points: int, points_setting: str = "SURFR_MAX_POINTS",
+                colours: bool = True) -> tuple[Cloud, str]:
     """The cloud of an upload's body (the file itself, or a multipart form carrying it): its
-    points [P, 3] and, when the file has them, colours; runs in a worker thread.
+    points [P, 3] and, when the file has them and ``colours``, colours; runs in a worker thread.
 
     400 when it cannot be parsed, 413 over the point limit, 415 for an unknown format, 422 (the
     engine's check, made here before any job slot is taken) when the model cannot use it:
@@ -170,8 +170,11 @@ def parse_cloud(body: bytearray, content_type: str, stated_format: str | None,
     fmt = _cloud_format(stated_format, filename)
     if not data:
         raise MalformedFile("the upload is empty")
-    return checked_cloud(lambda: read_cloud_with_colours(data, fmt, max_points), fmt,
-                         points_setting)
+    def read() -> Cloud:
+        if colours:
+            return read_cloud_with_colours(data, fmt, max_points)
+        return Cloud(read_cloud(data, fmt, max_points))
+    return checked_cloud(read, fmt, points_setting)
 
 
 def checked_cloud(read, fmt: str, points_setting: str) -> tuple[Cloud, str]:
@@ -196,17 +199,17 @@ def upload_limits(settings: Settings, for_job: bool) -> tuple[int, str, int, str
 
 
 async def read_cloud_upload(request: Request, settings: Settings, budget: BodyBudget,
-                            stated_format: str | None, for_job: bool = False
-                            ) -> tuple[Cloud, str]:
-    """The uploaded cloud (points [P, 3] in its own coordinates, colours when it has them) and
-    its id (see :func:`parse_cloud` for the errors; 415 for an unknown format). ``for_job``:
-    the limits of POST /v1/jobs (SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES) instead of an
-    upload's."""
+                            stated_format: str | None, for_job: bool = False,
+                            colours: bool = True) -> tuple[Cloud, str]:
+    """The uploaded cloud (points [P, 3] in its own coordinates, colours when it has them and
+    ``colours``) and its id (see :func:`parse_cloud` for the errors; 415 for an unknown format).
+    ``for_job``: the limits of POST /v1/jobs (SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES)
+    instead of an upload's."""
     points, setting, max_bytes, bytes_setting = upload_limits(settings, for_job)
     async with received_body(request, settings, budget, points, setting, max_bytes,
                              bytes_setting) as body:
         return await run_in_threadpool(parse_cloud, body, request.headers.get("content-type", ""),
-                                       stated_format, points, setting)
+                                       stated_format, points, setting, colours)
 
 
 async def spool_cloud_upload(request: Request, settings: Settings, spool: Spool, job_id: str,

@@ -99,11 +99,6 @@ class StoredLevels(Mapping):
     def __contains__(self, tile: object) -> bool:
         return tile in self._stored
 
-    @property
-    def nbytes(self) -> int:
-        return (sum(len(d) for d in self._stored.values())
-                + sum(level.values.nbytes for level in self._expanded.values()))
-
 
 def planes_of_tiles(plan: TilePlan) -> int:
     """Tiles in three planes of the plan's tile grid (and its ring of reached neighbours): what

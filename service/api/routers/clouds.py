@@ -26,7 +26,7 @@ from surfr.api.ownership import Ownership
 from surfr.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
                                  error_responses)
 from surfr.api.settings import Settings
-from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, content_id, read_cloud_upload,
+from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud_upload,
                                  read_sdf_queries)
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
@@ -82,10 +82,9 @@ async def upload_cloud(request: Request, settings: SettingsDep, engine: EngineDe
     same id at once (``cached: true``) without encoding it again; so do uploads of it that
     arrive while it is being encoded, here or on another replica sharing Redis.
     """
-    cloud, cloud_id = await read_cloud_upload(request, settings, budget, format)
+    # an upload keeps the points alone: its meshes are not coloured
+    cloud, cloud_id = await read_cloud_upload(request, settings, budget, format, colours=False)
     points = cloud.points
-    if cloud.colors is not None:  # an upload keeps the points; its meshes are not coloured
-        cloud_id = content_id(points)
     encoding, encode_s, cached = await encoding_for(cloud_id, points, cache, flights, jobs,
                                                     engine, metrics, settings.encode_lock_s,
                                                     "upload", settings.encode_claim_lease_s)
