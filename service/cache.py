@@ -30,6 +30,11 @@ __all__ = ["LOCAL_CLAIM", "CacheHealth", "CacheUnavailable", "EncodingCache", "M
 
 log = logging.getLogger("surfr.cache")
 
+MAX_REDIS_BLOB_BYTES = 256 * 2 ** 20
+"""Encodings larger than this (a survey's millions of points) are not cached with Redis: it
+takes strings of at most 512 MB, every process that read one would hold its bytes twice, and a
+copy kept in one process alone would miss another replica's delete."""
+
 
 class EncodingCache(Protocol):
     """Encodings by cloud id. Implementations are thread-safe: the API calls them from threads."""
@@ -219,6 +224,11 @@ class RedisCache:
         return encoding
 
     def put(self, cloud_id: str, encoding: Encoding) -> None:
+        if encoding.nbytes > MAX_REDIS_BLOB_BYTES:
+            log.info("encoding %s is %d bytes, over the %d sent to Redis: not cached (a "
+                     "survey's job and its helpers read the cloud from the spool)", cloud_id,
+                     encoding.nbytes, MAX_REDIS_BLOB_BYTES)
+            return
         if self._available():
             try:
                 self._client.set(self.key(cloud_id), encoding.to_bytes(), ex=self.ttl_s)

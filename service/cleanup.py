@@ -17,6 +17,7 @@ import trimesh.smoothing
 from scipy import sparse
 from scipy.sparse import csgraph
 
+from surfr.memory import collect_cycles
 from surfr.options import CleanupOptions
 
 
@@ -43,6 +44,8 @@ def clean_up(vertices: np.ndarray, faces: np.ndarray, lattice_resolution: float,
             mesh, lamb=options.taubin_lambda, nu=-options.taubin_mu, iterations=iterations,
             laplacian_operator=umbrella_operator(adjacency))
         vertices = np.asarray(mesh.vertices, np.float64)
+        del mesh
+        collect_cycles()
     return vertices, faces
 
 

@@ -12,11 +12,15 @@ import argparse
 import json
 import logging
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from surfr.model.artifacts import DEFAULT_PRECISION, PRECISION_GRAPHS
 from surfr.errors import InputError
+from surfr.memory import peak_memory_mib
 from surfr.mesh.region import Region
 from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, SURFACES,
                            CleanupOptions, MeshOptions, PrepareOptions)
@@ -24,6 +28,9 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, SURFA
 log = logging.getLogger("surfr.cli")
 
 PROGRESS_DELAY_S = 2.0
+SPILL_COLOURS_ABOVE = 1_000_000
+"""Points above which a cloud's colours wait in a temporary file while the mesh is made (a
+20M-point survey's are 240 MB)."""
 """Seconds of work before the progress bar appears (short work shows none)."""
 
 
@@ -41,6 +48,7 @@ class ProgressBar:
                         bar_format="{desc} [{elapsed}]")
 
     def stage(self, name: str) -> None:
+        log.info("%s (peak memory so far: %.0f MiB)", name, peak_memory_mib())
         self.bar.set_description_str(name, refresh=False)
         if time.monotonic() - self.started >= PROGRESS_DELAY_S:
             self.bar.refresh()
@@ -151,7 +159,8 @@ def reconstruct(args: argparse.Namespace) -> None:
 
 
 def run_reconstruct(args: argparse.Namespace, out_format: str, progress: ProgressBar) -> None:
-    """read → load graphs → encode → mesh (tiles) → colour → write, each stage on the bar."""
+    """read → load graphs → encode → mesh (tiles) → colour → write, each stage on the bar; a
+    survey's colours wait on disk meanwhile (``spill_colours``)."""
     from surfr.io.formats import read_cloud_file, write_mesh
     from surfr.model.engine import Engine
     from surfr.pipeline import colour_mesh
@@ -160,29 +169,36 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
     progress.stage("read")
     start = time.perf_counter()
     cloud = read_cloud_file(args.input)  # before the graphs load: a bad file fails at once
-    points = cloud.points
+    points, colours = cloud.points, cloud.colors
+    del cloud
     log.info("read %d points%s: %.3f s", len(points),
-             "" if cloud.colors is None else " with colours", time.perf_counter() - start)
-    progress.stage("load graphs")
-    start = time.perf_counter()
-    prepare, meshing, cleanup = options_of(args)
-    engine = Engine(artifacts=args.artifacts, threads=args.threads,
-                    precision=args.precision, prepare=prepare)
-    log.info("load graphs: %.3f s", time.perf_counter() - start)
-    progress.stage("encode")
-    encoding = engine.encode(points)
-    log.info("encode: %.3f s", encoding.timings["encode"])
-    if isinstance(encoding, TiledEncoding):
-        log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))
-    else:
-        log.info("tiles: none (one cube)")
-    progress.stage("mesh")
-    mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
-                       ensemble=args.ensemble, meshing=meshing, cleanup=cleanup,
-                       progress=progress.tiles)
-    if cloud.colors is not None:
-        progress.stage("colour")
-        colour_mesh(mesh, points, cloud.colors, args.threads)
+             "" if colours is None else " with colours", time.perf_counter() - start)
+    with tempfile.TemporaryDirectory(prefix="surfr-") as scratch:
+        colours = spill_colours(colours, Path(scratch))
+        progress.stage("load graphs")
+        start = time.perf_counter()
+        prepare, meshing, cleanup = options_of(args)
+        engine = Engine(artifacts=args.artifacts, threads=args.threads,
+                        precision=args.precision, prepare=prepare)
+        log.info("load graphs: %.3f s", time.perf_counter() - start)
+        progress.stage("encode")
+        encoding = engine.encode(points)
+        log.info("encode: %.3f s", encoding.timings["encode"])
+        if isinstance(encoding, TiledEncoding):
+            log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))
+            points = None  # the encoding holds the points its tiles and colours need
+        else:
+            log.info("tiles: none (one cube)")
+        progress.stage("mesh")
+        mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
+                           ensemble=args.ensemble, meshing=meshing, cleanup=cleanup,
+                           progress=progress.tiles)
+        if colours is not None:
+            progress.stage("colour")
+            if isinstance(colours, Path):
+                colours = np.load(colours, mmap_mode="r")
+            colour_mesh(mesh, points, colours, args.threads, encoding)
+        points = colours = encoding = None  # (a survey's) memory goes to writing the file
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)
     progress.stage("write")
@@ -190,8 +206,20 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
     out = write_mesh(mesh, out_format)
     args.output.write_bytes(out)
     log.info("write %s: %.3f s", out_format, time.perf_counter() - start)
-    log.info("%d vertices, %d faces, %d decoder queries -> %s", len(mesh.vertices),
-             len(mesh.faces), mesh.num_queries, args.output)
+    log.info("%d vertices, %d faces, %d decoder queries -> %s (peak memory: %.0f MiB)",
+             len(mesh.vertices), len(mesh.faces), mesh.num_queries, args.output,
+             peak_memory_mib())
+
+
+def spill_colours(colours: np.ndarray | None, scratch: Path) -> np.ndarray | Path | None:
+    """A survey's colours (over ``SPILL_COLOURS_ABOVE`` points) written to a ``.npy`` in
+    ``scratch`` (its path returned), so they are not held while the mesh is made; others as
+    they are."""
+    if colours is None or len(colours) <= SPILL_COLOURS_ABOVE:
+        return colours
+    path = scratch / "colours.npy"
+    np.save(path, colours)
+    return path
 
 
 def info(args: argparse.Namespace) -> None:

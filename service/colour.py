@@ -43,7 +43,9 @@ def unit_colours(values: np.ndarray, integer_max: int | None = None) -> np.ndarr
     scale = integer_max or next((limit for limit in (1, 255, 65535) if top <= limit), None)
     if scale is None or top > scale:
         raise InputError(f"colour values go up to {top:g}: use 0..1, 0..255 or 0..65535")
-    return (values.astype(np.float32) / np.float32(scale)).astype(np.float32, copy=False)
+    colours = values.astype(np.float32)
+    colours /= np.float32(scale)  # in place: a survey's colours are held once
+    return colours
 
 
 def check_colors(colors: object, count: int) -> np.ndarray:
@@ -86,5 +88,5 @@ def vertex_colours(vertices: np.ndarray, points: np.ndarray, colours: np.ndarray
     floor = DISTANCE_FLOOR * max(float(np.ptp(points, axis=0).max()), 1e-300)
     weights = 1.0 / np.maximum(distances, floor)
     weights /= weights.sum(axis=1, keepdims=True)
-    blended = np.einsum("vk,vkc->vc", weights, np.asarray(colours, dtype=np.float64)[index])
+    blended = np.einsum("vk,vkc->vc", weights, np.asarray(colours)[index].astype(np.float64))
     return to_uint8(blended)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 import logging
 
 log = logging.getLogger("surfr.memory")
@@ -30,3 +31,26 @@ _MALLOC_TRIM = _load_malloc_trim()
 def release_memory() -> bool:
     """Ask glibc to return free heap pages to the system; True when it released some."""
     return bool(_MALLOC_TRIM(0)) if _MALLOC_TRIM is not None else False
+
+
+def collect_cycles() -> None:
+    """Free what reference cycles hold now: a ``trimesh.Trimesh`` refers to itself through its
+    caches, so the arrays of a multi-million-face mesh made for one step would otherwise wait
+    for the cyclic collector, and a scene's steps would pile them up."""
+    gc.collect()
+
+
+def peak_memory_mib() -> float:
+    """This process's peak resident memory (MiB): the kernel's VmHWM where there is one (not
+    ``ru_maxrss``, which on Linux keeps the peak of the process that started this one from
+    before its exec), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

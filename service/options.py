@@ -152,7 +152,10 @@ class TileOptions(_Identified):
     points, is cut into cubic tiles whose span puts that spacing at
     ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
     ``margin_share`` of the span on each side as context, and a tile keeps at most
-    ``max_tile_points`` points (an order-independent sample) where the scan is denser. Tiles
+    ``max_tile_points`` points (an order-independent sample) where the scan is denser. A scan
+    that would need more than ``max_tiles`` tiles (a survey far denser than its surfaces need)
+    is planned for a coarser spacing, with as few tiles, and each tile keeps the share of its
+    points that gives that spacing (``TilePlan.keep_share``). Tiles
     are kept encoded up to ``max_encoded_bytes`` (least recently used first out; a tile is
     refined with its own encoding alone, so one mesh needs one at a time, and a re-mesh encodes
     again what was let go)."""
@@ -166,6 +169,7 @@ class TileOptions(_Identified):
     spacing_sample: int = 20_000
     margin_share: float = 0.125
     max_tile_points: int = 32_768
+    max_tiles: int = 1024
     max_encoded_bytes: int = 128 * 2 ** 20
 
 

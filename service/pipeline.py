@@ -73,7 +73,7 @@ def reconstruct(points: object, resolution: int = 128, *,
     encoding = engine.encode(points)                                   # prepare → encode
     mesh = engine.mesh(encoding, resolution, region, ensemble, meshing, cleanup)
     if colours is not None:
-        colour_mesh(mesh, np.asarray(points, dtype=np.float64), colours, threads)  # colour
+        colour_mesh(mesh, points, colours, threads, encoding)          # colour
     if output is not None:
         mesh.save(output)                                              # write
     return mesh
@@ -120,12 +120,21 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
                 surface_level=level / encoding.normalisation.scale)
 
 
-def colour_mesh(mesh: Mesh, points: np.ndarray, colours: np.ndarray,
-                threads: int | None = None) -> Mesh:
+def colour_mesh(mesh: Mesh, points: np.ndarray | None, colours: np.ndarray,
+                threads: int | None = None, encoding: object | None = None) -> Mesh:
     """The colour step, after clean-up: ``mesh.colors`` from the input ``points`` and their
-    ``colours`` (float 0..1, ``surfr.colour.check_colors``); its seconds go to the timings."""
+    ``colours`` (float 0..1, ``surfr.colour.check_colors``); its seconds go to the timings.
+    A tiled cloud's mesh (``encoding`` a TiledEncoding) is coloured tile by tile from the
+    encoding's points, and ``points`` may then be None (a survey's need not be held twice)."""
+    from surfr.scene.colours import tiled_vertex_colours  # the scene package imports this one
+    from surfr.scene.tiles import TiledEncoding
+
     start = time.perf_counter()
-    mesh.colors = vertex_colours(mesh.vertices, points, colours, workers=threads or -1)
+    if isinstance(encoding, TiledEncoding):
+        mesh.colors = tiled_vertex_colours(mesh.vertices, encoding, colours, threads or -1)
+    else:
+        mesh.colors = vertex_colours(mesh.vertices, np.asarray(points, dtype=np.float64),
+                                     colours, workers=threads or -1)
     seconds = time.perf_counter() - start
     mesh.timings["colour"] = seconds
     if "total" in mesh.timings:

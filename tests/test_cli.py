@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -183,6 +184,9 @@ def test_a_terminal_sees_the_stages_and_tiles_and_quiet_sees_nothing(tmp_path):
                "--resolution", "48", "--threads", "2"]
     status, drawn = run_in_terminal(command)
     assert status == 0, drawn
-    assert "mesh:" in drawn and "tile" in drawn and "/16 " in drawn, drawn  # tiles done / all
+    frames = re.findall(r"(\d+)/(\d+) tiles", drawn)  # tiles done / all, as they grow
+    assert "mesh:" in drawn and frames, drawn
+    done, total = (int(n) for n in frames[-1])
+    assert done == total >= 16, drawn  # the 16 planned tiles and the neighbours they reached
     status, drawn = run_in_terminal(command + ["--quiet"])
     assert status == 0 and drawn.strip() == "", drawn

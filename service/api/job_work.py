@@ -96,10 +96,9 @@ class TileSharing:
     ttl_s: int
 
 
-def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: TiledEncoding,
-                clock: TileClock) -> tuple[RefineRound, TileBoard]:
-    """Ask every other worker on the queue to help (helper jobs at the queue's front) and the
-    way this job's rounds of tiles are refined with them."""
+def invite_helpers(sharing: TileSharing, spec: JobSpec, most: int) -> TileBoard:
+    """Open the job's board and ask up to ``most`` other workers on the queue to help (helper
+    jobs at the queue's front: each reads the cloud from the spool and encodes it itself)."""
     board = TileBoard(sharing.redis, spec.job_id, tile_resolution(spec.resolution),
                       sharing.ttl_s)
     queue = Queue(QUEUE_NAME, connection=sharing.redis)
@@ -107,10 +106,20 @@ def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: Tile
                          resolution=spec.resolution, meshing=spec.meshing,
                          lease_s=sharing.lease_s, ttl_s=sharing.ttl_s)
     board.open(3 * sharing.lease_s)
-    for _ in range(max(0, min(Worker.count(queue=queue) - 1, len(tiled.plan.tiles) - 1))):
+    for _ in range(max(0, min(Worker.count(queue=queue) - 1, most))):
         queue.enqueue(rq_tile_help, help_spec, at_front=True, job_timeout=sharing.ttl_s,
                       result_ttl=600, failure_ttl=600,
                       description=f"tiles of job {spec.job_id}")
+    return board
+
+
+def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: TiledEncoding,
+                clock: TileClock, board: TileBoard | None = None
+                ) -> tuple[RefineRound, TileBoard]:
+    """The way this job's rounds of tiles are refined with the other workers, invited now
+    unless ``board`` says they were already."""
+    if board is None:
+        board = invite_helpers(sharing, spec, len(tiled.plan.tiles) - 1)
     refiner = TileRefiner(engine, tiled, spec.resolution, spec.meshing)
     return shared_rounds(board, refiner, sharing.worker, sharing.lease_s, clock), board
 
@@ -127,38 +136,45 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     result. With ``sharing``, a scene's tiles are refined by every worker on the queue. Raises
     what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
     region = parse_region(spec.region)
-    points, colours = spool.cloud(spec.job_id), spool.colours(spec.job_id)
+    points = spool.cloud(spec.job_id)  # the colours are read when the mesh is made
     report(JobProgress(stage="encoding"))
-    encoding = None
-    if cache is not None:
-        try:
-            encoding = cache.get(spec.cloud_id)
-        except CacheUnavailable:
-            encoding = None
-    if encoding is None:
-        encoding = engine.encode(points)
-        if cache is not None:
-            cache.put(spec.cloud_id, encoding)
-    report(JobProgress(stage="meshing"))
+    board, refine_round, clock = None, None, TileClock(report)
     cleanup = cleanup_options(spec.raw)
-    held_bytes = encoding.values.nbytes
-    clock = TileClock(report)
-    refine_round, board = None, None
-    if sharing is not None and isinstance(encoding, TiledEncoding):
-        refine_round, board = share_tiles(sharing, spec, engine, encoding, clock)
     try:
+        if sharing is not None and spec.points > engine.tiles.tile_above_points:
+            # surely tiled: the helpers encode the survey while this worker does
+            board = invite_helpers(sharing, spec, len(points))
+        encoding = None
+        if cache is not None:
+            try:
+                encoding = cache.get(spec.cloud_id)
+            except CacheUnavailable:
+                encoding = None
+        if encoding is None:
+            encoding = engine.encode(points)
+            if cache is not None:
+                cache.put(spec.cloud_id, encoding)
+        if isinstance(encoding, TiledEncoding):
+            points = None  # the encoding holds the points its tiles and colours need
+        report(JobProgress(stage="meshing"))
+        held_bytes = encoding.values.nbytes
+        if sharing is not None and isinstance(encoding, TiledEncoding):
+            refine_round, board = share_tiles(sharing, spec, engine, encoding, clock, board)
         # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one
         # set of bytes).
         mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
                            ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
-                           use_cache=region is None, progress=clock, refine_round=refine_round)
+                           use_cache=region is None, progress=clock,
+                           refine_round=refine_round)
     finally:
         if board is not None:
             board.forget()  # helpers stop; the levels go (a 1,000-tile scene holds ~50 MB)
     if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
         cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
+    colours = spool.colours(spec.job_id)
     if colours is not None:
-        colour_mesh(mesh, points, colours, engine.workers)
+        colour_mesh(mesh, points, colours, engine.workers, encoding)
+    points = colours = encoding = refine_round = None  # (a survey's) memory: to the file
     report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total,
                        workers=clock.workers))
     data = write_mesh(mesh, spec.fmt)

@@ -202,7 +202,7 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
                              meshing=meshing, cleanup=cleanup, use_cache=region is None)
         if colours is not None and colours.colors is not None:
-            colour_mesh(result, colours.points, colours.colors, engine.workers)
+            colour_mesh(result, colours.points, colours.colors, engine.workers, encoding)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start

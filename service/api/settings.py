@@ -127,8 +127,8 @@ class Settings(BaseSettings):
         "(uvicorn's h11_max_incomplete_event_size; 400 above).")
 
     max_job_points: int = Field(
-        5_000_000, ge=16, description="Most points in a cloud sent to POST /v1/jobs (413 "
-        "above).")
+        30_000_000, ge=16, description="Most points in a cloud sent to POST /v1/jobs (413 "
+        "above); a 20M-point survey's job peaks under 2 GB per process.")
     max_job_bytes: int = Field(
         4 * 2**30, ge=1, description="Largest POST /v1/jobs body, in bytes (413 above). A raw "
         "body is streamed to the spool as it arrives (never held in memory); a multipart form "

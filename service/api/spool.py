@@ -127,9 +127,10 @@ class Spool:
         return np.load(self.entry(job_id) / CLOUD, allow_pickle=False)
 
     def colours(self, job_id: str) -> np.ndarray | None:
-        """The job's point colours (float32 [P, 3] in 0..1), None when the cloud has none."""
+        """The job's point colours (float32 [P, 3] in 0..1, memory-mapped: a survey's are read
+        in file order as its vertices need them), None when the cloud has none."""
         path = self.entry(job_id) / COLOURS
-        return np.load(path, allow_pickle=False) if path.is_file() else None
+        return np.load(path, mmap_mode="r", allow_pickle=False) if path.is_file() else None
 
     def put_result(self, job_id: str, fmt: str, data: bytes) -> None:
         partial = self.entry(job_id) / f"result.{fmt}.partial"

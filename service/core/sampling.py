@@ -3,6 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
+HASH_CHUNK = 1 << 20
+"""Points hashed at a time."""
+FAR_FROM_ORIGIN = 16.0
+"""A cloud whose coordinates reach beyond this many times its extent is hashed relative to its
+low corner (``hash_offset``)."""
 _HASH_MULTIPLIERS = np.array([0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D], dtype=np.uint32)
 
 
@@ -10,12 +15,31 @@ def hashed_sample(points: np.ndarray, count: int) -> np.ndarray:
     """Sorted indices of ``count`` points (all, when fewer): those of the smallest hashes of
     their float32 coordinates, so the same cloud uploaded in any order gives the same points (in
     the order of their coordinates, so a decoder sees the same batches too)."""
-    points = np.ascontiguousarray(points, dtype=np.float32)
+    offset = hash_offset(points)
     if len(points) <= count:
         chosen = np.arange(len(points))
     else:
-        bits = points.view(np.uint32)
-        mixed = bits * _HASH_MULTIPLIERS  # wraps modulo 2³²: a multiplicative hash per axis
-        hashed = mixed[:, 0] ^ (mixed[:, 1] >> np.uint32(7)) ^ (mixed[:, 2] << np.uint32(5))
+        hashed = np.empty(len(points), dtype=np.uint32)
+        for begin in range(0, len(points), HASH_CHUNK):  # bounded temporaries on a survey
+            bits = np.ascontiguousarray(points[begin:begin + HASH_CHUNK] - offset,
+                                        dtype=np.float32).view(np.uint32)
+            mixed = bits * _HASH_MULTIPLIERS  # wraps modulo 2³²: a multiplicative hash per axis
+            hashed[begin:begin + HASH_CHUNK] = (mixed[:, 0] ^ (mixed[:, 1] >> np.uint32(7))
+                                                ^ (mixed[:, 2] << np.uint32(5)))
         chosen = np.argpartition(hashed, count)[:count]
-    return chosen[np.lexsort(points[chosen].T[::-1])].astype(np.int64)
+    chosen_points = np.asarray(points[chosen] - offset, dtype=np.float32)
+    return chosen[np.lexsort(chosen_points.T[::-1])].astype(np.int64)
+
+
+def hash_offset(points: np.ndarray) -> np.ndarray | float:
+    """What the coordinates are hashed relative to: 0 for a cloud near the origin, its bounding
+    box's low corner for one far from it (georeferenced: at a UTM northing float32 steps by
+    half a metre, so millions of points would share one hash)."""
+    if not len(points):
+        return 0.0
+    lo = np.array([points[:, axis].min() for axis in range(3)], dtype=np.float64)
+    hi = np.array([points[:, axis].max() for axis in range(3)], dtype=np.float64)
+    extent = float((hi - lo).max())
+    if max(float(np.abs(lo).max()), float(np.abs(hi).max())) <= FAR_FROM_ORIGIN * extent:
+        return 0.0
+    return lo

@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import trimesh
 
+from surfr.memory import collect_cycles
+
 if TYPE_CHECKING:
     from surfr.result import Mesh
 
@@ -122,9 +124,12 @@ def _glb(mesh: Mesh, colours: np.ndarray | None, offset: np.ndarray | None) -> b
                 if "mesh" in node:
                     node["translation"] = [float(value) for value in offset]
 
-    return bytes(trimesh.Scene(geometry).export(file_type="glb",
+    data = bytes(trimesh.Scene(geometry).export(file_type="glb",
                                                 include_normals=colours is not None,
                                                 tree_postprocessor=translate))
+    del geometry
+    collect_cycles()
+    return data
 
 
 def _stl(mesh: Mesh, offset: np.ndarray | None) -> bytes:

@@ -3,7 +3,8 @@ underside of a ground, the outside of a room's walls) are not part of what was s
 from __future__ import annotations
 
 import numpy as np
-import trimesh
+from scipy import sparse
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from surfr.core.sampling import hashed_sample
@@ -61,13 +62,20 @@ def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
 
 
 def without_crumbs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``faces`` without the pieces (faces joined by edges) of fewer than ``MIN_PIECE_FACES``
+    """``faces`` without the pieces (faces joined by vertices) of fewer than ``MIN_PIECE_FACES``
     faces that trimming cuts off at the edge of what was scanned."""
     if not len(faces):
         return faces
-    adjacency = trimesh.Trimesh(vertices, faces, process=False).face_adjacency
-    labels = trimesh.graph.connected_component_labels(adjacency, node_count=len(faces))
-    return faces[np.bincount(labels)[labels] >= MIN_PIECE_FACES]
+    # pieces by shared vertices, from two edges of each face (the third joins the same
+    # vertices): trimesh's face adjacency costs ~150 bytes a face, gigabytes on a survey's mesh
+    corners = faces.astype(np.int32)
+    graph = sparse.csr_matrix((np.ones(2 * len(faces), dtype=np.int8),
+                               (np.concatenate([corners[:, 0], corners[:, 1]]),
+                                np.concatenate([corners[:, 1], corners[:, 2]]))),
+                              shape=(len(vertices), len(vertices)))
+    _, labels = connected_components(graph, directed=False)
+    pieces = labels[corners[:, 0]]
+    return faces[np.bincount(pieces)[pieces] >= MIN_PIECE_FACES]
 
 
 def used_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -152,6 +152,7 @@ class Engine:
         if prepared.plan is not None:
             return TiledEncoding(plan=prepared.plan, points=prepared.points,
                                  model_version=self.model_version, outliers=prepared.outliers,
+                                 kept=prepared.kept,
                                  options=self.tiles, timings=timer.as_dict())
         encoding = self.encode_model_points(prepared.model_points, prepared.normalisation,
                                             prepared.outliers)

@@ -19,6 +19,8 @@ coordinates, and its mesh's vertices (float32 in every mesh format), leave float
 range, and squared distances between its points underflow even float64 (neighbour searches
 then see every spacing as 0)."""
 
+SPREAD_CHUNK = 1_000_000
+"""Points per chunk of a large cloud's covariance (``principal_spread``)."""
 MAX_COORDINATE = float(FLOAT32.max)
 """Largest coordinate magnitude (about 3.4e38): beyond it a point, and a mesh vertex, is not a
 float32 number, and squared distances overflow."""
@@ -41,8 +43,16 @@ def principal_spread(points: np.ndarray) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64)
     lo, hi = bounds(points)
     centre = np.array([points[:, axis].mean() for axis in range(3)])  # as ``bounds``: by column
-    unit = (points - centre) / float((hi - lo).max())
-    return np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(unit, rowvar=False)), 0.0))
+    largest = float((hi - lo).max())
+    if len(points) <= SPREAD_CHUNK:
+        covariance = np.cov((points - centre) / largest, rowvar=False)
+    else:  # a survey: the covariance summed chunk by chunk (bounded temporaries)
+        covariance = np.zeros((3, 3))
+        for begin in range(0, len(points), SPREAD_CHUNK):
+            unit = (points[begin:begin + SPREAD_CHUNK] - centre) / largest
+            covariance += unit.T @ unit
+        covariance /= len(points) - 1
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(covariance), 0.0))
 
 
 def check_points(points: object) -> np.ndarray:
@@ -50,7 +60,7 @@ def check_points(points: object) -> np.ndarray:
     points = as_xyz(points, "points")
     if len(points) < MIN_POINTS:
         raise InputError(f"the cloud has {len(points)} points; at least {MIN_POINTS} are needed")
-    if not np.isfinite(points).all():
+    if not all(np.isfinite(points[:, axis]).all() for axis in range(3)):
         bad = ~np.isfinite(points).all(axis=1)
         raise InputError(f"{int(bad.sum())} of {len(points)} points have NaN or infinite "
                          "coordinates: remove them")

@@ -24,6 +24,8 @@ class PreparedCloud:
 
     points: np.ndarray
     outliers: int
+    kept: np.ndarray | None = None
+    """Boolean [input points]: those ``points`` holds (None: all)."""
     plan: TilePlan | None = None
     model_points: np.ndarray | None = None
     normalisation: Normalisation | None = None
@@ -47,7 +49,8 @@ def prepare_cloud(points: object, options: PrepareOptions, tiles: TileOptions,
                              f"are scattered far apart); at least {MIN_POINTS} are needed")
     plan = plan_tiles(points, tiles)
     if plan is not None:
-        return PreparedCloud(points=points, outliers=left_out, plan=plan)
+        return PreparedCloud(points=points, outliers=left_out, plan=plan,
+                             kept=~stray if left_out else None)
     normalisation = Normalisation.fit(points)
     model_points = denoise.project_dense_cloud(normalisation.to_model(points), options, workers)
     return PreparedCloud(points=points, outliers=left_out, model_points=model_points,

@@ -31,6 +31,8 @@ from surfr.options import DEFAULT_PREPARE, PrepareOptions
 MAX_CUBE_TABLE = 2 ** 24
 """Cubes in ``within``'s table (16 MB): a body spread over more of them (no real scan's: ~10⁵ at
 20k samples) has every point searched instead."""
+WITHIN_CHUNK = 1 << 20
+"""Points whose cubes are looked up at a time."""
 
 
 def find_outliers(points: np.ndarray, options: PrepareOptions = DEFAULT_PREPARE,
@@ -62,8 +64,9 @@ def within(points: np.ndarray, near: np.ndarray, reach: float, workers: int = 1)
     if int(np.prod(shape)) <= MAX_CUBE_TABLE:
         table = np.zeros(int(np.prod(shape)), dtype=bool)
         table[cube_of(near, lo, side, shape)[0]] = True
-        cube, in_box = cube_of(points, lo, side, shape)
-        inside = in_box & table[cube]
+        for begin in range(0, len(points), WITHIN_CHUNK):  # bounded temporaries on a survey
+            cube, in_box = cube_of(points[begin:begin + WITHIN_CHUNK], lo, side, shape)
+            inside[begin:begin + WITHIN_CHUNK] = in_box & table[cube]
     rest = np.flatnonzero(~inside)
     if len(rest):
         distance, _ = cKDTree(near).query(points[rest], 1, distance_upper_bound=reach,

@@ -22,6 +22,7 @@ from surfr.mesh.extract import marching_cubes_indexed
 from surfr.mesh.grid import check_resolution
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
+from surfr.memory import release_memory
 from surfr.mesh.trim import trim_far_faces, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
@@ -63,7 +64,9 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
     tiles = tiles_meeting(plan, plan.tiles, region)
     levels = refine_tiles(fields, tiles, resolution, options, timer, progress,   # refine
-                          refine_round)
+                          refine_round, region)
+    tiled.release_encodings()
+    release_memory()  # the heap the tiles' work freed, for the assembly (hundreds of MB)
     with timer.stage("marching_cubes"):                                      # extract
         pieces = [extract_tile(levels, tile, plan, resolution, options)
                   for tile in tiles_meeting(plan, sorted(levels), region)]
@@ -79,9 +82,11 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     if len(faces) == 0:
         raise NoSurfaceError("no surface found in the tiles meshed: choose a region that the "
                              "scan's surface crosses")
+    release_memory()
     with timer.stage("postprocess"):                                         # clean up
         vertices, faces = clean_up(vertices, faces, resolution,
                                    cleanup.replace(min_component_share=0.0))
+    release_memory()
     timings = {**tiled.timings, **timer.as_dict()}
     timings["total"] = sum(timings.values())
     log.info("meshed %d tiles at %d (voxel %.4g): %d faces", len(levels), resolution,
@@ -124,11 +129,13 @@ RefineRound = Callable[[list[TileIndex]], dict[TileIndex, bytes]]
 def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
                  options: MeshOptions, timer: StageTimer,
                  progress: TileProgress | None = None,
-                 refine_round: RefineRound | None = None) -> StoredLevels:
+                 refine_round: RefineRound | None = None,
+                 region: Region | None = None) -> StoredLevels:
     """Every tile of ``tiles`` refined, then, round after round, every tile next to a refined
-    one whose surface runs into its core (its ring there holds both signs) and whose span has
-    points. ``refine_round`` refines one round (default: one tile after the other, here). The
-    levels are kept compressed (``surfr.scene.levels``)."""
+    one whose surface runs into its core (its ring there holds both signs), whose span has
+    points and whose core meets ``region`` (if any). ``refine_round`` refines one round
+    (default: one tile after the other, here). The levels are kept compressed
+    (``surfr.scene.levels``)."""
     plan = fields.tiled.plan
     cores = plan.core_voxels(resolution)
     bar = tqdm(total=len(tiles), desc="tiles", unit="tile", leave=False,
@@ -151,7 +158,7 @@ def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
         reached = {neighbour for tile in pending
                    for neighbour in reached_neighbours(levels[tile], tile, cores)
                    if neighbour not in queued and fields.tiled.has_points(neighbour)}
-        pending = sorted(reached)
+        pending = tiles_meeting(plan, reached, region)
         queued.update(reached)
         bar.total += len(pending)
         bar.n = len(levels)

@@ -10,6 +10,7 @@ trained on.
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +21,11 @@ from surfr.core.sampling import hashed_sample
 from surfr.prepare.checks import principal_spread
 from surfr.options import TileOptions
 
+log = logging.getLogger("surfr.scene")
+
 TileIndex = tuple[int, int, int]
+KEY_BITS = 21
+"""Bits per axis of a cell key: two million cells a side, with a sign."""
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,17 @@ class TilePlan:
     tiles: tuple[TileIndex, ...]
     spacing: float
     """The cloud's median distance to its ``spacing_neighbour``-th nearest point (input units)."""
+    tile_spacing: float | None = None
+    """The spacing the tiles are sized for (None: ``spacing``); coarser for a survey whose own
+    spacing would need more than ``TileOptions.max_tiles`` tiles."""
+
+    @property
+    def keep_share(self) -> float:
+        """The share of its points a tile keeps (1: all): on a surface, keeping a share f of
+        the points spaces them 1/√f further apart."""
+        if self.tile_spacing is None:
+            return 1.0
+        return min(1.0, (self.spacing / self.tile_spacing) ** 2)
 
     @property
     def span_side(self) -> float:
@@ -70,6 +86,8 @@ class TilePlan:
         about = {"tiles": len(self.tiles), "grid": [int(n) for n in extent],
                  "core_side": round(self.core_side, 6), "span_side": round(self.span_side, 6),
                  "spacing": round(self.spacing, 6)}
+        if self.keep_share < 1.0:
+            about["keep_share"] = round(self.keep_share, 4)
         if resolution is not None:
             about["voxel"] = round(self.voxel(resolution), 6)
         return about
@@ -85,7 +103,10 @@ def cloud_spacing(points: np.ndarray, options: TileOptions) -> float:
     """Median distance (input units) to the ``spacing_neighbour``-th nearest point, measured on
     an order-independent sample of the cloud against the whole cloud."""
     sample = points[hashed_sample(points, options.spacing_sample)]
-    distance, _ = cKDTree(points).query(sample, options.spacing_neighbour + 1, workers=-1)
+    # unbalanced and with big leaves: built in half the time, a third of the memory on a
+    # survey, the same distances
+    tree = cKDTree(points, leafsize=64, balanced_tree=False)
+    distance, _ = tree.query(sample, options.spacing_neighbour + 1, workers=-1)
     return float(np.median(distance[:, -1]))
 
 
@@ -107,10 +128,48 @@ def plan_tiles(points: np.ndarray, options: TileOptions) -> TilePlan | None:
     if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
             and not is_flat_and_dense(points, options)):
         return None
-    span = spacing * MODEL_EXTENT / options.target_model_spacing
-    core = span * (1.0 - 2.0 * options.margin_share)
-    return TilePlan(origin=np.asarray(lo, np.float64), core_side=float(core),
-                    margin_share=options.margin_share,
-                    tiles=tuple(tuple(int(i) for i in tile) for tile in np.unique(
-                        np.floor((points - lo) / core).astype(np.int64), axis=0)),
-                    spacing=spacing)
+    origin, tile_spacing = np.asarray(lo, np.float64), spacing
+    while True:
+        core = tile_spacing * MODEL_EXTENT / options.target_model_spacing * (
+            1.0 - 2.0 * options.margin_share)
+        tiles = occupied_cells(points, origin, float(core))
+        if len(tiles) <= options.max_tiles:
+            break
+        # tiles on surfaces go as 1/spacing²: a little more than that reaches the bound (at
+        # most twice as far a step, where tiles of a few points each scale otherwise)
+        tile_spacing *= min(2.0, 1.02 * np.sqrt(len(tiles) / options.max_tiles))
+    if tile_spacing != spacing:
+        log.info("a scan of %d points at spacing %.4g would need more than %d tiles: tiled "
+                 "for spacing %.4g (%d tiles)", len(points), spacing, options.max_tiles,
+                 tile_spacing, len(tiles))
+    return TilePlan(origin=origin, core_side=float(core), margin_share=options.margin_share,
+                    tiles=tiles, spacing=spacing,
+                    tile_spacing=None if tile_spacing == spacing else float(tile_spacing))
+
+
+def cell_keys(points: np.ndarray, origin: np.ndarray, side: float) -> np.ndarray:
+    """int64 [P]: one key per point, of the cube of ``side`` from ``origin`` that holds it
+    (``key_cell`` undoes it); column by column, no [P, 3] temporaries."""
+    key = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        key = pack_key(key, np.floor((points[:, axis] - origin[axis]) / side).astype(np.int64))
+    return key
+
+
+def pack_key(key: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``key`` with the next axis's cell ``index`` appended (x first, so keys sort as cells
+    do in lattice order)."""
+    return (key << KEY_BITS) | (index + (1 << (KEY_BITS - 1)))
+
+
+def key_cell(keys: np.ndarray) -> np.ndarray:
+    """int64 [K, 3]: the cube indices of ``cell_keys``' keys."""
+    mask = (1 << KEY_BITS) - 1
+    return np.stack([((keys >> (KEY_BITS * (2 - axis))) & mask) - (1 << (KEY_BITS - 1))
+                     for axis in range(3)], axis=1)
+
+
+def occupied_cells(points: np.ndarray, origin: np.ndarray, side: float) -> tuple[TileIndex, ...]:
+    """The cubes of ``side`` from ``origin`` holding points, in lattice order."""
+    cells = key_cell(np.unique(cell_keys(points, origin, side)))
+    return tuple(tuple(int(i) for i in cell) for cell in cells)

@@ -17,7 +17,7 @@ from surfr.errors import InputError
 from surfr.model.lattice import CachedEvaluator, ValueLattice
 from surfr.options import TileOptions
 from surfr.prepare.checks import MIN_POINTS
-from surfr.scene.plan import TileIndex, TilePlan
+from surfr.scene.plan import TileIndex, TilePlan, cell_keys, pack_key
 from surfr.timing import StageTimer
 
 if TYPE_CHECKING:
@@ -78,17 +78,38 @@ class TiledEncoding:
     model_version: str
     options: TileOptions
     outliers: int = 0
+    kept: np.ndarray | None = None
+    """Boolean [input points]: which input points ``points`` holds (None: all), so the input's
+    colours can be matched to them."""
     timings: dict[str, float] = field(default_factory=dict)
     values: TileValues = field(default_factory=lambda: TileValues())
     _encoded: OrderedDict = field(default_factory=OrderedDict, repr=False)
     _span_counts: dict = field(default_factory=dict, repr=False)
+    _cores: CoreIndex | None = field(default=None, repr=False)
+    _evicted: bool = field(default=False, repr=False)
+
+    def rows_around(self, tile: TileIndex, reach: int | None = None) -> np.ndarray:
+        """Sorted indices of the points in the cores within ``reach`` cores of ``tile``'s
+        (None: those its span reaches)."""
+        if self._cores is None:
+            self._cores = CoreIndex(self.points, self.plan)
+        return self._cores.around(tile, reach)
+
+    def span_rows(self, tile: TileIndex) -> np.ndarray:
+        """Sorted indices of the points in the tile's span: those of the cores around it
+        (``CoreIndex``) that lie in the span, so a tile never scans the whole cloud."""
+        rows = self.rows_around(tile)
+        inside = self.plan.span_points(self.points[rows], tile)
+        return rows[inside]
 
     def tile_cloud(self, tile: TileIndex) -> np.ndarray:
         """The tile's model-frame float32 points: those in its span, an order-independent
         sample of ``max_tile_points`` where there are more."""
-        span = self.points[self.plan.span_points(self.points, tile)]
-        if len(span) > self.options.max_tile_points:
-            span = span[hashed_sample(span, self.options.max_tile_points)]
+        span = self.points[self.span_rows(tile)]
+        keep = min(self.options.max_tile_points,
+                   int(np.ceil(len(span) * self.plan.keep_share)))
+        if len(span) > keep:
+            span = span[hashed_sample(span, keep)]
         return self.plan.normalisation(tile).to_model(span)
 
     def tile_encoding(self, engine: Engine, tile: TileIndex, timer: StageTimer):
@@ -105,13 +126,21 @@ class TiledEncoding:
         while (len(self._encoded) > 1 and sum(e.nbytes for e, _ in self._encoded.values())
                > self.options.max_encoded_bytes):
             self._encoded.popitem(last=False)
+            self._evicted = True
         return held
+
+    def release_encodings(self) -> None:
+        """Let go of the tiles' encodings once some had to be let go already (a re-mesh then
+        encodes again anyway): the memory goes to the mesh's assembly. A scene whose tiles all
+        fit keeps them, so its re-mesh runs no encoder."""
+        if self._evicted:
+            self._encoded.clear()
 
     def has_points(self, tile: TileIndex) -> bool:
         """Whether the tile's span holds enough points to encode."""
         if tile not in self._span_counts:
-            self._span_counts[tile] = int(self.plan.span_points(self.points, tile).sum())
-        return self._span_counts[tile] >= MIN_POINTS
+            self._span_counts[tile] = len(self.span_rows(tile))
+        return bool(np.ceil(self._span_counts[tile] * self.plan.keep_share) >= MIN_POINTS)
 
     @property
     def nbytes(self) -> int:
@@ -126,11 +155,14 @@ class TiledEncoding:
         header = {"format": TILED_FORMAT, "model_version": self.model_version,
                   "outliers": int(self.outliers), "core_side": plan.core_side,
                   "margin_share": plan.margin_share, "spacing": plan.spacing,
+                  "tile_spacing": plan.tile_spacing,
                   "options": dataclasses.asdict(self.options)}
         buffer = io.BytesIO()
+        kept = {} if self.kept is None else {"kept": np.packbits(self.kept),
+                                             "kept_count": np.array([len(self.kept)])}
         np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
                  points=self.points, origin=plan.origin,
-                 tiles=np.array(plan.tiles, dtype=np.int64).reshape(-1, 3))
+                 tiles=np.array(plan.tiles, dtype=np.int64).reshape(-1, 3), **kept)
         return buffer.getvalue()
 
     @classmethod
@@ -143,10 +175,16 @@ class TiledEncoding:
                     raise InputError(f"tiled encoding format {header.get('format')!r} is not "
                                      f"{TILED_FORMAT}: encode the cloud again")
                 points, origin, tiles = archive["points"], archive["origin"], archive["tiles"]
+                kept = None
+                if "kept" in archive.files:
+                    kept = np.unpackbits(archive["kept"], count=int(archive["kept_count"][0])
+                                         ).astype(bool)
                 plan = TilePlan(origin=origin, core_side=float(header["core_side"]),
                                 margin_share=float(header["margin_share"]),
                                 tiles=tuple(tuple(int(i) for i in tile) for tile in tiles),
-                                spacing=float(header["spacing"]))
+                                spacing=float(header["spacing"]),
+                                tile_spacing=(None if header.get("tile_spacing") is None
+                                              else float(header["tile_spacing"])))
                 options = TileOptions(**header["options"])
         except InputError:
             raise
@@ -155,10 +193,46 @@ class TiledEncoding:
                              f"{error})") from error
         if (points.dtype != np.float64 or points.ndim != 2 or points.shape[1] != 3
                 or not np.isfinite(points).all() or origin.shape != (3,)
+                or (kept is not None and int(kept.sum()) != len(points))
                 or not np.isfinite(origin).all() or not plan.core_side > 0 or not plan.tiles):
             raise InputError("corrupt SurfR tiled encoding: arrays or plan do not match")
         return cls(plan=plan, points=points, model_version=str(header["model_version"]),
-                   options=options, outliers=int(header["outliers"]))
+                   options=options, outliers=int(header["outliers"]), kept=kept)
+
+
+class CoreIndex:
+    """The cloud's point indices grouped by the tile core holding each point (a stable sort of
+    their core keys), so the points around a tile are gathered from its neighbours' groups."""
+
+    def __init__(self, points: np.ndarray, plan: TilePlan):
+        keys = cell_keys(points, plan.origin, plan.core_side)
+        order = np.argsort(keys, kind="stable")
+        self.order = order.astype(np.int32) if len(order) < 2 ** 31 else order
+        del order
+        sorted_keys = keys[self.order]
+        del keys
+        self.keys, self.starts = np.unique(sorted_keys, return_index=True)
+        self.ends = np.append(self.starts[1:], len(sorted_keys))
+        margin = plan.margin_share * plan.span_side
+        self.reach = int(np.ceil(margin / plan.core_side - 1e-9))
+
+    def around(self, tile: TileIndex, reach: int | None = None) -> np.ndarray:
+        """Sorted indices of the points in ``tile``'s core and in the cores within ``reach``
+        of it (None: ``self.reach``, as far as a span reaches beyond its core)."""
+        reach = self.reach if reach is None else reach
+        offsets = np.arange(-reach, reach + 1)
+        near = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"),
+                        axis=-1).reshape(-1, 3) + np.asarray(tile, np.int64)
+        keys = np.zeros(len(near), dtype=np.int64)
+        for axis in range(3):
+            keys = pack_key(keys, near[:, axis])
+        found = np.searchsorted(self.keys, keys)
+        found = found[(found < len(self.keys))
+                      & (self.keys[np.minimum(found, len(self.keys) - 1)] == keys)]
+        if not len(found):
+            return np.zeros(0, dtype=np.int64)
+        return np.sort(np.concatenate([self.order[self.starts[i]:self.ends[i]]
+                                       for i in found])).astype(np.int64)
 
 
 class TileFields:

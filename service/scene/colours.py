@@ -1,0 +1,98 @@
+"""A tiled mesh's colours, tile by tile: each vertex blends the colours of its nearest points
+among those in the span of the tile whose core holds it, so no search ever spans a survey's millions of
+points at once; the blend is ``surfr.colour.vertex_colours``'s. The colours are read once, for
+the rows the vertices need, in file order when they are a memory-mapped ``.npy`` (a survey's
+colours wait on disk while its mesh is made)."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from surfr.colour import COLOUR_NEIGHBOURS, DISTANCE_FLOOR, to_uint8
+from surfr.scene.plan import cell_keys, key_cell
+from surfr.scene.tiles import TiledEncoding
+
+MAX_REACH = 16
+"""Cores a sparse tile's colour search reaches out to before it searches every point."""
+READ_ROWS = 1 << 20
+"""Rows of a memory-mapped colour file read at a time."""
+BLEND_ROWS = 1 << 20
+"""Vertices blended at a time (bounded temporaries)."""
+
+
+def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np.ndarray,
+                         workers: int = -1) -> np.ndarray:
+    """uint8 [V, 3] colours of a tiled mesh's input-frame ``vertices`` from the input cloud's
+    ``colours`` (float 0..1, one row per input point, strays included: ``tiled.kept`` says
+    which rows the tiles' points are). A tile whose surroundings hold fewer points than a
+    vertex blends looks further out."""
+    neighbours, distances = nearest_inputs(vertices, tiled, workers)
+    points = tiled.points
+    extent = max(float(points[:, axis].max() - points[:, axis].min()) for axis in range(3))
+    weights = 1.0 / np.maximum(distances, DISTANCE_FLOOR * max(extent, 1e-300))
+    weights /= weights.sum(axis=1, keepdims=True)
+    gathered = take_rows(colours, neighbours.reshape(-1)).reshape(len(vertices), -1, 3)
+    out = np.empty((len(vertices), 3), dtype=np.uint8)
+    for begin in range(0, len(vertices), BLEND_ROWS):
+        part = slice(begin, begin + BLEND_ROWS)
+        out[part] = to_uint8(np.einsum("vk,vkc->vc", weights[part],
+                                       gathered[part].astype(np.float64)))
+    return out
+
+
+def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """For each vertex its ``COLOUR_NEIGHBOURS`` nearest points among those around its owner
+    tile: their input rows (int64 [V, k]) and distances (float64 [V, k])."""
+    plan, points = tiled.plan, tiled.points
+    k = min(COLOUR_NEIGHBOURS, len(points))
+    source = None
+    if tiled.kept is not None:
+        source = np.flatnonzero(tiled.kept)
+        if len(tiled.kept) < 2 ** 31:
+            source = source.astype(np.int32)
+    neighbours = np.empty((len(vertices), k), dtype=np.int64)
+    distances = np.empty((len(vertices), k), dtype=np.float64)
+    keys = cell_keys(vertices, plan.origin, plan.core_side)
+    order = np.argsort(keys, kind="stable")
+    owners, starts = np.unique(keys[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    for owner, begin, end in zip(key_cell(owners), starts, ends):
+        rows = order[begin:end]
+        tile = tuple(int(i) for i in owner)
+        near, reach = tiled.span_rows(tile), 1  # the core and its margin: a few spacings
+        while len(near) < k and reach < MAX_REACH:
+            reach *= 2
+            near = tiled.rows_around(tile, reach)
+        if len(near) < k:
+            near = np.arange(len(points))
+        centre = points[near].min(axis=0)  # distances in a frame near the points
+        found, index = cKDTree(points[near] - centre).query(vertices[rows] - centre, k=k,
+                                                              workers=workers)
+        index = near[index.reshape(len(rows), k)]
+        neighbours[rows] = index if source is None else source[index]
+        distances[rows] = found.reshape(len(rows), k)
+    return neighbours, distances
+
+
+def take_rows(colours: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """``colours[rows]`` as float32; from a memory-mapped ``.npy`` (``np.load(...,
+    mmap_mode="r")``) read in file order, ``READ_ROWS`` at a time, so its pages are never all
+    mapped in at once."""
+    filename = getattr(colours, "filename", None)
+    if not isinstance(colours, np.memmap) or filename is None:
+        return np.asarray(colours)[rows].astype(np.float32, copy=False)
+    width = int(np.prod(colours.shape[1:]))
+    order = np.argsort(rows, kind="stable")
+    wanted = rows[order]
+    out = np.empty((len(rows),) + colours.shape[1:], dtype=np.float32)
+    for begin in range(0, len(colours), READ_ROWS):
+        lo, hi = np.searchsorted(wanted, [begin, begin + READ_ROWS])
+        if lo == hi:
+            continue
+        count = min(READ_ROWS, len(colours) - begin)
+        block = np.fromfile(filename, dtype=colours.dtype, count=count * width,
+                            offset=colours.offset + begin * width * colours.dtype.itemsize
+                            ).reshape((count,) + colours.shape[1:])
+        out[order[lo:hi]] = block[wanted[lo:hi] - begin]
+    return out
