@@ -28,10 +28,10 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, SURFA
 log = logging.getLogger("surfr.cli")
 
 PROGRESS_DELAY_S = 2.0
+"""Seconds of work before the progress bar appears (short work shows none)."""
 SPILL_COLOURS_ABOVE = 1_000_000
 """Points above which a cloud's colours wait in a temporary file while the mesh is made (a
 20M-point survey's are 240 MB)."""
-"""Seconds of work before the progress bar appears (short work shows none)."""
 
 
 class ProgressBar:

@@ -85,8 +85,22 @@ def vertex_colours(vertices: np.ndarray, points: np.ndarray, colours: np.ndarray
     distances, index = cKDTree(points - centre).query(
         np.asarray(vertices, dtype=np.float64) - centre, k=k, workers=workers)
     distances, index = distances.reshape(len(vertices), k), index.reshape(len(vertices), k)
-    floor = DISTANCE_FLOOR * max(float(np.ptp(points, axis=0).max()), 1e-300)
-    weights = 1.0 / np.maximum(distances, floor)
+    return blend(distances, np.asarray(colours)[index], float(np.ptp(points, axis=0).max()))
+
+
+BLEND_ROWS = 1 << 20
+"""Vertices blended at a time (bounded temporaries on a survey's mesh)."""
+
+
+def blend(distances: np.ndarray, neighbour_colours: np.ndarray, extent: float) -> np.ndarray:
+    """uint8 [V, 3]: each vertex's inverse-distance-weighted mean of its neighbours' colours
+    (``distances`` [V, k], ``neighbour_colours`` [V, k, 3] float 0..1); distances below
+    ``DISTANCE_FLOOR`` of the cloud's ``extent`` count as that floor."""
+    weights = 1.0 / np.maximum(distances, DISTANCE_FLOOR * max(extent, 1e-300))
     weights /= weights.sum(axis=1, keepdims=True)
-    blended = np.einsum("vk,vkc->vc", weights, np.asarray(colours)[index].astype(np.float64))
-    return to_uint8(blended)
+    out = np.empty((len(distances), 3), dtype=np.uint8)
+    for begin in range(0, len(distances), BLEND_ROWS):
+        part = slice(begin, begin + BLEND_ROWS)
+        out[part] = to_uint8(np.einsum("vk,vkc->vc", weights[part],
+                                       neighbour_colours[part].astype(np.float64)))
+    return out

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from surfr.core.features import bounds
+
 HASH_CHUNK = 1 << 20
 """Points hashed at a time."""
 FAR_FROM_ORIGIN = 16.0
@@ -37,8 +39,7 @@ def hash_offset(points: np.ndarray) -> np.ndarray | float:
     half a metre, so millions of points would share one hash)."""
     if not len(points):
         return 0.0
-    lo = np.array([points[:, axis].min() for axis in range(3)], dtype=np.float64)
-    hi = np.array([points[:, axis].max() for axis in range(3)], dtype=np.float64)
+    lo, hi = (np.asarray(corner, dtype=np.float64) for corner in bounds(points))
     extent = float((hi - lo).max())
     if max(float(np.abs(lo).max()), float(np.abs(hi).max())) <= FAR_FROM_ORIGIN * extent:
         return 0.0

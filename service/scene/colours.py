@@ -1,6 +1,6 @@
 """A tiled mesh's colours, tile by tile: each vertex blends the colours of its nearest points
-among those in the span of the tile whose core holds it, so no search ever spans a survey's millions of
-points at once; the blend is ``surfr.colour.vertex_colours``'s. The colours are read once, for
+among those in the span of the tile whose core holds it, so no search ever spans a survey's
+millions of points at once; the blend is ``surfr.colour.blend``, as for an object. The colours are read once, for
 the rows the vertices need, in file order when they are a memory-mapped ``.npy`` (a survey's
 colours wait on disk while its mesh is made)."""
 from __future__ import annotations
@@ -8,16 +8,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from surfr.colour import COLOUR_NEIGHBOURS, DISTANCE_FLOOR, to_uint8
+from surfr.colour import COLOUR_NEIGHBOURS, blend
+from surfr.core.features import bounds
 from surfr.scene.plan import cell_keys, key_cell
-from surfr.scene.tiles import TiledEncoding
+from surfr.scene.tiles import TiledEncoding, narrow_rows
 
 MAX_REACH = 16
 """Cores a sparse tile's colour search reaches out to before it searches every point."""
 READ_ROWS = 1 << 20
 """Rows of a memory-mapped colour file read at a time."""
-BLEND_ROWS = 1 << 20
-"""Vertices blended at a time (bounded temporaries)."""
 
 
 def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np.ndarray,
@@ -27,17 +26,9 @@ def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np
     which rows the tiles' points are). A tile whose surroundings hold fewer points than a
     vertex blends looks further out."""
     neighbours, distances = nearest_inputs(vertices, tiled, workers)
-    points = tiled.points
-    extent = max(float(points[:, axis].max() - points[:, axis].min()) for axis in range(3))
-    weights = 1.0 / np.maximum(distances, DISTANCE_FLOOR * max(extent, 1e-300))
-    weights /= weights.sum(axis=1, keepdims=True)
+    lo, hi = bounds(tiled.points)
     gathered = take_rows(colours, neighbours.reshape(-1)).reshape(len(vertices), -1, 3)
-    out = np.empty((len(vertices), 3), dtype=np.uint8)
-    for begin in range(0, len(vertices), BLEND_ROWS):
-        part = slice(begin, begin + BLEND_ROWS)
-        out[part] = to_uint8(np.einsum("vk,vkc->vc", weights[part],
-                                       gathered[part].astype(np.float64)))
-    return out
+    return blend(distances, gathered, float((hi - lo).max()))
 
 
 def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
@@ -46,11 +37,7 @@ def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
     tile: their input rows (int64 [V, k]) and distances (float64 [V, k])."""
     plan, points = tiled.plan, tiled.points
     k = min(COLOUR_NEIGHBOURS, len(points))
-    source = None
-    if tiled.kept is not None:
-        source = np.flatnonzero(tiled.kept)
-        if len(tiled.kept) < 2 ** 31:
-            source = source.astype(np.int32)
+    source = None if tiled.kept is None else narrow_rows(np.flatnonzero(tiled.kept))
     neighbours = np.empty((len(vertices), k), dtype=np.int64)
     distances = np.empty((len(vertices), k), dtype=np.float64)
     keys = cell_keys(vertices, plan.origin, plan.core_side)

@@ -53,6 +53,10 @@ class TilePlan:
             return 1.0
         return min(1.0, (self.spacing / self.tile_spacing) ** 2)
 
+    def kept_count(self, count: int) -> int:
+        """How many of a span's ``count`` points its tile keeps (``keep_share``)."""
+        return int(np.ceil(count * self.keep_share))
+
     @property
     def span_side(self) -> float:
         return self.core_side / (1.0 - 2.0 * self.margin_share)
@@ -160,6 +164,14 @@ def pack_key(key: np.ndarray, index: np.ndarray) -> np.ndarray:
     """``key`` with the next axis's cell ``index`` appended (x first, so keys sort as cells
     do in lattice order)."""
     return (key << KEY_BITS) | (index + (1 << (KEY_BITS - 1)))
+
+
+def cells_keys(cells: np.ndarray) -> np.ndarray:
+    """int64 [K]: the ``cell_keys`` key of each cube index [K, 3]."""
+    key = np.zeros(len(cells), dtype=np.int64)
+    for axis in range(3):
+        key = pack_key(key, cells[:, axis])
+    return key
 
 
 def key_cell(keys: np.ndarray) -> np.ndarray:

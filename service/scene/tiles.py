@@ -17,7 +17,7 @@ from surfr.errors import InputError
 from surfr.model.lattice import CachedEvaluator, ValueLattice
 from surfr.options import TileOptions
 from surfr.prepare.checks import MIN_POINTS
-from surfr.scene.plan import TileIndex, TilePlan, cell_keys, pack_key
+from surfr.scene.plan import TileIndex, TilePlan, cell_keys, cells_keys
 from surfr.timing import StageTimer
 
 if TYPE_CHECKING:
@@ -106,8 +106,7 @@ class TiledEncoding:
         """The tile's model-frame float32 points: those in its span, an order-independent
         sample of ``max_tile_points`` where there are more."""
         span = self.points[self.span_rows(tile)]
-        keep = min(self.options.max_tile_points,
-                   int(np.ceil(len(span) * self.plan.keep_share)))
+        keep = min(self.options.max_tile_points, self.plan.kept_count(len(span)))
         if len(span) > keep:
             span = span[hashed_sample(span, keep)]
         return self.plan.normalisation(tile).to_model(span)
@@ -140,7 +139,7 @@ class TiledEncoding:
         """Whether the tile's span holds enough points to encode."""
         if tile not in self._span_counts:
             self._span_counts[tile] = len(self.span_rows(tile))
-        return bool(np.ceil(self._span_counts[tile] * self.plan.keep_share) >= MIN_POINTS)
+        return self.plan.kept_count(self._span_counts[tile]) >= MIN_POINTS
 
     @property
     def nbytes(self) -> int:
@@ -206,9 +205,7 @@ class CoreIndex:
 
     def __init__(self, points: np.ndarray, plan: TilePlan):
         keys = cell_keys(points, plan.origin, plan.core_side)
-        order = np.argsort(keys, kind="stable")
-        self.order = order.astype(np.int32) if len(order) < 2 ** 31 else order
-        del order
+        self.order = narrow_rows(np.argsort(keys, kind="stable"))
         sorted_keys = keys[self.order]
         del keys
         self.keys, self.starts = np.unique(sorted_keys, return_index=True)
@@ -221,11 +218,8 @@ class CoreIndex:
         of it (None: ``self.reach``, as far as a span reaches beyond its core)."""
         reach = self.reach if reach is None else reach
         offsets = np.arange(-reach, reach + 1)
-        near = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"),
-                        axis=-1).reshape(-1, 3) + np.asarray(tile, np.int64)
-        keys = np.zeros(len(near), dtype=np.int64)
-        for axis in range(3):
-            keys = pack_key(keys, near[:, axis])
+        keys = cells_keys(np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"),
+                                   axis=-1).reshape(-1, 3) + np.asarray(tile, np.int64))
         found = np.searchsorted(self.keys, keys)
         found = found[(found < len(self.keys))
                       & (self.keys[np.minimum(found, len(self.keys) - 1)] == keys)]
@@ -233,6 +227,11 @@ class CoreIndex:
             return np.zeros(0, dtype=np.int64)
         return np.sort(np.concatenate([self.order[self.starts[i]:self.ends[i]]
                                        for i in found])).astype(np.int64)
+
+
+def narrow_rows(rows: np.ndarray) -> np.ndarray:
+    """Row indices as int32 where they fit (half the memory of a survey's int64 indices)."""
+    return rows.astype(np.int32) if len(rows) < 2 ** 31 else rows
 
 
 class TileFields:
