@@ -164,6 +164,7 @@ def run_jobs(survey: Path, folder: Path, resolution: int, workers: int) -> dict:
         if state["state"] != "finished":
             raise RuntimeError(f"the job ended {state['state']}: {state.get('error')}")
         data = httpx.get(f"{url}/v1/jobs/{job_id}/result", timeout=120).content
+        worker_seconds = state["result"].get("seconds")
         peaks = {name: round(peak_rss_mb(pid), 1) for name, pid in deployment.pids().items()}
         peaks["api"] = round(peak_rss_mb(api.pid), 1)
     finally:
@@ -174,6 +175,7 @@ def run_jobs(survey: Path, folder: Path, resolution: int, workers: int) -> dict:
     last = progress[-1]
     meshing = [p for p in progress if p.get("tiles_total")]
     return {"seconds": round(seconds, 1), "upload_s": round(submitted, 1),
+            "job_s": round(seconds - submitted, 1), "worker_seconds": worker_seconds,
             "peak_mb": peaks, "tiles": last.get("tiles_total"),
             "tiles_by_worker": last.get("workers"),
             "progress_reports": len(progress), "stages_seen": sorted({p["stage"] for p in progress}),
@@ -253,7 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.one_worker:
         one = run_jobs(survey, folder, args.resolution, 1)
         report["one_worker"] = {**one, "same_bytes": one["sha256"] == report["jobs"]["sha256"],
-                                "ratio": round(report["jobs"]["seconds"] / one["seconds"], 3)}
+                                "ratio": round(report["jobs"]["seconds"] / one["seconds"], 3),
+                                "job_ratio": round(report["jobs"]["job_s"] / one["job_s"], 3)}
         log.info("one worker: %s", report["one_worker"])
     import laspy
 
@@ -285,8 +288,8 @@ def table(report: dict) -> str:
         one = report["one_worker"]
         lines.append(f"| POST /v1/jobs, 1 one-thread worker | {one['seconds']} | "
                      + ", ".join(f"{k[:8]} {v}" for k, v in one["peak_mb"].items())
-                     + f" | {one['tiles']} | two/one {one['ratio']}, same bytes "
-                     f"{one['same_bytes']} |")
+                     + f" | {one['tiles']} | two/one {one['ratio']} (after the upload "
+                     f"{one['job_ratio']}), same bytes {one['same_bytes']} |")
     for name, row in report["meshes"].items():
         if isinstance(row, dict) and "faces" in row:
             lines.append(f"| {name} | | | {row['faces']} faces | gap {row['max_gap_to_ply_mm']}"

@@ -34,6 +34,7 @@ from surfr.pipeline import colour_mesh
 from surfr.scene.mesh import RefineRound
 from surfr.scene.plan import tile_resolution
 from surfr.scene.tiles import TiledEncoding
+from surfr.timing import StageTimer
 
 log = logging.getLogger("surfr.jobs")
 
@@ -115,13 +116,14 @@ def invite_helpers(sharing: TileSharing, spec: JobSpec, most: int) -> TileBoard:
 
 def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: TiledEncoding,
                 clock: TileClock, board: TileBoard | None = None
-                ) -> tuple[RefineRound, TileBoard]:
+                ) -> tuple[RefineRound, TileBoard, StageTimer]:
     """The way this job's rounds of tiles are refined with the other workers, invited now
-    unless ``board`` says they were already."""
+    unless ``board`` says they were already; the timer of the tiles this worker refines."""
     if board is None:
         board = invite_helpers(sharing, spec, len(tiled.plan.tiles) - 1)
     refiner = TileRefiner(engine, tiled, spec.resolution, spec.meshing)
-    return shared_rounds(board, refiner, sharing.worker, sharing.lease_s, clock), board
+    return (shared_rounds(board, refiner, sharing.worker, sharing.lease_s, clock), board,
+            refiner.timer)
 
 
 def finished_progress(last: JobProgress) -> JobProgress:
@@ -136,9 +138,11 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     result. With ``sharing``, a scene's tiles are refined by every worker on the queue. Raises
     what the engine raises (InputError, NoSurfaceError, WorkCancelled)."""
     region = parse_region(spec.region)
+    started = time.monotonic()
     points = spool.cloud(spec.job_id)  # the colours are read when the mesh is made
+    read_s = time.monotonic() - started
     report(JobProgress(stage="encoding"))
-    board, refine_round, clock = None, None, TileClock(report)
+    board, refine_round, clock, tile_timer = None, None, TileClock(report), StageTimer()
     cleanup = cleanup_options(spec.raw)
     try:
         if sharing is not None and spec.points > engine.tiles.tile_above_points:
@@ -159,7 +163,8 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
         report(JobProgress(stage="meshing"))
         held_bytes = encoding.values.nbytes
         if sharing is not None and isinstance(encoding, TiledEncoding):
-            refine_round, board = share_tiles(sharing, spec, engine, encoding, clock, board)
+            refine_round, board, tile_timer = share_tiles(sharing, spec, engine, encoding,
+                                                          clock, board)
         # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one
         # set of bytes).
         mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
@@ -177,11 +182,19 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     points = colours = encoding = refine_round = None  # (a survey's) memory: to the file
     report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total,
                        workers=clock.workers))
+    with_colours = time.monotonic()
     data = write_mesh(mesh, spec.fmt)
     spool.put_result(spec.job_id, spec.fmt, data)
+    seconds = {"read": read_s, **mesh.timings, "write": time.monotonic() - with_colours}
+    seconds.pop("total", None)
+    for stage, value in tile_timer.as_dict().items():  # the tiles this worker refined
+        seconds[stage] = seconds.get(stage, 0.0) + value
+    seconds = {stage: round(value, 3) for stage, value in seconds.items()}
+    seconds["wall"] = round(time.monotonic() - started, 3)
+    log.info("job %s: %s", spec.job_id, seconds)
     return {"format": spec.fmt, "bytes": len(data), "vertices": len(mesh.vertices),
             "faces": len(mesh.faces), "decoder_queries": mesh.decoder_queries,
-            "tiles": mesh.tiles,
+            "tiles": mesh.tiles, "seconds": seconds,
             "etag": mesh_etag(engine, spec.cloud_id, spec.resolution, spec.fmt, region,
                               spec.ensemble, spec.meshing, cleanup)}
 

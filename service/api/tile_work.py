@@ -225,5 +225,6 @@ def help_with_tiles(help_spec: TileHelp, engine, tiled: TiledEncoding, redis: Re
                       help_spec.ttl_s)
     refiner = TileRefiner(engine, tiled, help_spec.resolution, help_spec.meshing)
     refined = work_board(board, refiner, worker, help_spec.lease_s, board.is_open)
-    log.info("helped job %s with %d tiles", help_spec.job_id, refined)
+    log.info("helped job %s with %d tiles: %s", help_spec.job_id, refined,
+             {stage: round(value, 3) for stage, value in refiner.timer.as_dict().items()})
     return refined

@@ -181,7 +181,29 @@ def key_cell(keys: np.ndarray) -> np.ndarray:
                      for axis in range(3)], axis=1)
 
 
+MAX_CELL_TABLE = 1 << 24
+"""Cubes in ``occupied_cells``' table of the cloud's box (16 MB); a box of more is sorted."""
+CELL_CHUNK = 1 << 20
+"""Points marked in the table at a time."""
+
+
 def occupied_cells(points: np.ndarray, origin: np.ndarray, side: float) -> tuple[TileIndex, ...]:
-    """The cubes of ``side`` from ``origin`` holding points, in lattice order."""
-    cells = key_cell(np.unique(cell_keys(points, origin, side)))
+    """The cubes of ``side`` from ``origin`` holding points, in lattice order: marked in a
+    boolean table of the cubes over the points' box (no sort of a survey's millions of keys)
+    when that box has at most ``MAX_CELL_TABLE`` cubes."""
+    lo, hi = bounds(points)
+    first = np.floor((lo - origin) / side).astype(np.int64)
+    shape = np.floor((hi - origin) / side).astype(np.int64) - first + 1
+    if int(np.prod(shape)) > MAX_CELL_TABLE:
+        cells = key_cell(np.unique(cell_keys(points, origin, side)))
+    else:
+        table = np.zeros(int(np.prod(shape)), dtype=bool)
+        for begin in range(0, len(points), CELL_CHUNK):
+            flat = np.zeros(min(CELL_CHUNK, len(points) - begin), dtype=np.int64)
+            for axis in range(3):  # as cell_keys: x first, so the table is in lattice order
+                index = np.floor((points[begin:begin + CELL_CHUNK, axis] - origin[axis])
+                                 / side).astype(np.int64) - first[axis]
+                flat = flat * int(shape[axis]) + np.clip(index, 0, shape[axis] - 1)
+            table[flat] = True
+        cells = np.stack(np.unravel_index(np.flatnonzero(table), tuple(shape)), axis=1) + first
     return tuple(tuple(int(i) for i in cell) for cell in cells)

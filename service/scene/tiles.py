@@ -97,10 +97,10 @@ class TiledEncoding:
 
     def span_rows(self, tile: TileIndex) -> np.ndarray:
         """Sorted indices of the points in the tile's span: those of the cores around it
-        (``CoreIndex``) that lie in the span, so a tile never scans the whole cloud."""
-        rows = self.rows_around(tile)
-        inside = self.plan.span_points(self.points[rows], tile)
-        return rows[inside]
+        (``CoreIndex.span``), so a tile never scans the whole cloud."""
+        if self._cores is None:
+            self._cores = CoreIndex(self.points, self.plan)
+        return self._cores.span(tile, self.plan, self.points)
 
     def tile_cloud(self, tile: TileIndex) -> np.ndarray:
         """The tile's model-frame float32 points: those in its span, an order-independent
@@ -227,6 +227,30 @@ class CoreIndex:
             return np.zeros(0, dtype=np.int64)
         return np.sort(np.concatenate([self.order[self.starts[i]:self.ends[i]]
                                        for i in found])).astype(np.int64)
+
+
+    def span(self, tile: TileIndex, plan: TilePlan, points: np.ndarray) -> np.ndarray:
+        """Sorted indices of the points in ``tile``'s span (``TilePlan.span_points``): a core's
+        points lie inside the span along every axis it shares with the tile's core, so only the
+        axes along which a neighbouring core lies off it are tested."""
+        lo = plan.origin + np.asarray(tile) * plan.core_side - plan.margin_share * plan.span_side
+        hi = lo + plan.span_side
+        reach = np.arange(-self.reach, self.reach + 1)
+        offsets = np.stack(np.meshgrid(reach, reach, reach, indexing="ij"), axis=-1).reshape(-1, 3)
+        keys = cells_keys(offsets + np.asarray(tile, np.int64))
+        found = np.searchsorted(self.keys, keys)
+        there = (found < len(self.keys)) & (self.keys[np.minimum(found, len(self.keys) - 1)]
+                                            == keys)
+        pieces = []
+        for offset, group in zip(offsets[there], found[there]):
+            rows = self.order[self.starts[group]:self.ends[group]]
+            for axis in np.flatnonzero(offset):
+                coordinate = points[rows, axis]
+                rows = rows[(coordinate >= lo[axis]) & (coordinate < hi[axis])]
+            pieces.append(rows)
+        if not pieces:
+            return np.zeros(0, dtype=np.int64)
+        return np.sort(np.concatenate(pieces)).astype(np.int64)
 
 
 def narrow_rows(rows: np.ndarray) -> np.ndarray:
