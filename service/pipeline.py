@@ -105,7 +105,8 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
             "box that the cloud's surface crosses")
     if meshing.surface == "open":                                      # trim (open surface)
         with timer.stage("trim"):
-            faces = trim_far_faces(vertices, faces, encoding.points, levels[0].voxel, meshing)
+            faces = trim_far_faces(vertices, faces, encoding.points, levels[0].voxel, meshing,
+                                   engine.workers)
             vertices, faces = used_vertices(vertices, faces)
     with timer.stage("postprocess"):                                   # clean up
         vertices, faces = clean_up(vertices, faces, lattice_resolution(levels[0]), cleanup)

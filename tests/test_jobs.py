@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from rq.job import Job
 
 from api_support import (REPO, RedisServer, npy_bytes, ply_bytes, sphere_cloud, stop_process,
                          wait_for_job, wait_until)
@@ -214,6 +215,12 @@ def test_a_job_runs_on_a_real_worker_with_the_bytes_of_the_in_process_one(client
             assert done["state"] == "finished", (done, (tmp_path / "worker.log").read_text())
             result = remote.get(f"/v1/jobs/{done['id']}/result")
             assert result.status_code == 200 and result.content == local_bytes
+            # a job failing on its own fails once: retries are for a worker that died
+            failing = remote.post("/v1/jobs", content=data, params={
+                **PARAMS, "input_format": "ply", "region": "100,100,100,101,101,101"}).json()
+            failed = wait_for_job(remote, failing["id"], timeout_s=60)
+            assert failed["state"] == "failed" and failed["error"]["status"] == 422, failed
+            assert Job.fetch(failing["id"], connection=server.client()).retries_left == 0
             # a running job on the worker is stopped by DELETE
             slow = submit(remote, ply_bytes(sphere_cloud(3000, seed=16)), resolution=384)
             slow_id = slow.json()["id"]

@@ -1,6 +1,7 @@
 """The tiles of one scene job shared by every worker on the queue: two real `surfr worker`
 processes on a real redis-server both refine tiles of one job, the mesh has the bytes of the
-same job run in one process, and a worker killed (SIGKILL) mid-job loses nothing."""
+same job run in one process, and a worker killed (SIGKILL) mid-job loses nothing: a helper's
+tile goes to another worker, a job whose own worker died is run again by the survivor."""
 from __future__ import annotations
 
 import os
@@ -31,6 +32,7 @@ pytestmark = pytest.mark.skipif(RedisServer.binary is None, reason="redis-server
 
 PARAMS = {"resolution": 48, "format": "ply", "input_format": "npy"}
 LEASE_S = 2.0
+HEARTBEAT_S = 0.5
 
 
 def start_worker(env: dict, log_path) -> subprocess.Popen:
@@ -84,7 +86,8 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
 
     server = RedisServer().start()
     env = {**os.environ, "SURFR_REDIS_URL": server.url, "SURFR_SPOOL_DIR": str(tmp_path),
-           "SURFR_THREADS": "1", "SURFR_WARM_UP": "false", "SURFR_TILE_LEASE_S": str(LEASE_S)}
+           "SURFR_THREADS": "1", "SURFR_WARM_UP": "false", "SURFR_TILE_LEASE_S": str(LEASE_S),
+           "SURFR_WORKER_HEARTBEAT_S": str(HEARTBEAT_S)}
     workers = [start_worker(env, tmp_path / f"worker-{i}.log") for i in range(2)]
     redis = server.client()
     try:
@@ -114,6 +117,24 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
             assert remote.get(f"/v1/jobs/{job_id}/result").content == one_process
             logs = "".join(p.read_text() for p in tmp_path.glob("worker-*.log"))
             assert "lost by its worker: back on the board" in logs  # it died holding a tile
+
+            # a fresh worker joins; the job's own worker is killed mid-job: RQ runs the job
+            # again on the survivor (its heartbeat stopped), which keeps the tiles refined
+            known = {w.name for w in Worker.all(connection=redis)}
+            workers.append(start_worker(env, tmp_path / "worker-2.log"))
+            wait_until(lambda: {w.name for w in Worker.all(connection=redis)} - known, 60,
+                       "a third worker")
+            job_id = remote.post("/v1/jobs", params=PARAMS, content=cloud).json()["id"]
+            wait_until(lambda: (remote.get(f"/v1/jobs/{job_id}").json()["progress"]
+                                .get("tiles_done") or 0) >= 2, 60, "two tiles refined")
+            owner = Job.fetch(job_id, connection=redis).worker_name
+            os.kill(next(w.pid for w in Worker.all(connection=redis) if w.name == owner),
+                    signal.SIGKILL)
+            done = wait_for_job(remote, job_id)
+            assert done["state"] == "finished", done
+            assert Job.fetch(job_id, connection=redis).worker_name != owner
+            assert Job.fetch(job_id, connection=redis).retries_left == Settings().job_retries - 1
+            assert remote.get(f"/v1/jobs/{job_id}/result").content == one_process
     finally:
         for process in workers:
             stop_process(process)

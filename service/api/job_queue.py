@@ -18,7 +18,7 @@ from datetime import datetime
 from typing import Protocol
 
 from redis import Redis, RedisError
-from rq import Queue
+from rq import Queue, Retry
 from rq.command import send_stop_job_command
 from rq.exceptions import InvalidJobOperation, NoSuchJobError
 from rq.job import Job
@@ -200,6 +200,7 @@ class RqJobs:
             rq_job, spec, job_id=spec.job_id, job_timeout=settings.job_timeout_s,
             result_ttl=settings.job_result_ttl_s, failure_ttl=settings.job_result_ttl_s,
             ttl=settings.job_queued_ttl_s, meta={"progress": JobProgress().model_dump()},
+            retry=Retry(max=settings.job_retries) if settings.job_retries else None,
             description=f"mesh {spec.cloud_id[:16]} at {spec.resolution}"))
         return job_info(spec, "queued", JobProgress(), None, None, None, None)
 

@@ -9,6 +9,7 @@ RQ in :class:`SurfrWorker`), so a job's bytes are the synchronous endpoint's byt
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,6 +19,7 @@ from rq import Queue, SimpleWorker, Worker, get_current_job
 from rq.timeouts import JobTimeoutException
 
 from surfr.api.errors import ApiError, engine_error_body
+from surfr.api.heartbeat import LIVE_BEATS, heartbeats
 from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
 from surfr.api.settings import Settings
@@ -238,6 +240,7 @@ class WorkerState:
     spool: Spool
     redis: Redis | None = None
     name: str = ""
+    worker: Worker | None = None
     running: WorkControl | None = None
 
 
@@ -269,12 +272,14 @@ def rq_job(spec: JobSpec) -> dict:
     sharing = None if state.redis is None else TileSharing(
         state.redis, state.name, state.settings.tile_lease_s, state.settings.job_timeout_s)
     try:
-        result = run_controlled(spec, state.engine, state.cache, state.spool, report,
-                                state.running, state.settings.trim_memory, sharing)
+        with heartbeats(state.worker, job, state.settings.worker_heartbeat_s):
+            result = run_controlled(spec, state.engine, state.cache, state.spool, report,
+                                    state.running, state.settings.trim_memory, sharing)
     except WorkCancelled:
         log.info("job %s cancelled", spec.job_id)
         raise  # RQ marks it stopped (send_stop_job_command asked for it)
     except BaseException as error:
+        job.retries_left = 0  # retries are for a worker that died, not for the job's own fault
         job.meta["error"] = failure_body(error, state.settings.job_timeout_s).model_dump(
             exclude_none=True)
         job.save_meta()
@@ -336,8 +341,12 @@ def run_worker(settings: Settings, burst: bool = False) -> None:
     except RedisError as error:
         raise InputError(f"cannot reach Redis at SURFR_REDIS_URL={settings.redis_url}: "
                          f"{error}") from None
-    worker = SurfrWorker([QUEUE_NAME], connection=connection)
-    _WORKER.redis, _WORKER.name = connection, worker.name
+    # an idle worker looks for abandoned jobs (RqJobs' retries) every few heartbeats
+    beat = settings.worker_heartbeat_s
+    worker = SurfrWorker([QUEUE_NAME], connection=connection,
+                         worker_ttl=max(16, math.ceil(6 * beat)),
+                         maintenance_interval=max(2, math.ceil(LIVE_BEATS * beat)))
+    _WORKER.redis, _WORKER.name, _WORKER.worker = connection, worker.name, worker
     log.info("SurfR worker %s: model %s, queue %r on %s, spool %s", worker.name,
              engine.model_version, QUEUE_NAME, settings.redis_url, _WORKER.spool.folder)
     worker.work(burst=burst, with_scheduler=False)

@@ -138,6 +138,13 @@ class Settings(BaseSettings):
         "after).")
     job_timeout_s: int = Field(
         3600, ge=1, description="Seconds a job may run before it is stopped and failed.")
+    job_retries: int = Field(
+        2, ge=0, description="Times a job is run again, by another worker, when the worker "
+        "running it stops (killed, out of memory, its machine gone); the tiles it refined are "
+        "kept. A job that fails on its own (bad input, no surface) is not run again.")
+    worker_heartbeat_s: float = Field(
+        10.0, gt=0, description="How often a worker running a job tells Redis it is alive; a "
+        "job not heard of for 4 beats counts as abandoned (SURFR_JOB_RETRIES).")
     tile_lease_s: float = Field(
         30.0, gt=0, description="Seconds a worker may hold one tile of a shared scene job "
         "before the tile is given to another worker (its own worker presumed lost).")

@@ -19,30 +19,32 @@ TRIM_CHUNK = 500_000
 
 
 def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, voxel: float,
-                   options: MeshOptions) -> np.ndarray:
+                   options: MeshOptions, workers: int = 1) -> np.ndarray:
     """The faces of an open surface: those whose centroid lies within ``trim_spacings`` local
     point spacings (the nearest point's distance to its 8th neighbour, on an order-independent
     sample) or ``trim_voxels`` voxels of a point, and whose nearest point does not lie more than
     ``trim_behind_voxels`` voxels behind them (inside the solid: the underside of a ground
-    closed as a slab, the outer side of a wall scanned from within)."""
+    closed as a slab, the outer side of a wall scanned from within). ``workers``: threads of
+    the neighbour searches."""
     if not len(faces):
         return faces
     sample = points[hashed_sample(points, TRIM_SAMPLE)]
     tree = cKDTree(sample)
-    spacing = tree.query(sample, 9, workers=-1)[0][:, -1]
+    spacing = tree.query(sample, 9, workers=workers)[0][:, -1]
     near = np.empty(len(faces), dtype=bool)
     for begin in range(0, len(faces), TRIM_CHUNK):  # chunks: a scene's mesh has millions
         chunk = faces[begin:begin + TRIM_CHUNK]
         centroids = (vertices[chunk[:, 0]] + vertices[chunk[:, 1]] + vertices[chunk[:, 2]]) / 3
-        distance, nearest = tree.query(centroids, 1, workers=-1)
+        distance, nearest = tree.query(centroids, 1, workers=workers)
         near[begin:begin + TRIM_CHUNK] = distance <= np.maximum(
             options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
-    behind = behind_the_points(vertices, faces, tree, sample, options.trim_behind_voxels * voxel)
+    behind = behind_the_points(vertices, faces, tree, sample, options.trim_behind_voxels * voxel,
+                               workers)
     return without_crumbs(vertices, faces[near & ~behind])
 
 
 def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
-                      sample: np.ndarray, depth: float) -> np.ndarray:
+                      sample: np.ndarray, depth: float, workers: int = 1) -> np.ndarray:
     """Boolean [F]: faces with two or more vertices farther than ``depth`` from every point
     whose nearest point lies behind them (more than 60° from the vertex normal's side). Vertex
     normals (area-weighted) rather than face normals, so a staircase of propagated signs counts
@@ -54,7 +56,7 @@ def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
         face_normals = np.cross(vertices[chunk[:, 1]] - first, vertices[chunk[:, 2]] - first)
         for corner in range(3):
             np.add.at(normals, chunk[:, corner], face_normals)
-    distance, nearest = tree.query(vertices, 1, workers=-1)
+    distance, nearest = tree.query(vertices, 1, workers=workers)
     towards = np.sum((sample[nearest] - vertices) * normals, axis=1)
     vertex_behind = (towards < -0.5 * distance * np.linalg.norm(normals, axis=1)) & (
         distance > depth)

@@ -47,7 +47,7 @@ def prepare_cloud(points: object, options: PrepareOptions, tiles: TileOptions,
         if len(points) < MIN_POINTS:
             raise InputError(f"only {len(points)} of {len(stray)} points lie together (the rest "
                              f"are scattered far apart); at least {MIN_POINTS} are needed")
-    plan = plan_tiles(points, tiles)
+    plan = plan_tiles(points, tiles, workers)
     if plan is not None:
         return PreparedCloud(points=points, outliers=left_out, plan=plan,
                              kept=~stray if left_out else None)

@@ -103,14 +103,14 @@ def tile_resolution(resolution: int) -> int:
     return max(32, int(round(resolution / 8)) * 8)
 
 
-def cloud_spacing(points: np.ndarray, options: TileOptions) -> float:
+def cloud_spacing(points: np.ndarray, options: TileOptions, workers: int = 1) -> float:
     """Median distance (input units) to the ``spacing_neighbour``-th nearest point, measured on
-    an order-independent sample of the cloud against the whole cloud."""
+    an order-independent sample of the cloud against the whole cloud (``workers`` threads)."""
     sample = points[hashed_sample(points, options.spacing_sample)]
     # unbalanced and with big leaves: built in half the time, a third of the memory on a
     # survey, the same distances
     tree = cKDTree(points, leafsize=64, balanced_tree=False)
-    distance, _ = tree.query(sample, options.spacing_neighbour + 1, workers=-1)
+    distance, _ = tree.query(sample, options.spacing_neighbour + 1, workers=workers)
     return float(np.median(distance[:, -1]))
 
 
@@ -123,11 +123,11 @@ def is_flat_and_dense(points: np.ndarray, options: TileOptions) -> bool:
     return bool(spread[0] < options.max_flatness * spread[2])
 
 
-def plan_tiles(points: np.ndarray, options: TileOptions) -> TilePlan | None:
+def plan_tiles(points: np.ndarray, options: TileOptions, workers: int = 1) -> TilePlan | None:
     """The tile plan of an input-frame cloud [P, 3], or None when one cube fits it (it is then
-    reconstructed exactly as an object)."""
+    reconstructed exactly as an object); ``workers``: threads of the spacing's search."""
     lo, hi = bounds(points)
-    spacing = cloud_spacing(points, options)
+    spacing = cloud_spacing(points, options, workers)
     model_spacing = spacing * MODEL_EXTENT / float((hi - lo).max())
     if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
             and not is_flat_and_dense(points, options)):
