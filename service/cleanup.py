@@ -56,11 +56,12 @@ def vertex_adjacency(faces: np.ndarray, num_vertices: int) -> sparse.csr_matrix:
     face-adjacency arrays cost ~400 MB on the 1M-face meshes of resolution 512.
     """
     tails, heads = half_edges(faces)                       # and each reversed
-    adjacency = sparse.csr_matrix(
-        (np.ones(2 * len(tails), np.float32),
-         (np.concatenate([tails, heads]), np.concatenate([heads, tails]))),
-        shape=(num_vertices, num_vertices))
-    adjacency.data[:] = 1.0                                # interior edges were counted twice
+    rows, cols = np.concatenate([tails, heads]), np.concatenate([heads, tails])
+    del tails, heads
+    # int8 entries: a quarter of float32's bytes on a survey's millions of edges
+    adjacency = sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)),
+                                  shape=(num_vertices, num_vertices))
+    adjacency.data[:] = 1                                  # interior edges were counted twice
     return adjacency
 
 
@@ -73,7 +74,8 @@ def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def umbrella_operator(adjacency: sparse.csr_matrix) -> sparse.csr_matrix:
     """The equal-weight Laplacian smoothing operator (each row the mean of the vertex's
     neighbours), as ``trimesh.smoothing.laplacian_calculation(equal_weight=True)`` defines it."""
-    degree = np.asarray(adjacency.sum(axis=1)).reshape(-1)
+    # float32 degrees (the weights' rounding the pinned meshes were made with)
+    degree = np.asarray(adjacency.sum(axis=1, dtype=np.float32)).reshape(-1)
     return (sparse.diags(1.0 / np.maximum(degree, 1.0)) @ adjacency.astype(np.float64)).tocsr()
 
 

@@ -44,7 +44,7 @@ def test_a_tile_gathers_the_points_a_whole_cloud_search_finds(exact_ground_with_
     assert isinstance(tiled, TiledEncoding) and len(tiled.plan.tiles) > 20
     around = list(tiled.plan.tiles) + [(-5, -5, 0), (1000, 0, 0)]  # and two without points
     for tile in around:
-        expected = np.flatnonzero(tiled.plan.span_points(tiled.points, tile))
+        expected = np.flatnonzero(tiled.plan.span_points(tiled.input_points(), tile))
         np.testing.assert_array_equal(tiled.span_rows(tile), expected)
 
 

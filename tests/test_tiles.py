@@ -111,7 +111,7 @@ def test_a_tiled_encoding_survives_bytes(exact_torus):
     engine, encoding = exact_torus
     back = encoding_from_bytes(encoding.to_bytes())
     assert isinstance(back, TiledEncoding) and back.plan.tiles == encoding.plan.tiles
-    np.testing.assert_array_equal(back.points, encoding.points)
+    np.testing.assert_array_equal(back.local_points, encoding.local_points)
     first = engine.mesh(encoding, 48, meshing=CLOSED)
     again = engine.mesh(back, 48, meshing=CLOSED)
     np.testing.assert_array_equal(again.faces, first.faces)
@@ -149,7 +149,7 @@ def test_an_open_ground_comes_back_as_one_sheet_without_holes(exact_ground):
     sheet = opened.to_trimesh()
     assert len(sheet.split(only_watertight=False)) == 1
     centroids = sheet.triangles_center
-    gap, _ = cKDTree(centroids).query(encoding.points[::7])
+    gap, _ = cKDTree(centroids).query(encoding.input_points()[::7])
     assert gap.max() < 3 * encoding.plan.spacing
     # the surface is where the points are (smoothing rounds the box's edges a little)
     assert np.percentile(np.abs(ground_sdf(opened.vertices)), 99) < 0.5 * encoding.plan.voxel(64)
@@ -174,7 +174,8 @@ def test_the_underside_of_a_thin_slab_is_trimmed_as_behind_the_points():
     assert np.mean(under_the_scan(kept)[:, 2] < -0.045) > 0.3  # the underside, 6 cm down
     opened = engine.mesh(encoding, 128, meshing=no_rule.replace(trim_behind_voxels=0.5))
     assert np.mean(under_the_scan(opened)[:, 2] < -0.045) < 0.01
-    gap, _ = cKDTree(opened.to_trimesh().triangles_center).query(encoding.points[::7])
+    gap, _ = cKDTree(opened.to_trimesh().triangles_center).query(
+        encoding.input_points()[::7])
     assert gap.max() < 3 * encoding.plan.spacing  # the top has no holes
 
 

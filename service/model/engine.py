@@ -36,7 +36,7 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
 from surfr.scene.mesh import RefineRound, TileProgress, mesh_tiled
-from surfr.scene.tiles import TiledEncoding, TileValues, tiled_sdf
+from surfr.scene.tiles import TiledEncoding, TileValues, local_frame, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
 
@@ -150,7 +150,8 @@ class Engine:
         with timer.stage("encode"):
             prepared = prepare_cloud(points, self.prepare, self.tiles, self.workers)
         if prepared.plan is not None:
-            return TiledEncoding(plan=prepared.plan, points=prepared.points,
+            return TiledEncoding(plan=prepared.plan,
+                                 local_points=local_frame(prepared.points, prepared.plan.origin),
                                  model_version=self.model_version, outliers=prepared.outliers,
                                  kept=prepared.kept,
                                  options=self.tiles, timings=timer.as_dict())

@@ -26,7 +26,7 @@ def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np
     which rows the tiles' points are). A tile whose surroundings hold fewer points than a
     vertex blends looks further out."""
     neighbours, distances = nearest_inputs(vertices, tiled, workers)
-    lo, hi = bounds(tiled.points)
+    lo, hi = bounds(tiled.local_points)
     gathered = take_rows(colours, neighbours.reshape(-1)).reshape(len(vertices), -1, 3)
     return blend(distances, gathered, float((hi - lo).max()))
 
@@ -35,12 +35,13 @@ def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
                    ) -> tuple[np.ndarray, np.ndarray]:
     """For each vertex its ``COLOUR_NEIGHBOURS`` nearest points among those around its owner
     tile: their input rows (int64 [V, k]) and distances (float64 [V, k])."""
-    plan, points = tiled.plan, tiled.points
+    plan, points = tiled.plan, tiled.local_points  # relative to plan.origin
     k = min(COLOUR_NEIGHBOURS, len(points))
     source = None if tiled.kept is None else narrow_rows(np.flatnonzero(tiled.kept))
     neighbours = np.empty((len(vertices), k), dtype=np.int64)
     distances = np.empty((len(vertices), k), dtype=np.float64)
-    keys = cell_keys(vertices, plan.origin, plan.core_side)
+    vertices = vertices - plan.origin
+    keys = cell_keys(vertices, np.zeros(3), plan.core_side)
     order = np.argsort(keys, kind="stable")
     owners, starts = np.unique(keys[order], return_index=True)
     ends = np.append(starts[1:], len(order))
@@ -53,7 +54,7 @@ def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
             near = tiled.rows_around(tile, reach)
         if len(near) < k:
             near = np.arange(len(points))
-        centre = plan.origin + np.asarray(tile) * plan.core_side  # a frame near the points
+        centre = np.asarray(tile) * plan.core_side  # the core's corner: a frame near the points
         # unbalanced: built in two thirds of the time, the same neighbours
         found, index = cKDTree(points[near] - centre, balanced_tree=False).query(
             vertices[rows] - centre, k=k, workers=workers)

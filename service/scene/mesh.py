@@ -76,8 +76,8 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
             faces = faces_in_region(vertices, faces, region)
     if meshing.surface in ("auto", "open"):
         with timer.stage("trim"):                                            # trim
-            faces = trim_far_faces(vertices, faces, tiled.points, plan.voxel(resolution),
-                                   meshing, engine.workers)
+            faces = trim_far_faces(vertices - plan.origin, faces, tiled.local_points,
+                                   plan.voxel(resolution), meshing, engine.workers)
     vertices, faces = used_vertices(vertices, faces)
     if len(faces) == 0:
         raise NoSurfaceError("no surface found in the tiles meshed: choose a region that the "

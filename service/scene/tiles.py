@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from surfr.core.features import bounds
 from surfr.core.sampling import hashed_sample
 from surfr.errors import InputError
 from surfr.model.lattice import CachedEvaluator, ValueLattice
@@ -24,7 +25,18 @@ if TYPE_CHECKING:
     from surfr.model.engine import Engine
 
 
-TILED_FORMAT = "surfr-tiled-encoding-1"
+TILED_FORMAT = "surfr-tiled-encoding-2"
+LOCAL_CHUNK = 1 << 20
+"""Points moved into the plan's frame at a time (bounded float64 temporaries on a survey)."""
+
+
+def local_frame(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """float32 [P, 3]: input-frame ``points`` relative to ``origin`` (a tile plan's low
+    corner): half the memory of float64, to about a ten-millionth of the cloud's extent."""
+    local = np.empty((len(points), 3), dtype=np.float32)
+    for begin in range(0, len(points), LOCAL_CHUNK):
+        local[begin:begin + LOCAL_CHUNK] = points[begin:begin + LOCAL_CHUNK] - origin
+    return local
 
 
 class TileValues(dict):
@@ -70,16 +82,17 @@ def encoding_from_bytes(data: bytes):
 
 @dataclass(eq=False)
 class TiledEncoding:
-    """A cloud reconstructed in tiles: the input-frame float64 ``points`` (strays left out),
-    their ``plan``, and per tile its encoding (cached) and decoded values."""
+    """A cloud reconstructed in tiles: its points (strays left out) as float32 ``local_points``
+    relative to ``plan.origin`` (``local_frame``), their ``plan``, and per tile its encoding
+    (cached) and decoded values."""
 
     plan: TilePlan
-    points: np.ndarray
+    local_points: np.ndarray
     model_version: str
     options: TileOptions
     outliers: int = 0
     kept: np.ndarray | None = None
-    """Boolean [input points]: which input points ``points`` holds (None: all), so the input's
+    """Boolean [input points]: which input points ``local_points`` holds (None: all), so the input's
     colours can be matched to them."""
     timings: dict[str, float] = field(default_factory=dict)
     values: TileValues = field(default_factory=lambda: TileValues())
@@ -92,20 +105,31 @@ class TiledEncoding:
         """Sorted indices of the points in the cores within ``reach`` cores of ``tile``'s
         (None: those its span reaches)."""
         if self._cores is None:
-            self._cores = CoreIndex(self.points, self.plan)
+            self._cores = CoreIndex(self.local_points, self.plan)
         return self._cores.around(tile, reach)
 
     def span_rows(self, tile: TileIndex) -> np.ndarray:
         """Sorted indices of the points in the tile's span: those of the cores around it
         (``CoreIndex.span``), so a tile never scans the whole cloud."""
         if self._cores is None:
-            self._cores = CoreIndex(self.points, self.plan)
-        return self._cores.span(tile, self.plan, self.points)
+            self._cores = CoreIndex(self.local_points, self.plan)
+        return self._cores.span(tile, self.plan, self.local_points)
+
+    def input_points(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """float64 input-frame points (of ``rows``; None: all)."""
+        local = self.local_points if rows is None else self.local_points[rows]
+        return local.astype(np.float64) + self.plan.origin
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The points' input-frame low and high corners."""
+        lo, hi = bounds(self.local_points)
+        return (lo.astype(np.float64) + self.plan.origin,
+                hi.astype(np.float64) + self.plan.origin)
 
     def tile_cloud(self, tile: TileIndex) -> np.ndarray:
         """The tile's model-frame float32 points: those in its span, an order-independent
         sample of ``max_tile_points`` where there are more."""
-        span = self.points[self.span_rows(tile)]
+        span = self.input_points(self.span_rows(tile))
         keep = min(self.options.max_tile_points, self.plan.kept_count(len(span)))
         if len(span) > keep:
             span = span[hashed_sample(span, keep)]
@@ -143,11 +167,11 @@ class TiledEncoding:
 
     @property
     def nbytes(self) -> int:
-        return (self.points.nbytes + self.values.nbytes
+        return (self.local_points.nbytes + self.values.nbytes
                 + sum(e.nbytes for e, _ in self._encoded.values()))
 
     def to_bytes(self) -> bytes:
-        """An uncompressed ``.npz`` (no pickles): the points, the plan and the options; the
+        """An uncompressed ``.npz`` (no pickles): the local points, the plan and the options; the
         tiles are encoded again where they are meshed, and the values are stored on their own
         (``TileValues.to_bytes``)."""
         plan = self.plan
@@ -160,7 +184,7 @@ class TiledEncoding:
         kept = {} if self.kept is None else {"kept": np.packbits(self.kept),
                                              "kept_count": np.array([len(self.kept)])}
         np.savez(buffer, header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
-                 points=self.points, origin=plan.origin,
+                 local_points=self.local_points, origin=plan.origin,
                  tiles=np.array(plan.tiles, dtype=np.int64).reshape(-1, 3), **kept)
         return buffer.getvalue()
 
@@ -173,7 +197,8 @@ class TiledEncoding:
                 if header.get("format") != TILED_FORMAT:
                     raise InputError(f"tiled encoding format {header.get('format')!r} is not "
                                      f"{TILED_FORMAT}: encode the cloud again")
-                points, origin, tiles = archive["points"], archive["origin"], archive["tiles"]
+                points, origin = archive["local_points"], archive["origin"]
+                tiles = archive["tiles"]
                 kept = None
                 if "kept" in archive.files:
                     kept = np.unpackbits(archive["kept"], count=int(archive["kept_count"][0])
@@ -190,21 +215,22 @@ class TiledEncoding:
         except Exception as error:  # zip, npy, JSON and key errors all mean the same
             raise InputError(f"not a SurfR tiled encoding ({type(error).__name__}: "
                              f"{error})") from error
-        if (points.dtype != np.float64 or points.ndim != 2 or points.shape[1] != 3
+        if (points.dtype != np.float32 or points.ndim != 2 or points.shape[1] != 3
                 or not np.isfinite(points).all() or origin.shape != (3,)
                 or (kept is not None and int(kept.sum()) != len(points))
                 or not np.isfinite(origin).all() or not plan.core_side > 0 or not plan.tiles):
             raise InputError("corrupt SurfR tiled encoding: arrays or plan do not match")
-        return cls(plan=plan, points=points, model_version=str(header["model_version"]),
+        return cls(plan=plan, local_points=points, model_version=str(header["model_version"]),
                    options=options, outliers=int(header["outliers"]), kept=kept)
 
 
 class CoreIndex:
     """The cloud's point indices grouped by the tile core holding each point (a stable sort of
-    their core keys), so the points around a tile are gathered from its neighbours' groups."""
+    their core keys), so the points around a tile are gathered from its neighbours' groups;
+    ``local_points`` are relative to the plan's origin."""
 
-    def __init__(self, points: np.ndarray, plan: TilePlan):
-        keys = cell_keys(points, plan.origin, plan.core_side)
+    def __init__(self, local_points: np.ndarray, plan: TilePlan):
+        keys = cell_keys(local_points, np.zeros(3), plan.core_side)
         self.order = narrow_rows(np.argsort(keys, kind="stable"))
         sorted_keys = keys[self.order]
         del keys
@@ -229,11 +255,11 @@ class CoreIndex:
                                        for i in found])).astype(np.int64)
 
 
-    def span(self, tile: TileIndex, plan: TilePlan, points: np.ndarray) -> np.ndarray:
+    def span(self, tile: TileIndex, plan: TilePlan, local_points: np.ndarray) -> np.ndarray:
         """Sorted indices of the points in ``tile``'s span (``TilePlan.span_points``): a core's
         points lie inside the span along every axis it shares with the tile's core, so only the
         axes along which a neighbouring core lies off it are tested."""
-        lo = plan.origin + np.asarray(tile) * plan.core_side - plan.margin_share * plan.span_side
+        lo = np.asarray(tile) * plan.core_side - plan.margin_share * plan.span_side  # local
         hi = lo + plan.span_side
         reach = np.arange(-self.reach, self.reach + 1)
         offsets = np.stack(np.meshgrid(reach, reach, reach, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -245,7 +271,7 @@ class CoreIndex:
         for offset, group in zip(offsets[there], found[there]):
             rows = self.order[self.starts[group]:self.ends[group]]
             for axis in np.flatnonzero(offset):
-                coordinate = points[rows, axis]
+                coordinate = local_points[rows, axis]
                 rows = rows[(coordinate >= lo[axis]) & (coordinate < hi[axis])]
             pieces.append(rows)
         if not pieces:

@@ -31,6 +31,7 @@ from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
+from surfr.scene.tiles import TiledEncoding
 from surfr.singleflight import SingleFlight
 
 router = APIRouter(prefix="/v1/clouds", tags=["clouds"])
@@ -103,7 +104,8 @@ async def cloud_info(cloud_id: str, engine: EngineDep, cache: CacheDep, metrics:
     """What is cached under this id: point count, bounds (upload units), model version."""
     await check_owner(ownership, owner, cloud_id)
     encoding = await cached_encoding(cache, metrics, cloud_id, "info")
-    return CloudInfo(id=cloud_id, points=len(encoding.points) + encoding.outliers,
+    kept = encoding.local_points if isinstance(encoding, TiledEncoding) else encoding.points
+    return CloudInfo(id=cloud_id, points=len(kept) + encoding.outliers,
                      outliers=encoding.outliers, bounds=encoding_bounds(encoding),
                      model_version=encoding.model_version, precision=engine.precision,
                      tiles=encoding_tiles(encoding))
