@@ -2,7 +2,7 @@
 `POST /v1/jobs` on real workers: peak memory per process, progress, colours, coordinates.
 
     python -m bench.survey [--points 20000000] [--resolution 48] [--workers 2] [--one-worker]
-                           [--out bench/results/survey.json]
+                           [--pairs 1] [--out bench/results/survey.json]
 
 The survey is the yard of ``bench.scenes`` scanned by its terrestrial scanner to ``--points``,
 moved to UTM-like coordinates (``UTM``) and coloured with a 1 m checkerboard (``checker``), then
@@ -184,6 +184,14 @@ def run_jobs(survey: Path, folder: Path, resolution: int, workers: int) -> dict:
             "faces": state["result"]["faces"], "sha256": hashlib.sha256(data).hexdigest()}
 
 
+def pair_row(two: dict, one: dict) -> dict:
+    """One pair of runs: each one's seconds (from the upload, and after it) and their ratio."""
+    return {"two_seconds": two["seconds"], "one_seconds": one["seconds"],
+            "two_job_s": two["job_s"], "one_job_s": one["job_s"],
+            "ratio": round(two["seconds"] / one["seconds"], 3),
+            "same_bytes": two["sha256"] == one["sha256"]}
+
+
 def load_vertices(path: Path) -> tuple[np.ndarray, np.ndarray | None, int]:
     """A mesh file's float64 vertices (world frame), their colours and its face count."""
     import trimesh
@@ -238,6 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="threads of the CLI")
     parser.add_argument("--one-worker", action="store_true",
                         help="also run the job on one one-thread worker (time ratio, bytes)")
+    parser.add_argument("--pairs", type=int, default=1,
+                        help="with --one-worker: runs of the two-worker and the one-worker job "
+                             "(later pairs alternate the order; the ratio is of the medians)")
     parser.add_argument("--out", type=Path, default=RESULTS / "survey.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -258,6 +269,16 @@ def main(argv: list[str] | None = None) -> int:
                                 "ratio": round(report["jobs"]["seconds"] / one["seconds"], 3),
                                 "job_ratio": round(report["jobs"]["job_s"] / one["job_s"], 3)}
         log.info("one worker: %s", report["one_worker"])
+        report["pairs"] = [pair_row(report["jobs"], one)]
+        for index in range(1, args.pairs):
+            order = (1, args.workers) if index % 2 else (args.workers, 1)
+            runs = {n: run_jobs(survey, folder, args.resolution, n) for n in order}
+            report["pairs"].append(pair_row(runs[args.workers], runs[1]))
+            log.info("pair %d: %s", index + 1, report["pairs"][-1])
+        report["median_ratio"] = {
+            key: round(float(np.median([p[f"two_{key}"] for p in report["pairs"]])
+                             / np.median([p[f"one_{key}"] for p in report["pairs"]])), 3)
+            for key in ("seconds", "job_s")}
     import laspy
 
     las = laspy.read(str(survey))
@@ -290,6 +311,11 @@ def table(report: dict) -> str:
                      + ", ".join(f"{k[:8]} {v}" for k, v in one["peak_mb"].items())
                      + f" | {one['tiles']} | two/one {one['ratio']} (after the upload "
                      f"{one['job_ratio']}), same bytes {one['same_bytes']} |")
+    if "median_ratio" in report:
+        ratios = ", ".join(str(p["ratio"]) for p in report["pairs"])
+        lines.append(f"| {len(report['pairs'])} pairs of runs | | | | two/one of the medians "
+                     f"{report['median_ratio']['seconds']} (after the upload "
+                     f"{report['median_ratio']['job_s']}); each pair {ratios} |")
     for name, row in report["meshes"].items():
         if isinstance(row, dict) and "faces" in row:
             lines.append(f"| {name} | | | {row['faces']} faces | gap {row['max_gap_to_ply_mm']}"
