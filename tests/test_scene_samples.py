@@ -14,7 +14,7 @@ import trimesh  # noqa: E402
 from surfr.core.contract import K, SCALES  # noqa: E402
 from surfr.options import DEFAULT_TILES  # noqa: E402
 from surfr.scene.plan import plan_tiles  # noqa: E402
-from surfr.scene.tiles import TiledEncoding  # noqa: E402
+from surfr.scene.tiles import TiledEncoding, local_frame  # noqa: E402
 from training import scene_samples, scenes  # noqa: E402
 from training.dataset import ShardSet  # noqa: E402
 from training.samples import signed_distance  # noqa: E402
@@ -124,7 +124,8 @@ def test_crop_points_are_the_tile_cloud_inference_encodes(yard_scan, yard_sample
     plan, options = tile_plan(yard_scan.points)
     direct = plan_tiles(yard_scan.points, options)
     assert direct.tiles == plan.tiles and direct.core_side == plan.core_side
-    tiled = TiledEncoding(plan=plan, points=yard_scan.points, model_version="test",
+    tiled = TiledEncoding(plan=plan, local_points=local_frame(yard_scan.points, plan.origin),
+                          model_version="test",
                           options=options)
     for sample in yard_samples:
         tile = tuple(int(i) for i in sample["tile"])

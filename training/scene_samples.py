@@ -36,7 +36,7 @@ from surfr.core.features import MODEL_EXTENT, InCellKNN, Normalisation
 from surfr.options import DEFAULT_TILES, TileOptions
 from surfr.prepare.checks import MIN_POINTS
 from surfr.scene.plan import TileIndex, TilePlan, plan_tiles
-from surfr.scene.tiles import TiledEncoding
+from surfr.scene.tiles import TiledEncoding, local_frame
 from training.samples import QUERY_NEAR_POINTS, QUERY_SURFACE, QUERY_UNIFORM, SampleConfig
 from training.scene_scanner import (RANGE_NOISE_RANGE, DroneConfig, Scan, TerrestrialConfig,
                                     drone_scan, terrestrial_scan)
@@ -342,8 +342,8 @@ def scan_samples(scene: Scene, scan: Scan, sigma: float, num_points: int,
     ``views``: the scan's stations, a drone's views) plus the tile's index, the points its
     cloud held, and the scene's kind (a row of ``SCENE_KINDS``) and seed."""
     plan, options = tile_plan(scan.points)
-    tiled = TiledEncoding(plan=plan, points=scan.points, model_version=MODEL_VERSION,
-                          options=options)
+    tiled = TiledEncoding(plan=plan, local_points=local_frame(scan.points, plan.origin),
+                          model_version=MODEL_VERSION, options=options)
     if tiles is None:
         tiles = choose_tiles(span_counts(plan, scan.points), num_points, rng, cfg)
     crops = []
