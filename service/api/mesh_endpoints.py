@@ -133,8 +133,7 @@ def bounds_of(points: np.ndarray) -> dict[str, list[float]]:
 
 def encoding_bounds(encoding: Encoding | TiledEncoding) -> dict[str, list[float]]:
     if isinstance(encoding, TiledEncoding):
-        lo, hi = encoding.bounds()
-        return {"min": lo.tolist(), "max": hi.tolist()}
+        return bounds_of(np.stack(encoding.bounds()))
     return bounds_of(encoding.normalisation.to_input(encoding.points))
 
 

@@ -1,15 +1,14 @@
 """A tiled mesh's colours, tile by tile: each vertex blends the colours of its nearest points
 among those in the span of the tile whose core holds it, so no search ever spans a survey's
-millions of points at once; the blend is ``surfr.colour.blend``, as for an object. The colours are read once, for
-the rows the vertices need, in file order when they are a memory-mapped ``.npy`` (a survey's
-colours wait on disk while its mesh is made)."""
+millions of points at once; the blend is ``surfr.colour.blend``, as for an object. The colours
+are read once, for the rows the vertices need, in file order when they are a memory-mapped
+``.npy`` (a survey's colours wait on disk while its mesh is made)."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from surfr.colour import COLOUR_NEIGHBOURS, blend
-from surfr.core.features import bounds
 from surfr.scene.plan import cell_keys, key_cell
 from surfr.scene.tiles import TiledEncoding, narrow_rows
 
@@ -26,7 +25,7 @@ def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np
     which rows the tiles' points are). A tile whose surroundings hold fewer points than a
     vertex blends looks further out."""
     neighbours, distances = nearest_inputs(vertices, tiled, workers)
-    lo, hi = bounds(tiled.local_points)
+    lo, hi = tiled.bounds()
     gathered = take_rows(colours, neighbours.reshape(-1)).reshape(len(vertices), -1, 3)
     return blend(distances, gathered, float((hi - lo).max()))
 

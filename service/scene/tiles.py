@@ -101,19 +101,21 @@ class TiledEncoding:
     _cores: CoreIndex | None = field(default=None, repr=False)
     _evicted: bool = field(default=False, repr=False)
 
+    def core_index(self) -> CoreIndex:
+        """The points grouped by tile core, made on first use."""
+        if self._cores is None:
+            self._cores = CoreIndex(self.local_points, self.plan)
+        return self._cores
+
     def rows_around(self, tile: TileIndex, reach: int | None = None) -> np.ndarray:
         """Sorted indices of the points in the cores within ``reach`` cores of ``tile``'s
         (None: those its span reaches)."""
-        if self._cores is None:
-            self._cores = CoreIndex(self.local_points, self.plan)
-        return self._cores.around(tile, reach)
+        return self.core_index().around(tile, reach)
 
     def span_rows(self, tile: TileIndex) -> np.ndarray:
         """Sorted indices of the points in the tile's span: those of the cores around it
         (``CoreIndex.span``), so a tile never scans the whole cloud."""
-        if self._cores is None:
-            self._cores = CoreIndex(self.local_points, self.plan)
-        return self._cores.span(tile, self.plan, self.local_points)
+        return self.core_index().span(tile, self.plan, self.local_points)
 
     def input_points(self, rows: np.ndarray | None = None) -> np.ndarray:
         """float64 input-frame points (of ``rows``; None: all)."""
@@ -239,21 +241,23 @@ class CoreIndex:
         margin = plan.margin_share * plan.span_side
         self.reach = int(np.ceil(margin / plan.core_side - 1e-9))
 
+    def groups(self, tile: TileIndex, reach: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The cores within ``reach`` of ``tile`` that hold points: each one's offset from the
+        tile (int64 [3]) and its points' indices."""
+        steps = np.arange(-reach, reach + 1)
+        offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+        keys = cells_keys(offsets + np.asarray(tile, np.int64))
+        found = np.searchsorted(self.keys, keys)
+        there = (found < len(self.keys)) & (self.keys[np.minimum(found, len(self.keys) - 1)]
+                                            == keys)
+        return [(offset, self.order[self.starts[group]:self.ends[group]])
+                for offset, group in zip(offsets[there], found[there])]
+
     def around(self, tile: TileIndex, reach: int | None = None) -> np.ndarray:
         """Sorted indices of the points in ``tile``'s core and in the cores within ``reach``
         of it (None: ``self.reach``, as far as a span reaches beyond its core)."""
-        reach = self.reach if reach is None else reach
-        offsets = np.arange(-reach, reach + 1)
-        keys = cells_keys(np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"),
-                                   axis=-1).reshape(-1, 3) + np.asarray(tile, np.int64))
-        found = np.searchsorted(self.keys, keys)
-        found = found[(found < len(self.keys))
-                      & (self.keys[np.minimum(found, len(self.keys) - 1)] == keys)]
-        if not len(found):
-            return np.zeros(0, dtype=np.int64)
-        return np.sort(np.concatenate([self.order[self.starts[i]:self.ends[i]]
-                                       for i in found])).astype(np.int64)
-
+        pieces = [rows for _, rows in self.groups(tile, self.reach if reach is None else reach)]
+        return sorted_rows(pieces)
 
     def span(self, tile: TileIndex, plan: TilePlan, local_points: np.ndarray) -> np.ndarray:
         """Sorted indices of the points in ``tile``'s span (``TilePlan.span_points``): a core's
@@ -261,22 +265,20 @@ class CoreIndex:
         axes along which a neighbouring core lies off it are tested."""
         lo = np.asarray(tile) * plan.core_side - plan.margin_share * plan.span_side  # local
         hi = lo + plan.span_side
-        reach = np.arange(-self.reach, self.reach + 1)
-        offsets = np.stack(np.meshgrid(reach, reach, reach, indexing="ij"), axis=-1).reshape(-1, 3)
-        keys = cells_keys(offsets + np.asarray(tile, np.int64))
-        found = np.searchsorted(self.keys, keys)
-        there = (found < len(self.keys)) & (self.keys[np.minimum(found, len(self.keys) - 1)]
-                                            == keys)
         pieces = []
-        for offset, group in zip(offsets[there], found[there]):
-            rows = self.order[self.starts[group]:self.ends[group]]
+        for offset, rows in self.groups(tile, self.reach):
             for axis in np.flatnonzero(offset):
                 coordinate = local_points[rows, axis]
                 rows = rows[(coordinate >= lo[axis]) & (coordinate < hi[axis])]
             pieces.append(rows)
-        if not pieces:
-            return np.zeros(0, dtype=np.int64)
-        return np.sort(np.concatenate(pieces)).astype(np.int64)
+        return sorted_rows(pieces)
+
+
+def sorted_rows(pieces: list[np.ndarray]) -> np.ndarray:
+    """int64 indices of ``pieces`` joined and sorted (none: empty)."""
+    if not pieces:
+        return np.zeros(0, dtype=np.int64)
+    return np.sort(np.concatenate(pieces)).astype(np.int64)
 
 
 def narrow_rows(rows: np.ndarray) -> np.ndarray:
