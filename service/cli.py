@@ -163,7 +163,7 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
     survey's colours wait on disk meanwhile (``spill_colours``)."""
     from surfr.io.formats import read_cloud_file, write_mesh
     from surfr.model.engine import Engine
-    from surfr.pipeline import colour_mesh
+    from surfr.pipeline import mesh_and_colour
     from surfr.scene.tiles import TiledEncoding
 
     progress.stage("read")
@@ -190,14 +190,12 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
         else:
             log.info("tiles: none (one cube)")
         progress.stage("mesh")
-        mesh = engine.mesh(encoding, resolution=args.resolution, region=args.region,
-                           ensemble=args.ensemble, meshing=meshing, cleanup=cleanup,
-                           progress=progress.tiles)
-        if colours is not None:
-            progress.stage("colour")
-            if isinstance(colours, Path):
-                colours = np.load(colours, mmap_mode="r")
-            colour_mesh(mesh, points, colours, args.threads, encoding)
+        if isinstance(colours, Path):
+            colours = np.load(colours, mmap_mode="r")
+        mesh = mesh_and_colour(engine, encoding, points, colours, args.threads,
+                               resolution=args.resolution, region=args.region,
+                               ensemble=args.ensemble, meshing=meshing, cleanup=cleanup,
+                               progress=progress.tiles)
         points = colours = encoding = None  # (a survey's) memory goes to writing the file
     for stage, seconds in mesh.timings.items():
         log.info("%s: %.3f s", stage, seconds)

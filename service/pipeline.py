@@ -71,9 +71,9 @@ def reconstruct(points: object, resolution: int = 128, *,
     colours = None if colors is None else check_colors(colors, len(np.asarray(points)))
     engine = shared_engine(precision, threads, prepare, tiles)
     encoding = engine.encode(points)                                   # prepare → encode
-    mesh = engine.mesh(encoding, resolution, region, ensemble, meshing, cleanup)
-    if colours is not None:
-        colour_mesh(mesh, points, colours, threads, encoding)          # colour
+    mesh = mesh_and_colour(engine, encoding, points, colours, threads,   # mesh → colour
+                           resolution=resolution, region=region, ensemble=ensemble,
+                           meshing=meshing, cleanup=cleanup)
     if output is not None:
         mesh.save(output)                                              # write
     return mesh
@@ -121,21 +121,29 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
                 surface_level=level / encoding.normalisation.scale)
 
 
-def colour_mesh(mesh: Mesh, points: np.ndarray | None, colours: np.ndarray,
-                threads: int | None = None, encoding: object | None = None) -> Mesh:
-    """The colour step, after clean-up: ``mesh.colors`` from the input ``points`` and their
-    ``colours`` (float 0..1, ``surfr.colour.check_colors``); its seconds go to the timings.
-    A tiled cloud's mesh (``encoding`` a TiledEncoding) is coloured tile by tile from the
-    encoding's points, and ``points`` may then be None (a survey's need not be held twice)."""
-    from surfr.scene.colours import tiled_vertex_colours  # the scene package imports this one
-    from surfr.scene.tiles import TiledEncoding
+def mesh_and_colour(engine: Engine, encoding: object, points: np.ndarray | None,
+                    colours: np.ndarray | None, threads: int | None = None,
+                    **mesh_options) -> Mesh:
+    """``engine.mesh(encoding, **mesh_options)``, its vertices coloured from the input
+    ``points``' ``colours`` (None: none): a tiled cloud's piece by piece as the mesh is made (the
+    encoding holds the points; ``points`` may be None), an object's after clean-up."""
+    from surfr.scene.tiles import TiledEncoding  # the scene package imports this one
 
+    tiled = isinstance(encoding, TiledEncoding)
+    mesh = engine.mesh(encoding, colours=colours if tiled else None, **mesh_options)
+    if colours is not None and not tiled:
+        colour_mesh(mesh, points, colours, threads)
+    return mesh
+
+
+def colour_mesh(mesh: Mesh, points: np.ndarray, colours: np.ndarray,
+                threads: int | None = None) -> Mesh:
+    """The colour step of an object, after clean-up: ``mesh.colors`` from the input ``points``
+    and their ``colours`` (float 0..1, ``surfr.colour.check_colors``); its seconds go to the
+    timings. (A tiled cloud's mesh is coloured piece by piece: ``Engine.mesh(colours=...)``.)"""
     start = time.perf_counter()
-    if isinstance(encoding, TiledEncoding):
-        mesh.colors = tiled_vertex_colours(mesh.vertices, encoding, colours, threads or -1)
-    else:
-        mesh.colors = vertex_colours(mesh.vertices, np.asarray(points, dtype=np.float64),
-                                     colours, workers=threads or -1)
+    mesh.colors = vertex_colours(mesh.vertices, np.asarray(points, dtype=np.float64),
+                                 colours, workers=threads or -1)
     seconds = time.perf_counter() - start
     mesh.timings["colour"] = seconds
     if "total" in mesh.timings:

@@ -1,7 +1,7 @@
 """Survey-sized clouds in bounded work: a tile gathers its points from the cores around it (the
 same points as a search of the whole cloud), a survey denser than its surfaces need is planned
 with at most ``max_tiles`` tiles whose points are thinned to the planned spacing, a tiled mesh is
-coloured tile by tile (as a search of the whole cloud colours it, strays left out), and an
+coloured piece by piece (as a search of the whole cloud colours it, strays left out), and an
 encoding too big for Redis is not cached."""
 from __future__ import annotations
 
@@ -11,8 +11,7 @@ from test_tiles import exact_decoder, ground_sdf, scanned_ground
 
 from surfr import Engine
 from surfr.colour import vertex_colours
-from surfr.options import DEFAULT_TILES
-from surfr.pipeline import colour_mesh
+from surfr.options import DEFAULT_TILES, CleanupOptions
 from surfr.prepare.checks import principal_spread
 from surfr.scene.plan import plan_tiles
 from surfr.scene.tiles import TiledEncoding, encoding_from_bytes
@@ -77,9 +76,16 @@ def test_a_tiled_mesh_is_coloured_tile_by_tile_as_a_whole_cloud_search_colours_i
     assert tiled.kept is not None and int((~tiled.kept).sum()) == 50  # the strays left out
     back = encoding_from_bytes(tiled.to_bytes())
     np.testing.assert_array_equal(back.kept, tiled.kept)
-    mesh = engine.mesh(tiled, 48)
-    colour_mesh(mesh, None, colours, 2, back)  # no input points needed: the tiles hold them
-    whole = vertex_colours(mesh.vertices, cloud[tiled.kept], colours[tiled.kept])
+    plain = engine.mesh(tiled, 48)
+    mesh = engine.mesh(back, 48, colours=colours)  # piece by piece: the tiles hold the points
+    np.testing.assert_array_equal(mesh.vertices, plain.vertices)  # the same mesh, coloured
+    np.testing.assert_array_equal(mesh.faces, plain.faces)
+    assert plain.colors is None and "colour" in mesh.timings
+    # each vertex is coloured where it was extracted, before the smoothing moved it
+    unsmoothed = engine.mesh(tiled, 48, cleanup=CleanupOptions.none()).vertices
+    np.testing.assert_array_equal(engine.mesh(tiled, 48, cleanup=CleanupOptions.none(),
+                                              colours=colours).colors, mesh.colors)
+    whole = vertex_colours(unsmoothed, cloud[tiled.kept], colours[tiled.kept])
     assert np.mean(np.all(mesh.colors == whole, axis=1)) > 0.999
     assert not np.any(np.all(mesh.colors == [0, 255, 0], axis=1))  # no stray's green
     east = mesh.vertices[:, 0] > 0.1
@@ -119,7 +125,7 @@ def test_an_encoding_too_big_for_redis_is_not_cached(exact_ground_with_strays,
 def test_colours_memory_mapped_from_disk_give_the_same_mesh_colours(exact_ground_with_strays,
                                                                      ground_with_strays,
                                                                      tmp_path):
-    from surfr.scene.colours import READ_ROWS, take_rows
+    from surfr.scene.colours import take_rows
 
     engine, tiled = exact_ground_with_strays
     _, colours = ground_with_strays
@@ -127,13 +133,6 @@ def test_colours_memory_mapped_from_disk_give_the_same_mesh_colours(exact_ground
     mapped = np.load(tmp_path / "colours.npy", mmap_mode="r")
     rows = np.random.default_rng(1).integers(0, len(colours), 5000)
     np.testing.assert_array_equal(take_rows(mapped, rows), colours[rows])
-    assert len(colours) > READ_ROWS // 64  # several reads with a small block size below
-    import surfr.scene.colours as module
-    mesh = engine.mesh(tiled, 48)
-    in_memory = module.tiled_vertex_colours(mesh.vertices, tiled, colours)
-    module.READ_ROWS, kept = 4096, module.READ_ROWS
-    try:
-        from_disk = module.tiled_vertex_colours(mesh.vertices, tiled, mapped)
-    finally:
-        module.READ_ROWS = kept
+    in_memory = engine.mesh(tiled, 48, colours=colours).colors
+    from_disk = engine.mesh(tiled, 48, colours=mapped).colors
     np.testing.assert_array_equal(from_disk, in_memory)

@@ -10,8 +10,11 @@ import subprocess
 import sys
 import time
 
+import io
+
 import numpy as np
 import pytest
+import trimesh
 from fastapi.testclient import TestClient
 from rq import Worker
 from rq.job import Job
@@ -30,7 +33,7 @@ from test_tiles import scanned_ground
 
 pytestmark = pytest.mark.skipif(RedisServer.binary is None, reason="redis-server is not installed")
 
-PARAMS = {"resolution": 48, "format": "ply", "input_format": "npy"}
+PARAMS = {"resolution": 48, "format": "ply", "input_format": "xyz"}
 LEASE_S = 2.0
 HEARTBEAT_S = 0.5
 
@@ -74,8 +77,15 @@ def test_a_lost_claim_goes_back_on_the_board():
         server.close()
 
 
+def coloured_xyz(points: np.ndarray) -> bytes:
+    """An XYZ cloud with a header line and colour columns: red east of x = 0, blue west."""
+    rows = [f"{x!r} {y!r} {z!r} {255 if x > 0 else 0} 0 {0 if x > 0 else 255}"
+            for x, y, z in points.tolist()]
+    return ("x y z r g b\n" + "\n".join(rows) + "\n").encode()
+
+
 def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
-    cloud = npy_bytes(scanned_ground(70_000))
+    cloud = coloured_xyz(scanned_ground(70_000))
     settings = Settings(threads=1, warm_up=False, spool_dir=tmp_path / "local")
     with TestClient(create_app(settings)) as local:
         job = local.post("/v1/jobs", params=PARAMS, content=cloud).json()
@@ -83,6 +93,8 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
         assert done["state"] == "finished", done
         one_process = local.get(f"/v1/jobs/{job['id']}/result").content
     assert done["result"]["tiles"]["tiles"] >= 8
+    colours = trimesh.load(io.BytesIO(one_process), file_type="ply").visual.vertex_colors
+    assert {(255, 0, 0), (0, 0, 255)} <= {tuple(c[:3]) for c in colours.tolist()}
 
     server = RedisServer().start()
     env = {**os.environ, "SURFR_REDIS_URL": server.url, "SURFR_SPOOL_DIR": str(tmp_path),
@@ -103,6 +115,8 @@ def test_two_workers_share_a_scene_and_a_killed_one_loses_nothing(tmp_path):
             shared = done["progress"]["workers"]
             assert len(shared) == 2 and min(shared.values()) >= 1, shared
             assert sum(shared.values()) == done["progress"]["tiles_total"]
+            pieces = done["result"]["pieces_by_worker"]  # extracted and coloured by both
+            assert len(pieces) == 2 and min(pieces.values()) >= 1, pieces
             assert remote.get(f"/v1/jobs/{done['id']}/result").content == one_process
 
             # the same job again; the worker that did not take it is killed mid-job
@@ -151,7 +165,7 @@ def test_redis_killed_mid_job_fails_cleanly_and_serves_no_half_result(tmp_path):
         settings = Settings(threads=1, warm_up=False, redis_url=server.url, spool_dir=tmp_path,
                             redis_timeout_s=0.5)
         with TestClient(create_app(settings)) as client:
-            job_id = client.post("/v1/jobs", params=PARAMS,
+            job_id = client.post("/v1/jobs", params={**PARAMS, "input_format": "npy"},
                                  content=npy_bytes(scanned_ground(70_000))).json()["id"]
             wait_until(lambda: (client.get(f"/v1/jobs/{job_id}").json()["progress"]
                                 .get("tiles_done") or 0) >= 1, 60, "a tile refined")

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from redis import Redis, RedisError
 from rq import Queue, SimpleWorker, Worker, get_current_job
 from rq.timeouts import JobTimeoutException
@@ -24,7 +25,8 @@ from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
 from surfr.api.settings import Settings
 from surfr.api.spool import Spool
-from surfr.api.tile_work import TileBoard, TileHelp, TileRefiner, help_with_tiles, shared_rounds
+from surfr.api.tile_work import (TileBoard, TileExtractor, TileHelp, TileRefiner,
+                                 help_with_tiles, shared_extraction, shared_rounds)
 from surfr.cache import CacheUnavailable, EncodingCache
 from surfr.cancellation import WorkCancelled, WorkControl, checked
 from surfr.errors import InputError
@@ -32,8 +34,10 @@ from surfr.io.formats import write_mesh
 from surfr.memory import release_memory
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
-from surfr.pipeline import colour_mesh
+from surfr.pipeline import mesh_and_colour
+from surfr.scene.colours import PieceColours
 from surfr.scene.mesh import RefineRound
+from surfr.scene.pieces import ExtractRound
 from surfr.scene.plan import tile_resolution
 from surfr.scene.tiles import TiledEncoding
 from surfr.timing import StageTimer
@@ -117,15 +121,37 @@ def invite_helpers(sharing: TileSharing, spec: JobSpec, most: int) -> TileBoard:
 
 
 def share_tiles(sharing: TileSharing, spec: JobSpec, engine: Engine, tiled: TiledEncoding,
-                clock: TileClock, board: TileBoard | None = None
-                ) -> tuple[RefineRound, TileBoard, StageTimer]:
-    """The way this job's rounds of tiles are refined with the other workers, invited now
-    unless ``board`` says they were already; the timer of the tiles this worker refines."""
+                clock: TileClock, board: TileBoard | None = None,
+                colours: np.ndarray | None = None) -> SharedTiles:
+    """The way this job's rounds of tiles are refined, and their pieces extracted (and
+    coloured from ``colours``), with the other workers, invited now unless ``board`` says they
+    were already."""
     if board is None:
         board = invite_helpers(sharing, spec, len(tiled.plan.tiles) - 1)
     refiner = TileRefiner(engine, tiled, spec.resolution, spec.meshing)
-    return (shared_rounds(board, refiner, sharing.worker, sharing.lease_s, clock), board,
-            refiner.timer)
+    colour = None if colours is None else PieceColours(tiled, colours, engine.workers)
+    extractor = TileExtractor(board, tiled, spec.resolution, spec.meshing, colour)
+    return SharedTiles(board, shared_rounds(board, refiner, sharing.worker, sharing.lease_s,
+                                            clock),
+                       shared_extraction(board, extractor, sharing.worker, sharing.lease_s),
+                       refiner, extractor)
+
+
+@dataclass(frozen=True)
+class SharedTiles:
+    """A job's tile work shared with the other workers: its board, how a round of levels is
+    refined and how the pieces are extracted, and this worker's part of each."""
+
+    board: TileBoard
+    refine_round: RefineRound
+    extract_round: ExtractRound
+    refiner: TileRefiner
+    extractor: TileExtractor
+
+    def seconds(self) -> dict[str, float]:
+        """The stage times of the tiles this worker refined, and of its pieces' colours."""
+        colour = self.extractor.colour
+        return {**self.refiner.timer.as_dict(), "colour": 0.0 if colour is None else colour.seconds}
 
 
 def finished_progress(last: JobProgress) -> JobProgress:
@@ -144,8 +170,9 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     points = spool.cloud(spec.job_id)  # the colours are read when the mesh is made
     read_s = time.monotonic() - started
     report(JobProgress(stage="encoding"))
-    board, refine_round, clock, tile_timer = None, None, TileClock(report), StageTimer()
+    board, shared, clock = None, None, TileClock(report)
     cleanup = cleanup_options(spec.raw)
+    colours = spool.colours(spec.job_id)
     try:
         if sharing is not None and spec.points > engine.tiles.tile_above_points:
             # surely tiled: the helpers encode the survey while this worker does
@@ -160,28 +187,31 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
             encoding = engine.encode(points)
             if cache is not None:
                 cache.put(spec.cloud_id, encoding)
-        if isinstance(encoding, TiledEncoding):
+        tiled = isinstance(encoding, TiledEncoding)
+        if tiled:
             points = None  # the encoding holds the points its tiles and colours need
         report(JobProgress(stage="meshing"))
         held_bytes = encoding.values.nbytes
-        if sharing is not None and isinstance(encoding, TiledEncoding):
-            refine_round, board, tile_timer = share_tiles(sharing, spec, engine, encoding,
-                                                          clock, board)
+        if sharing is not None and tiled:
+            shared = share_tiles(sharing, spec, engine, encoding, clock, board, colours)
+            board = shared.board
         # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one
-        # set of bytes).
-        mesh = engine.mesh(encoding, resolution=spec.resolution, region=region,
-                           ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
-                           use_cache=region is None, progress=clock,
-                           refine_round=refine_round)
+        # set of bytes). A tiled mesh is coloured piece by piece as it is made.
+        mesh = mesh_and_colour(engine, encoding, points, colours, engine.workers,
+                               resolution=spec.resolution, region=region,
+                               ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
+                               use_cache=region is None, progress=clock,
+                               refine_round=None if shared is None else shared.refine_round,
+                               extract_round=None if shared is None else shared.extract_round)
+        pieces_by = None if shared is None else board.pieces().tiles_by_worker()
     finally:
         if board is not None:
             board.forget()  # helpers stop; the levels go (a 1,000-tile scene holds ~50 MB)
+            board.pieces().forget()
     if cache is not None and (mesh.decoder_queries or encoding.values.nbytes != held_bytes):
         cache.put_values(spec.cloud_id, encoding, bool(mesh.decoder_queries))
-    colours = spool.colours(spec.job_id)
-    if colours is not None:
-        colour_mesh(mesh, points, colours, engine.workers, encoding)
-    points = colours = encoding = refine_round = None  # (a survey's) memory: to the file
+    shared_seconds = {} if shared is None else shared.seconds()  # the tiles and pieces here
+    points = colours = encoding = shared = None  # (a survey's) memory: to the file
     report(JobProgress(stage="writing", tiles_done=clock.done, tiles_total=clock.total,
                        workers=clock.workers))
     with_colours = time.monotonic()
@@ -189,14 +219,16 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     spool.put_result(spec.job_id, spec.fmt, data)
     seconds = {"read": read_s, **mesh.timings, "write": time.monotonic() - with_colours}
     seconds.pop("total", None)
-    for stage, value in tile_timer.as_dict().items():  # the tiles this worker refined
+    for stage, value in shared_seconds.items():
         seconds[stage] = seconds.get(stage, 0.0) + value
+    if "colour" in shared_seconds:  # (coloured as they were extracted)
+        seconds["marching_cubes"] -= shared_seconds["colour"]
     seconds = {stage: round(value, 3) for stage, value in seconds.items()}
     seconds["wall"] = round(time.monotonic() - started, 3)
     log.info("job %s: %s", spec.job_id, seconds)
     return {"format": spec.fmt, "bytes": len(data), "vertices": len(mesh.vertices),
             "faces": len(mesh.faces), "decoder_queries": mesh.decoder_queries,
-            "tiles": mesh.tiles, "seconds": seconds,
+            "tiles": mesh.tiles, "pieces_by_worker": pieces_by, "seconds": seconds,
             "etag": mesh_etag(engine, spec.cloud_id, spec.resolution, spec.fmt, region,
                               spec.ensemble, spec.meshing, cleanup)}
 
@@ -314,7 +346,8 @@ def rq_tile_help(help_spec: TileHelp) -> int:
     state.running = WorkControl()
     try:
         with checked(state.running):
-            return help_with_tiles(help_spec, state.engine, tiled, state.redis, state.name)
+            return help_with_tiles(help_spec, state.engine, tiled, state.redis, state.name,
+                                   state.spool.colours(help_spec.job_id))
     except WorkCancelled:
         return 0
     finally:

@@ -26,7 +26,7 @@ from surfr.mesh.grid import MAX_RESOLUTION, MIN_RESOLUTION
 from surfr.model.engine import Engine
 from surfr.model.ensemble import MAX_ENSEMBLE
 from surfr.options import DEFAULT_CLEANUP, CleanupOptions, MeshOptions
-from surfr.pipeline import colour_mesh
+from surfr.pipeline import mesh_and_colour
 from surfr.mesh.region import Region as MeshRegion
 
 CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
@@ -199,10 +199,10 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
     def job():
         # A region is meshed without the value cache: the int8 decoder quantises per batch, so
         # values decoded for a region would change later meshes that the same ETag names.
-        result = engine.mesh(encoding, resolution=resolution, region=region, ensemble=ensemble,
-                             meshing=meshing, cleanup=cleanup, use_cache=region is None)
-        if colours is not None and colours.colors is not None:
-            colour_mesh(result, colours.points, colours.colors, engine.workers, encoding)
+        result = mesh_and_colour(engine, encoding, None if colours is None else colours.points,
+                                 None if colours is None else colours.colors, engine.workers,
+                                 resolution=resolution, region=region, ensemble=ensemble,
+                                 meshing=meshing, cleanup=cleanup, use_cache=region is None)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start

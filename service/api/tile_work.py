@@ -5,8 +5,10 @@ and writes the tile's refined level back.
 A tile's level depends on that tile alone (``surfr.scene.mesh.refine_tile``), so whoever refines
 it, in whatever order, the job's mesh has the same bytes. The worker that took the job posts each
 round, refines tiles itself like any helper, puts back tiles whose claim ran out (a helper killed
-mid-tile) and assembles the mesh. Helpers are RQ jobs (:func:`rq_tile_help`) put at the front of
-the queue for the workers that are there; one that starts after the board closed returns at once.
+mid-tile) and assembles the mesh. Once every level is refined, the tiles' pieces are extracted
+(and coloured) the same way, on a second board, and the job's worker joins them. Helpers are RQ
+jobs (:func:`rq_tile_help`) put at the front of the queue for the workers that are there; one
+that starts after the board closed returns at once.
 """
 from __future__ import annotations
 
@@ -16,11 +18,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 from redis import Redis
 
 from surfr.options import MeshOptions
-from surfr.scene.levels import level_bytes
+from surfr.scene.colours import PieceColours
+from surfr.scene.levels import StoredLevels, level_bytes, planes_of_tiles
 from surfr.scene.mesh import RefineRound, refine_tile, scene_meshing
+from surfr.scene.pieces import ExtractRound, extract_piece, piece_bytes
 from surfr.scene.plan import TileIndex, tile_resolution
 from surfr.scene.tiles import TiledEncoding, TileFields, TileValues
 from surfr.timing import StageTimer
@@ -44,11 +49,20 @@ class TileBoard:
     """One job's tile work in Redis: the tiles to take, their claims (worker and deadline), the
     levels refined and who refined each; every key expires ``ttl_s`` after its last write."""
 
-    def __init__(self, redis: Redis, job_id: str, resolution: int, ttl_s: int):
+    def __init__(self, redis: Redis, job_id: str, resolution: int, ttl_s: int,
+                 phase: str = "levels"):
         self.redis, self.ttl_s = redis, ttl_s
+        self.job_id, self.resolution = job_id, resolution
         base = f"surfr:tiles:{job_id}:{resolution}"
+        self.open_key = f"{base}:open"  # one for the job: helpers stop when it goes
+        if phase != "levels":
+            base = f"{base}:{phase}"
         self.todo, self.claims, self.done = f"{base}:todo", f"{base}:claims", f"{base}:done"
-        self.by, self.open_key = f"{base}:by", f"{base}:open"
+        self.by = f"{base}:by"
+
+    def pieces(self) -> TileBoard:
+        """The job's board of the tiles whose pieces are to be extracted (after the levels)."""
+        return TileBoard(self.redis, self.job_id, self.resolution, self.ttl_s, "pieces")
 
     def _touch(self, pipe) -> None:
         for key in (self.todo, self.claims, self.done, self.by):
@@ -119,6 +133,10 @@ class TileBoard:
             self.redis.rpush(self.todo, *[tile_key(t) for t in lost])
         return len(lost)
 
+    def all_done(self) -> dict[TileIndex, bytes]:
+        """Every tile's stored result."""
+        return {key_tile(k): v for k, v in self.redis.hgetall(self.done).items()}
+
     def levels(self, tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
         values = self.redis.hmget(self.done, [tile_key(t) for t in tiles]) if tiles else []
         return {t: v for t, v in zip(tiles, values) if v is not None}
@@ -163,29 +181,81 @@ class TileRefiner:
         return level_bytes(level)
 
 
-def work_board(board: TileBoard, refine: Callable[[TileIndex], bytes], worker: str,
-               lease_s: float, keep_going: Callable[[], bool]) -> int:
-    """Take and refine tiles from the board while ``keep_going()``; the number refined."""
-    refined = 0
+class TileExtractor:
+    """Extracts pieces of one tiled encoding on this worker from the levels on the job's board
+    (read once, when the first piece is asked for: every level is refined by then)."""
+
+    def __init__(self, board: TileBoard, tiled: TiledEncoding, resolution: int,
+                 meshing: MeshOptions, colour: PieceColours | None = None):
+        self.board, self.tiled, self.colour = board, tiled, colour
+        self.resolution = tile_resolution(resolution)
+        self.options = scene_meshing(meshing)
+        self.levels: StoredLevels | None = None
+        self.timer = StageTimer()
+
+    def __call__(self, tile: TileIndex) -> bytes:
+        plan = self.tiled.plan
+        with self.timer.stage("marching_cubes"):
+            if self.levels is None:
+                self.levels = StoredLevels(plan, self.resolution, self.options,
+                                           planes_of_tiles(plan))
+                for done, data in sorted(self.board.all_done().items()):
+                    self.levels.put(done, data)
+            piece = extract_piece(self.levels, tile, plan, self.resolution, self.options,
+                                  self.colour)
+        return piece_bytes(piece)
+
+
+def work_boards(boards: list[tuple[TileBoard, Callable[[TileIndex], bytes]]], worker: str,
+                lease_s: float, keep_going: Callable[[], bool]) -> int:
+    """Take and do tiles from the boards (the first with work) while ``keep_going()``; the
+    number done."""
+    done = 0
     while keep_going():
-        tile = board.take(worker, lease_s)
-        if tile is None:
+        for board, work in boards:
+            tile = board.take(worker, lease_s)
+            if tile is not None:
+                board.finish(tile, worker, work(tile))
+                done += 1
+                break
+        else:
             time.sleep(POLL_S)
-            continue
-        board.finish(tile, worker, refine(tile))
-        refined += 1
-    return refined
+    return done
+
+
+def run_round(board: TileBoard, work: Callable[[TileIndex], bytes], tiles: list[TileIndex],
+              worker: str, lease_s: float, report: Callable[[], None] = lambda: None
+              ) -> dict[TileIndex, bytes]:
+    """The job's worker's side of one round on ``board``: post ``tiles``, do them like any
+    helper, put back lost ones, and return their results once all are on the board."""
+    board.open(3 * lease_s)
+    board.post(tiles)
+    while True:
+        board.open(3 * lease_s)
+        tile = board.take(worker, lease_s)
+        if tile is not None:
+            board.finish(tile, worker, work(tile))
+        else:
+            finished = board.finished(tiles)
+            if len(finished) == len(tiles):
+                break
+            board.put_back_lost(tiles, finished)
+            time.sleep(POLL_S)
+        report()
+    report()
+    stored = board.levels(tiles)
+    for tile in tiles:  # evicted from Redis meanwhile: done here
+        if tile not in stored:
+            stored[tile] = work(tile)
+    return stored
 
 
 def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: float,
                   progress: Callable[[int, int, dict[str, int]], None]) -> RefineRound:
-    """The job's worker's way of refining a round: post it, refine tiles like any helper, put
-    back lost ones, and return the round's levels once all are on the board."""
+    """The job's worker's way of refining a round: :func:`run_round` on the levels' board."""
     seen_total = [0]
 
     def refine_round(tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
-        board.open(3 * lease_s)
-        board.post(tiles)
         seen_total[0] += len(tiles)
         reported = [-1]
 
@@ -195,36 +265,33 @@ def shared_rounds(board: TileBoard, refiner: TileRefiner, worker: str, lease_s: 
                 progress(refined, seen_total[0], board.tiles_by_worker())
                 reported[0] = refined
 
-        while True:
-            board.open(3 * lease_s)
-            tile = board.take(worker, lease_s)
-            if tile is not None:
-                board.finish(tile, worker, refiner(tile))
-            else:
-                finished = board.finished(tiles)
-                if len(finished) == len(tiles):
-                    break
-                board.put_back_lost(tiles, finished)
-                time.sleep(POLL_S)
-            report()
-        report()
-        stored = board.levels(tiles)
-        for tile in tiles:  # evicted from Redis meanwhile: refine it here
-            if tile not in stored:
-                stored[tile] = refiner(tile)
-        return stored
+        return run_round(board, refiner, tiles, worker, lease_s, report)
 
     return refine_round
 
 
+def shared_extraction(board: TileBoard, extractor: TileExtractor, worker: str,
+                      lease_s: float) -> ExtractRound:
+    """The job's worker's way of extracting the pieces: :func:`run_round` on the pieces'
+    board, which the helpers take from once the levels' board is empty."""
+    return lambda tiles: run_round(board.pieces(), extractor, tiles, worker, lease_s)
+
+
 def help_with_tiles(help_spec: TileHelp, engine, tiled: TiledEncoding, redis: Redis,
-                    worker: str) -> int:
-    """A helper's work: refine the job's tiles until its board closes, or until it has been
-    left open and empty past the lease by a job's worker that is gone; tiles refined."""
+                    worker: str, colours: np.ndarray | None = None) -> int:
+    """A helper's work: refine the job's tiles and extract their pieces (coloured from
+    ``colours``, if any) until its board closes, or until it has been left open and empty past
+    the lease by a job's worker that is gone; tiles refined and pieces extracted."""
     board = TileBoard(redis, help_spec.job_id, tile_resolution(help_spec.resolution),
                       help_spec.ttl_s)
     refiner = TileRefiner(engine, tiled, help_spec.resolution, help_spec.meshing)
-    refined = work_board(board, refiner, worker, help_spec.lease_s, board.is_open)
-    log.info("helped job %s with %d tiles: %s", help_spec.job_id, refined,
-             {stage: round(value, 3) for stage, value in refiner.timer.as_dict().items()})
-    return refined
+    colour = None if colours is None else PieceColours(tiled, colours, engine.workers)
+    extractor = TileExtractor(board, tiled, help_spec.resolution, help_spec.meshing, colour)
+    done = work_boards([(board, refiner), (board.pieces(), extractor)], worker,
+                       help_spec.lease_s, board.is_open)
+    seconds = {**refiner.timer.as_dict(), **extractor.timer.as_dict()}
+    if colour is not None:
+        seconds["colour"] = colour.seconds
+    log.info("helped job %s with %d tiles and pieces: %s", help_spec.job_id, done,
+             {stage: round(value, 3) for stage, value in seconds.items()})
+    return done

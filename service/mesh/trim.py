@@ -82,7 +82,13 @@ def without_crumbs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def used_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The mesh without vertices no face uses (their order kept)."""
-    used = np.zeros(len(vertices), dtype=bool)
-    used[faces.reshape(-1)] = True
+    used = used_mask(faces, len(vertices))
     remap = np.cumsum(used) - 1
     return vertices[used], remap[faces]
+
+
+def used_mask(faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    """Boolean [V]: the vertices some face uses."""
+    used = np.zeros(num_vertices, dtype=bool)
+    used[faces.reshape(-1)] = True
+    return used

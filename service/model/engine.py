@@ -35,7 +35,9 @@ from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAU
                            CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import check_queries
 from surfr.prepare.cloud import prepare_cloud
+from surfr.scene.colours import PieceColours
 from surfr.scene.mesh import RefineRound, TileProgress, mesh_tiled
+from surfr.scene.pieces import ExtractRound
 from surfr.scene.tiles import TiledEncoding, TileValues, local_frame, tiled_sdf
 from surfr.result import Mesh
 from surfr.timing import StageTimer
@@ -279,7 +281,8 @@ class Engine:
              region: Region | Sequence[float] | None = None, ensemble: int = 1,
              meshing: MeshOptions = DEFAULT_MESH, cleanup: CleanupOptions = DEFAULT_CLEANUP,
              use_cache: bool = True, progress: TileProgress | None = None,
-             refine_round: RefineRound | None = None) -> Mesh:
+             refine_round: RefineRound | None = None, colours: np.ndarray | None = None,
+             extract_round: ExtractRound | None = None) -> Mesh:
         """A mesh of the encoded cloud, or of ``region`` alone (a Region, or its six numbers
         xmin,ymin,zmin,xmax,ymax,zmax in the input frame), with ``resolution`` voxels along the
         largest side of the box meshed (``surfr.pipeline.mesh_encoding`` has the steps).
@@ -291,7 +294,10 @@ class Engine:
         outside 32..512, an ensemble outside 1..MAX_ENSEMBLE or a region outside the cloud;
         NoSurfaceError when the mesh has no faces. ``progress(done, total)`` is called after
         each tile of a tiled cloud is refined (the total grows as neighbours join);
-        ``refine_round`` refines each round of its tiles (a job's: on every worker).
+        ``refine_round`` refines each round of its tiles and ``extract_round`` extracts their
+        pieces (a job's: on every worker); ``colours`` (float 0..1, one row per input point)
+        colour a tiled cloud's mesh piece by piece, unless ``extract_round`` does (an object's:
+        ``pipeline.colour_mesh``).
         """
         self._check_encoding(encoding)
         if isinstance(encoding, TiledEncoding):
@@ -302,8 +308,10 @@ class Engine:
                 region = Region.parse(region)
             if not use_cache:  # decode afresh, and leave the tiles' values as they were
                 encoding = dataclasses.replace(encoding, values=TileValues())
+            colour = (None if colours is None or extract_round is not None  # it colours them
+                      else PieceColours(encoding, colours, self.workers))
             return mesh_tiled(self, encoding, resolution, region, meshing, cleanup, progress,
-                              refine_round)
+                              refine_round, colour, extract_round)
         return pipeline.mesh_encoding(self, encoding, resolution, region, ensemble, meshing,
                                       cleanup, use_cache)
 

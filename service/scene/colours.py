@@ -1,86 +1,79 @@
-"""A tiled mesh's colours, tile by tile: each vertex blends the colours of its nearest points
-among those in the span of the tile whose core holds it, so no search ever spans a survey's
-millions of points at once; the blend is ``surfr.colour.blend``, as for an object. The colours
-are read once, for the rows the vertices need, in file order when they are a memory-mapped
-``.npy`` (a survey's colours wait on disk while its mesh is made)."""
+"""A tiled mesh's colours, piece by piece: each vertex of a tile's piece blends the colours of
+its nearest points among those in that tile's span, so no search ever spans a survey's millions
+of points at once, and a piece is coloured wherever it is extracted (on any worker); the blend
+is ``surfr.colour.blend``, as for an object. A memory-mapped ``.npy`` of colours (a survey's
+wait on disk while its mesh is made) is mapped afresh for each piece's rows, so its pages are
+never all mapped in at once."""
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from surfr.colour import COLOUR_NEIGHBOURS, blend
-from surfr.scene.plan import cell_keys, key_cell
+from surfr.scene.plan import TileIndex
 from surfr.scene.tiles import TiledEncoding, narrow_rows
 
 MAX_REACH = 16
 """Cores a sparse tile's colour search reaches out to before it searches every point."""
-READ_ROWS = 1 << 20
-"""Rows of a memory-mapped colour file read at a time."""
 
 
-def tiled_vertex_colours(vertices: np.ndarray, tiled: TiledEncoding, colours: np.ndarray,
-                         workers: int = -1) -> np.ndarray:
-    """uint8 [V, 3] colours of a tiled mesh's input-frame ``vertices`` from the input cloud's
-    ``colours`` (float 0..1, one row per input point, strays included: ``tiled.kept`` says
-    which rows the tiles' points are). A tile whose surroundings hold fewer points than a
-    vertex blends looks further out."""
-    neighbours, distances = nearest_inputs(vertices, tiled, workers)
-    lo, hi = tiled.bounds()
-    gathered = take_rows(colours, neighbours.reshape(-1)).reshape(len(vertices), -1, 3)
-    return blend(distances, gathered, float((hi - lo).max()))
+class PieceColours:
+    """Colours the vertices of one tiled cloud's pieces from the input cloud's ``colours``
+    (float 0..1, one row per input point, strays included: ``tiled.kept`` says which rows the
+    tiles' points are); ``workers``: threads of the neighbour searches."""
 
+    def __init__(self, tiled: TiledEncoding, colours: np.ndarray, workers: int = -1):
+        self.tiled, self.colours, self.workers = tiled, colours, workers
+        lo, hi = tiled.bounds()
+        self.extent = float((hi - lo).max())
+        self.source = None if tiled.kept is None else narrow_rows(np.flatnonzero(tiled.kept))
+        self.seconds = 0.0  # spent colouring, here
 
-def nearest_inputs(vertices: np.ndarray, tiled: TiledEncoding, workers: int = -1
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """For each vertex its ``COLOUR_NEIGHBOURS`` nearest points among those around its owner
-    tile: their input rows (int64 [V, k]) and distances (float64 [V, k])."""
-    plan, points = tiled.plan, tiled.local_points  # relative to plan.origin
-    k = min(COLOUR_NEIGHBOURS, len(points))
-    source = None if tiled.kept is None else narrow_rows(np.flatnonzero(tiled.kept))
-    neighbours = np.empty((len(vertices), k), dtype=np.int64)
-    distances = np.empty((len(vertices), k), dtype=np.float64)
-    vertices = vertices - plan.origin
-    keys = cell_keys(vertices, np.zeros(3), plan.core_side)
-    order = np.argsort(keys, kind="stable")
-    owners, starts = np.unique(keys[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
-    for owner, begin, end in zip(key_cell(owners), starts, ends):
-        rows = order[begin:end]
-        tile = tuple(int(i) for i in owner)
+    def __call__(self, tile: TileIndex, vertices: np.ndarray) -> np.ndarray:
+        """uint8 [V, 3] colours of input-frame ``vertices`` of ``tile``'s piece. A tile whose
+        surroundings hold fewer points than a vertex blends looks further out."""
+        start = time.perf_counter()
+        try:
+            return self._colours(tile, vertices)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+    def _colours(self, tile: TileIndex, vertices: np.ndarray) -> np.ndarray:
+        tiled = self.tiled
+        points = tiled.local_points  # relative to plan.origin
+        k = min(COLOUR_NEIGHBOURS, len(points))
+        if len(vertices) == 0:
+            return np.zeros((0, 3), dtype=np.uint8)
         near, reach = tiled.span_rows(tile), 1  # the core and its margin: a few spacings
         while len(near) < k and reach < MAX_REACH:
             reach *= 2
             near = tiled.rows_around(tile, reach)
         if len(near) < k:
             near = np.arange(len(points))
-        centre = np.asarray(tile) * plan.core_side  # the core's corner: a frame near the points
+        # the core's corner: a frame near the points
+        centre = tiled.plan.origin + np.asarray(tile) * tiled.plan.core_side
         # unbalanced: built in two thirds of the time, the same neighbours
-        found, index = cKDTree(points[near] - centre, balanced_tree=False).query(
-            vertices[rows] - centre, k=k, workers=workers)
-        index = near[index.reshape(len(rows), k)]
-        neighbours[rows] = index if source is None else source[index]
-        distances[rows] = found.reshape(len(rows), k)
-    return neighbours, distances
+        distances, index = cKDTree(points[near] - (centre - tiled.plan.origin),
+                                   balanced_tree=False).query(vertices - centre, k=k,
+                                                              workers=self.workers)
+        rows = near[index.reshape(len(vertices), k)]
+        if self.source is not None:
+            rows = self.source[rows]
+        gathered = take_rows(self.colours, rows.reshape(-1)).reshape(len(vertices), k, 3)
+        return blend(distances.reshape(len(vertices), k), gathered, self.extent)
 
 
 def take_rows(colours: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """``colours[rows]`` as float32; from a memory-mapped ``.npy`` (``np.load(...,
-    mmap_mode="r")``) read in file order, ``READ_ROWS`` at a time, so its pages are never all
-    mapped in at once."""
+    mmap_mode="r")``) through a mapping of its own, let go once the rows are read."""
     filename = getattr(colours, "filename", None)
     if not isinstance(colours, np.memmap) or filename is None:
         return np.asarray(colours)[rows].astype(np.float32, copy=False)
-    width = int(np.prod(colours.shape[1:]))
-    order = np.argsort(rows, kind="stable")
-    wanted = rows[order]
-    out = np.empty((len(rows),) + colours.shape[1:], dtype=np.float32)
-    for begin in range(0, len(colours), READ_ROWS):
-        lo, hi = np.searchsorted(wanted, [begin, begin + READ_ROWS])
-        if lo == hi:
-            continue
-        count = min(READ_ROWS, len(colours) - begin)
-        block = np.fromfile(filename, dtype=colours.dtype, count=count * width,
-                            offset=colours.offset + begin * width * colours.dtype.itemsize
-                            ).reshape((count,) + colours.shape[1:])
-        out[order[lo:hi]] = block[wanted[lo:hi] - begin]
-    return out
+    mapped = np.memmap(filename, dtype=colours.dtype, mode="r", offset=colours.offset,
+                       shape=colours.shape)
+    try:
+        return np.asarray(mapped[rows], dtype=np.float32)
+    finally:
+        del mapped

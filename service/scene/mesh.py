@@ -5,7 +5,8 @@ into one seamless mesh; open surfaces are then trimmed where no point is.
 The steps: per tile, levels on the tile's lattice (its core and a ring of ``SCENE_RING`` voxels)
 and coarse to fine with signs propagated inside the tile (no border assumed outside); then per
 tile, its ring's voxels take their own tile's values and marching cubes keeps the faces of the
-cells whose lower corner the core holds; then join → trim (open surfaces) → clean up.
+cells whose lower corner the core holds, and colours their vertices if the cloud has colours
+(``surfr.scene.pieces``); then join → trim (open surfaces) → clean up.
 """
 from __future__ import annotations
 
@@ -18,15 +19,17 @@ from tqdm import tqdm
 
 from surfr.cleanup import clean_up
 from surfr.errors import NoSurfaceError
-from surfr.mesh.extract import marching_cubes_indexed
 from surfr.mesh.grid import check_resolution
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
 from surfr.memory import release_memory
-from surfr.mesh.trim import trim_far_faces, used_vertices
+from surfr.mesh.trim import trim_far_faces, used_mask, used_vertices
 from surfr.options import CleanupOptions, MeshOptions
 from surfr.result import Mesh
 from surfr.scene.levels import StoredLevels, TileLevel, level_bytes, planes_of_tiles, tile_grid
+from surfr.scene.colours import PieceColours
+from surfr.scene.pieces import (ExtractRound, extract_piece, join_pieces,
+                                overlaps, piece_from_bytes)
 from surfr.scene.plan import TileIndex, TilePlan, tile_resolution
 from surfr.scene.tiles import TiledEncoding, TileFields
 from surfr.timing import StageTimer
@@ -35,9 +38,6 @@ if TYPE_CHECKING:
     from surfr.model.engine import Engine
 
 log = logging.getLogger("surfr.scene")
-
-KEY_BITS = 20
-"""Bits per axis of a lattice edge's key: a million voxels along each axis."""
 
 TileProgress = Callable[[int, int], None]
 """Called with (tiles refined, tiles to refine so far) after each tile is refined."""
@@ -54,11 +54,13 @@ def scene_meshing(meshing: MeshOptions) -> MeshOptions:
 def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Region | None,
                meshing: MeshOptions, cleanup: CleanupOptions,
                progress: TileProgress | None = None,
-               refine_round: RefineRound | None = None) -> Mesh:
+               refine_round: RefineRound | None = None,
+               colour: PieceColours | None = None,
+               extract_round: ExtractRound | None = None) -> Mesh:
     """The mesh of a tiled cloud (or of ``region``) at ``resolution`` voxels a tile span (the
     nearest multiple of 8); ``progress`` hears of each tile refined; ``refine_round`` refines
-    each round of tiles (default: here, one after the other; a job spreads them over workers).
-    """
+    each round of tiles and ``extract_round`` extracts the pieces (default: here, one tile after
+    the other; a job spreads both over workers); ``colour`` colours each piece's vertices."""
     resolution = tile_resolution(check_resolution(resolution))
     plan, timer = tiled.plan, StageTimer()
     options, fields = scene_meshing(meshing), TileFields(engine, tiled, timer)
@@ -67,17 +69,30 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
                           refine_round, region)
     tiled.release_encodings()
     release_memory()  # the heap the tiles' work freed, for the assembly (hundreds of MB)
+    owned = tiles_meeting(plan, sorted(levels), region)
     with timer.stage("marching_cubes"):                                      # extract
-        pieces = [extract_tile(levels, tile, plan, resolution, options)
-                  for tile in tiles_meeting(plan, sorted(levels), region)]
+        if extract_round is None:
+            pieces = [extract_piece(levels, tile, plan, resolution, options, colour)
+                      for tile in owned]
+        else:
+            extracted = extract_round(owned)
+            pieces = [piece_from_bytes(extracted[tile]) for tile in owned]
+    refined = len(levels)
+    del levels
+    if colour is not None and colour.seconds:  # the colours' share of this worker's pieces
+        timer.add("colour", colour.seconds)
+        timer.add("marching_cubes", -colour.seconds)
     with timer.stage("marching_cubes"):                                      # join
-        vertices, faces = join_pieces(pieces, plan, resolution)
+        vertices, faces, colours = join_pieces(pieces, plan, resolution)
+        del pieces
         if region is not None:
             faces = faces_in_region(vertices, faces, region)
     if meshing.surface in ("auto", "open"):
         with timer.stage("trim"):                                            # trim
             faces = trim_far_faces(vertices - plan.origin, faces, tiled.local_points,
                                    plan.voxel(resolution), meshing, engine.workers)
+    if colours is not None:
+        colours = colours[used_mask(faces, len(vertices))]
     vertices, faces = used_vertices(vertices, faces)
     if len(faces) == 0:
         raise NoSurfaceError("no surface found in the tiles meshed: choose a region that the "
@@ -89,10 +104,10 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     release_memory()
     timings = {**tiled.timings, **timer.as_dict()}
     timings["total"] = sum(timings.values())
-    log.info("meshed %d tiles at %d (voxel %.4g): %d faces", len(levels), resolution,
+    log.info("meshed %d tiles at %d (voxel %.4g): %d faces", refined, resolution,
              plan.voxel(resolution), len(faces))
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=fields.voxels,
-                decoder_queries=fields.decoded, tiles=plan.describe(resolution))
+                decoder_queries=fields.decoded, tiles=plan.describe(resolution), colors=colours)
 
 
 def tiles_meeting(plan: TilePlan, tiles, region: Region | None) -> list[TileIndex]:
@@ -167,19 +182,6 @@ def refine_tiles(fields: TileFields, tiles: list[TileIndex], resolution: int,
     return levels
 
 
-def overlaps(level: TileLevel, tile: TileIndex, cores: int):
-    """For each tile next to ``tile``: it and the slices of ``level``'s grid its core holds."""
-    lo, hi = level.box()
-    for offset in np.ndindex(3, 3, 3):
-        other = tuple(int(i) + d - 1 for i, d in zip(tile, offset))
-        if other == tile:
-            continue
-        core_lo = np.asarray(other) * cores
-        a, b = np.maximum(lo, core_lo), np.minimum(hi, core_lo + cores - 1)
-        if np.all(a <= b):
-            yield other, a, b
-
-
 def reached_neighbours(level: TileLevel, tile: TileIndex, cores: int) -> list[TileIndex]:
     """The tiles next to ``tile`` that own a cell of ``level`` the surface crosses (a cell
     belongs to the core holding its lower corner)."""
@@ -191,68 +193,6 @@ def reached_neighbours(level: TileLevel, tile: TileIndex, cores: int) -> list[Ti
         if inside.any() and not inside.all():
             reached.append(other)
     return reached
-
-
-def take_owners_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int
-                       ) -> np.ndarray:
-    """``tile``'s values with every voxel that another refined tile's core holds replaced by
-    that tile's own value: each voxel has one value in every grid that holds it, so the cells
-    on both sides of a seam see the same corners."""
-    level = levels[tile]
-    values = level.values.copy()
-    lo, _ = level.box()
-    for owner, a, b in overlaps(level, tile, cores):
-        if owner not in levels:
-            continue
-        source, source_lo = levels[owner].values, levels[owner].first
-        here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))
-        there = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, source_lo, b))
-        values[here] = source[there]
-    return values
-
-
-def extract_tile(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
-                 resolution: int, options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
-    """The faces of the cells whose lower corner ``tile``'s core holds: vertices as global
-    lattice coordinates (float64 [V, 3], voxels from the plan's origin) and faces [F, 3]."""
-    cores = plan.core_voxels(resolution)
-    level = levels[tile]
-    values = take_owners_values(levels, tile, cores)
-    coordinates, faces = marching_cubes_indexed(level.grid, values, 0.0, options)
-    coordinates = coordinates + level.first
-    cells = np.floor(coordinates[faces].mean(axis=1)).astype(np.int64)
-    owned = np.all(np.floor_divide(cells, cores) == np.asarray(tile), axis=1)
-    return coordinates, faces[owned]
-
-
-def edge_keys(coordinates: np.ndarray) -> np.ndarray:
-    """One int64 key per vertex (global lattice coordinates [V, 3]): the lattice edge it lies
-    on, the same in every tile; a vertex off the edges gets a negative key of its own."""
-    lower = np.floor(coordinates)
-    on_edge = (coordinates - lower) != 0.0
-    axis = np.argmax(on_edge, axis=1).astype(np.int64)
-    shifted = lower.astype(np.int64) + (1 << (KEY_BITS - 1))
-    key = ((shifted[:, 0] << (2 * KEY_BITS + 2)) | (shifted[:, 1] << (KEY_BITS + 2))
-           | (shifted[:, 2] << 2) | axis)
-    alone = on_edge.sum(axis=1) != 1
-    key[alone] = -1 - np.flatnonzero(alone)
-    return key
-
-
-def join_pieces(pieces: list[tuple[np.ndarray, np.ndarray]], plan: TilePlan,
-                resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """One mesh of the tiles' pieces: vertices on the same lattice edge are one vertex (their
-    values, and so their places, are the same in both tiles); input-frame float64 vertices."""
-    kept = [(c, f) for c, f in pieces if len(f)]
-    if not kept:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    offsets = np.cumsum([0] + [len(c) for c, _ in kept])
-    coordinates = np.concatenate([c for c, _ in kept])
-    faces = np.concatenate([f + offset for (_, f), offset in zip(kept, offsets)])
-    _, first, inverse = np.unique(edge_keys(coordinates), return_index=True,
-                                  return_inverse=True)
-    vertices = plan.origin + coordinates[first] * plan.voxel(resolution)
-    return vertices, inverse.reshape(-1)[faces]
 
 
 def faces_in_region(vertices: np.ndarray, faces: np.ndarray, region: Region) -> np.ndarray:

@@ -1,0 +1,144 @@
+"""A tiled mesh's pieces: the faces of the cells each tile's core holds, extracted from the
+refined levels of the tile and its neighbours, coloured (when the cloud has colours) and joined
+into one mesh by their lattice edges. A piece depends on the levels alone, so pieces are
+extracted in any order, on any worker (``surfr.api.tile_work``), and travel as bytes."""
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from surfr.mesh.extract import marching_cubes_indexed
+from surfr.mesh.trim import used_vertices
+from surfr.options import MeshOptions
+from surfr.scene.levels import TileLevel
+from surfr.scene.plan import TileIndex, TilePlan
+
+KEY_BITS = 20
+"""Bits per axis of a lattice edge's key: a million voxels along each axis."""
+
+ExtractRound = Callable[[list[TileIndex]], dict[TileIndex, bytes]]
+"""Extracts the pieces of the given tiles (``extract_piece`` each, here or on other workers):
+each as ``piece_bytes``."""
+
+VertexColours = Callable[[TileIndex, np.ndarray], np.ndarray]
+"""uint8 [V, 3] colours of a tile's piece's input-frame vertices (``PieceColours``)."""
+
+
+@dataclass(frozen=True)
+class MeshPiece:
+    """One tile's faces: vertices as global lattice coordinates (float64 [V, 3], voxels from
+    the plan's origin, only those the faces use), faces [F, 3] and, for a coloured cloud, the
+    vertices' uint8 colours [V, 3]."""
+
+    coordinates: np.ndarray
+    faces: np.ndarray
+    colours: np.ndarray | None = None
+
+
+def piece_bytes(piece: MeshPiece) -> bytes:
+    """A piece as bytes: vertex and face counts, whether it has colours, then the arrays."""
+    coloured = piece.colours is not None
+    head = np.array([len(piece.coordinates), len(piece.faces), int(coloured)], np.int64)
+    parts = [head.tobytes(), np.ascontiguousarray(piece.coordinates, np.float64).tobytes(),
+             np.ascontiguousarray(piece.faces, np.int32).tobytes()]
+    if coloured:
+        parts.append(np.ascontiguousarray(piece.colours, np.uint8).tobytes())
+    return b"".join(parts)
+
+
+def piece_from_bytes(data: bytes) -> MeshPiece:
+    """What :func:`piece_bytes` wrote."""
+    vertices, faces, coloured = (int(i) for i in np.frombuffer(data[:24], np.int64))
+    at = 24
+    coordinates = np.frombuffer(data, np.float64, 3 * vertices, at).reshape(vertices, 3)
+    at += 24 * vertices
+    face_array = np.frombuffer(data, np.int32, 3 * faces, at).reshape(faces, 3)
+    at += 12 * faces
+    colours = (np.frombuffer(data, np.uint8, 3 * vertices, at).reshape(vertices, 3)
+               if coloured else None)
+    return MeshPiece(coordinates, face_array.astype(np.int64), colours)
+
+
+def overlaps(level: TileLevel, tile: TileIndex, cores: int):
+    """For each tile next to ``tile``: it and the slices of ``level``'s grid its core holds."""
+    lo, hi = level.box()
+    for offset in np.ndindex(3, 3, 3):
+        other = tuple(int(i) + d - 1 for i, d in zip(tile, offset))
+        if other == tile:
+            continue
+        core_lo = np.asarray(other) * cores
+        a, b = np.maximum(lo, core_lo), np.minimum(hi, core_lo + cores - 1)
+        if np.all(a <= b):
+            yield other, a, b
+
+
+def take_owners_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int
+                       ) -> np.ndarray:
+    """``tile``'s values with every voxel that another refined tile's core holds replaced by
+    that tile's own value: each voxel has one value in every grid that holds it, so the cells
+    on both sides of a seam see the same corners."""
+    level = levels[tile]
+    values = level.values.copy()
+    lo, _ = level.box()
+    for owner, a, b in overlaps(level, tile, cores):
+        if owner not in levels:
+            continue
+        source, source_lo = levels[owner].values, levels[owner].first
+        here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))
+        there = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, source_lo, b))
+        values[here] = source[there]
+    return values
+
+
+def extract_piece(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
+                  resolution: int, options: MeshOptions,
+                  colour: VertexColours | None = None) -> MeshPiece:
+    """The faces of the cells whose lower corner ``tile``'s core holds, with the vertices they
+    use, coloured by ``colour`` (if any)."""
+    cores = plan.core_voxels(resolution)
+    level = levels[tile]
+    values = take_owners_values(levels, tile, cores)
+    coordinates, faces = marching_cubes_indexed(level.grid, values, 0.0, options)
+    coordinates = coordinates + level.first
+    cells = np.floor(coordinates[faces].mean(axis=1)).astype(np.int64)
+    owned = np.all(np.floor_divide(cells, cores) == np.asarray(tile), axis=1)
+    coordinates, faces = used_vertices(coordinates, faces[owned])
+    colours = None if colour is None else colour(
+        tile, plan.origin + coordinates * plan.voxel(resolution))
+    return MeshPiece(coordinates, faces, colours)
+
+
+def edge_keys(coordinates: np.ndarray) -> np.ndarray:
+    """One int64 key per vertex (global lattice coordinates [V, 3]): the lattice edge it lies
+    on, the same in every tile; a vertex off the edges gets a negative key of its own."""
+    lower = np.floor(coordinates)
+    on_edge = (coordinates - lower) != 0.0
+    axis = np.argmax(on_edge, axis=1).astype(np.int64)
+    shifted = lower.astype(np.int64) + (1 << (KEY_BITS - 1))
+    key = ((shifted[:, 0] << (2 * KEY_BITS + 2)) | (shifted[:, 1] << (KEY_BITS + 2))
+           | (shifted[:, 2] << 2) | axis)
+    alone = on_edge.sum(axis=1) != 1
+    key[alone] = -1 - np.flatnonzero(alone)
+    return key
+
+
+def join_pieces(pieces: list[MeshPiece], plan: TilePlan, resolution: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """One mesh of the tiles' pieces (in lattice order): vertices on the same lattice edge are
+    one vertex (their values, and so their places, are the same in both tiles), coloured as the
+    first piece holding it coloured it; input-frame float64 vertices, faces, colours or None."""
+    kept = [p for p in pieces if len(p.faces)]
+    if not kept:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), None
+    offsets = np.cumsum([0] + [len(p.coordinates) for p in kept])
+    coordinates = np.concatenate([p.coordinates for p in kept])
+    faces = np.concatenate([p.faces + offset for p, offset in zip(kept, offsets)])
+    _, first, inverse = np.unique(edge_keys(coordinates), return_index=True,
+                                  return_inverse=True)
+    vertices = plan.origin + coordinates[first] * plan.voxel(resolution)
+    colours = None
+    if all(p.colours is not None for p in kept):
+        colours = np.concatenate([p.colours for p in kept])[first]
+    return vertices, inverse.reshape(-1)[faces], colours
