@@ -54,8 +54,10 @@ def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
         chunk = faces[begin:begin + TRIM_CHUNK]
         first = vertices[chunk[:, 0]]
         face_normals = np.cross(vertices[chunk[:, 1]] - first, vertices[chunk[:, 2]] - first)
-        for corner in range(3):
-            np.add.at(normals, chunk[:, corner], face_normals)
+        corners = chunk.T.reshape(-1)  # corner by corner: the sums np.add.at would make
+        for axis in range(3):  # a weighted bincount: a third of np.add.at's time
+            normals[:, axis] += np.bincount(corners, np.tile(face_normals[:, axis], 3),
+                                            minlength=len(vertices))
     distance, nearest = tree.query(vertices, 1, workers=workers)
     towards = np.sum((sample[nearest] - vertices) * normals, axis=1)
     vertex_behind = (towards < -0.5 * distance * np.linalg.norm(normals, axis=1)) & (
