@@ -2,7 +2,8 @@
 and extra surface; SurfR and screened Poisson side by side, per shape.
 
     python -m bench.error_kinds [--sets famous,abc] [--variants no-noise,dense,...]
-                                [--resolution 128] [--out bench/results/error_kinds.json]
+                                [--resolution 128] [--mesh-options default,no-median]
+                                [--no-poisson] [--out bench/results/error_kinds.json]
 
 For each cloud, SurfR (the shipped model, default options) meshes at ``--resolution`` and Poisson
 (``bench.poisson``) runs once; both are sampled and compared with the ground truth (``voxel`` =
@@ -36,7 +37,7 @@ import trimesh
 from tqdm import tqdm
 
 from bench import poisson
-from bench.quality import json_safe
+from bench.quality import MESH_OPTIONS, json_safe, option_settings
 from bench.testsets import (DEFAULT_DATA, RESULTS, SETS, VARIANTS, cloud_path, load_cloud,
                             load_ground_truth, parse_list, shape_names)
 from training.metrics import SurfaceSamples
@@ -111,13 +112,23 @@ def error_kinds(vertices: np.ndarray, faces: np.ndarray, truth: Truth) -> dict:
             "extra": float(np.mean(back > FAR_VOXELS * truth.voxel))}
 
 
-def reconstructions(engine, points: np.ndarray, resolution: int) -> dict:
+def reconstructions(engine, points: np.ndarray, resolution: int, options: list[str],
+                    with_poisson: bool = True) -> dict:
+    """SurfR's mesh with each of ``options`` (``bench.quality.MESH_OPTIONS``; rows ``surfr``
+    and ``surfr-<option>``) and Poisson's, or the failure's text."""
     out = {}
-    try:
-        mesh = engine.mesh(engine.encode(points), resolution)
-        out["surfr"] = (mesh.vertices, mesh.faces)
-    except Exception as error:  # a benchmark records the failure and goes on
-        out["surfr"] = f"{type(error).__name__}: {error}"
+    encoding = None
+    for option in options:
+        method = "surfr" if option == "default" else f"surfr-{option}"
+        try:
+            _, kwargs = option_settings(option)  # the mesh's settings (encoded once)
+            encoding = engine.encode(points) if encoding is None else encoding
+            mesh = engine.mesh(encoding, resolution, **kwargs)
+            out[method] = (mesh.vertices, mesh.faces)
+        except Exception as error:  # a benchmark records the failure and goes on
+            out[method] = f"{type(error).__name__}: {error}"
+    if not with_poisson:
+        return out
     try:
         result = poisson.reconstruct(points)
         out["poisson"] = (result.vertices, result.faces)
@@ -151,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--limit", type=int, default=None, help="first N shapes of each set")
     parser.add_argument("--artifacts", type=Path, default=None)
+    parser.add_argument("--mesh-options", default="default",
+                        help="comma-separated bench.quality mesh options (rows surfr-<option>)")
+    parser.add_argument("--no-poisson", action="store_true", help="SurfR rows only")
     parser.add_argument("--out", type=Path, default=RESULTS / "error_kinds.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
@@ -158,6 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
     sets = parse_list(args.sets, SETS, "set")
     variants = parse_list(args.variants, VARIANTS, "variant")
+    options = parse_list(args.mesh_options, MESH_OPTIONS, "mesh option")
     engine = Engine(args.artifacts)
     jobs = [(s, shape) for s in sets for shape in shape_names(args.data, s, args.limit)]
     rows: list[dict] = []
@@ -166,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
         truth = Truth(load_ground_truth(args.data, set_name, shape), args.resolution)
         for variant in variants:
             points = load_cloud(cloud_path(args.data, set_name, variant, shape))
-            for method, result in reconstructions(engine, points, args.resolution).items():
+            for method, result in reconstructions(engine, points, args.resolution, options,
+                                                  not args.no_poisson).items():
                 row = {"set": set_name, "variant": variant, "shape": shape, "method": method}
                 if isinstance(result, str):
                     row["failure"] = result

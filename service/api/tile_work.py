@@ -274,7 +274,13 @@ def shared_extraction(board: TileBoard, extractor: TileExtractor, worker: str,
                       lease_s: float) -> ExtractRound:
     """The job's worker's way of extracting the pieces: :func:`run_round` on the pieces'
     board, which the helpers take from once the levels' board is empty."""
-    return lambda tiles: run_round(board.pieces(), extractor, tiles, worker, lease_s)
+    def extract_round(tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
+        try:
+            return run_round(board.pieces(), extractor, tiles, worker, lease_s)
+        finally:
+            extractor.levels = None  # the levels' memory goes to the join
+
+    return extract_round
 
 
 def help_with_tiles(help_spec: TileHelp, engine, tiled: TiledEncoding, redis: Redis,

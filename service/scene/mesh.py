@@ -69,16 +69,16 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
                           refine_round, region)
     tiled.release_encodings()
     release_memory()  # the heap the tiles' work freed, for the assembly (hundreds of MB)
-    owned = tiles_meeting(plan, sorted(levels), region)
+    owned, refined = tiles_meeting(plan, sorted(levels), region), len(levels)
     with timer.stage("marching_cubes"):                                      # extract
         if extract_round is None:
             pieces = [extract_piece(levels, tile, plan, resolution, options, colour)
                       for tile in owned]
-        else:
-            extracted = extract_round(owned)
-            pieces = [piece_from_bytes(extracted[tile]) for tile in owned]
-    refined = len(levels)
-    del levels
+            del levels
+        else:  # the workers read the levels from their board: these go first
+            del levels
+            release_memory()
+            pieces = [piece_from_bytes(data) for _, data in sorted(extract_round(owned).items())]
     if colour is not None and colour.seconds:  # the colours' share of this worker's pieces
         timer.add("colour", colour.seconds)
         timer.add("marching_cubes", -colour.seconds)

@@ -58,7 +58,7 @@ def piece_from_bytes(data: bytes) -> MeshPiece:
     at += 12 * faces
     colours = (np.frombuffer(data, np.uint8, 3 * vertices, at).reshape(vertices, 3)
                if coloured else None)
-    return MeshPiece(coordinates, face_array.astype(np.int64), colours)
+    return MeshPiece(coordinates, face_array, colours)
 
 
 def overlaps(level: TileLevel, tile: TileIndex, cores: int):
@@ -134,7 +134,8 @@ def join_pieces(pieces: list[MeshPiece], plan: TilePlan, resolution: int
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), None
     offsets = np.cumsum([0] + [len(p.coordinates) for p in kept])
     coordinates = np.concatenate([p.coordinates for p in kept])
-    faces = np.concatenate([p.faces + offset for p, offset in zip(kept, offsets)])
+    faces = np.concatenate([p.faces.astype(np.int64) + offset
+                            for p, offset in zip(kept, offsets)])
     _, first, inverse = np.unique(edge_keys(coordinates), return_index=True,
                                   return_inverse=True)
     vertices = plan.origin + coordinates[first] * plan.voxel(resolution)
