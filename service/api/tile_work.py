@@ -178,6 +178,7 @@ class TileRefiner:
         level = refine_tile(self.fields, tile, self.resolution, self.options, self.timer)
         self.tiled.values.pop(tile, None)  # a tile is refined once: keep no values
         self.fields.fields.pop(tile, None)
+        self.tiled.release_encoding(tile)  # nor its encoding
         return level_bytes(level)
 
 
@@ -192,6 +193,12 @@ class TileExtractor:
         self.options = scene_meshing(meshing)
         self.levels: StoredLevels | None = None
         self.timer = StageTimer()
+
+    def release(self) -> None:
+        """Let go of the levels and the colours' row index (read again if a piece comes back)."""
+        self.levels = None
+        if self.colour is not None:
+            self.colour.release()
 
     def __call__(self, tile: TileIndex) -> bytes:
         plan = self.tiled.plan
@@ -224,10 +231,11 @@ def work_boards(boards: list[tuple[TileBoard, Callable[[TileIndex], bytes]]], wo
 
 
 def run_round(board: TileBoard, work: Callable[[TileIndex], bytes], tiles: list[TileIndex],
-              worker: str, lease_s: float, report: Callable[[], None] = lambda: None
-              ) -> dict[TileIndex, bytes]:
+              worker: str, lease_s: float, report: Callable[[], None] = lambda: None,
+              idle: Callable[[], None] = lambda: None) -> dict[TileIndex, bytes]:
     """The job's worker's side of one round on ``board``: post ``tiles``, do them like any
-    helper, put back lost ones, and return their results once all are on the board."""
+    helper, put back lost ones, and return their results once all are on the board; ``idle``
+    is called when the board has nothing left to take."""
     board.open(3 * lease_s)
     board.post(tiles)
     while True:
@@ -236,6 +244,7 @@ def run_round(board: TileBoard, work: Callable[[TileIndex], bytes], tiles: list[
         if tile is not None:
             board.finish(tile, worker, work(tile))
         else:
+            idle()
             finished = board.finished(tiles)
             if len(finished) == len(tiles):
                 break
@@ -275,10 +284,11 @@ def shared_extraction(board: TileBoard, extractor: TileExtractor, worker: str,
     """The job's worker's way of extracting the pieces: :func:`run_round` on the pieces'
     board, which the helpers take from once the levels' board is empty."""
     def extract_round(tiles: list[TileIndex]) -> dict[TileIndex, bytes]:
-        try:
-            return run_round(board.pieces(), extractor, tiles, worker, lease_s)
+        try:  # the levels' memory goes to the pieces and the join
+            return run_round(board.pieces(), extractor, tiles, worker, lease_s,
+                             idle=extractor.release)
         finally:
-            extractor.levels = None  # the levels' memory goes to the join
+            extractor.release()
 
     return extract_round
 

@@ -28,8 +28,18 @@ class PieceColours:
         self.tiled, self.colours, self.workers = tiled, colours, workers
         lo, hi = tiled.bounds()
         self.extent = float((hi - lo).max())
-        self.source = None if tiled.kept is None else narrow_rows(np.flatnonzero(tiled.kept))
+        self._source: np.ndarray | None = None  # input rows of the tiles' points, when needed
         self.seconds = 0.0  # spent colouring, here
+
+    def release(self) -> None:
+        """Let go of the input rows' index (a survey's: 80 MB) until the next piece."""
+        self._source = None
+
+    def source(self) -> np.ndarray | None:
+        """The input row of each of the tiles' points (None: they are the input's rows)."""
+        if self.tiled.kept is not None and self._source is None:
+            self._source = narrow_rows(np.flatnonzero(self.tiled.kept))
+        return self._source
 
     def __call__(self, tile: TileIndex, vertices: np.ndarray) -> np.ndarray:
         """uint8 [V, 3] colours of input-frame ``vertices`` of ``tile``'s piece. A tile whose
@@ -59,8 +69,9 @@ class PieceColours:
                                    balanced_tree=False).query(vertices - centre, k=k,
                                                               workers=self.workers)
         rows = near[index.reshape(len(vertices), k)]
-        if self.source is not None:
-            rows = self.source[rows]
+        source = self.source()
+        if source is not None:
+            rows = source[rows]
         gathered = take_rows(self.colours, rows.reshape(-1)).reshape(len(vertices), k, 3)
         return blend(distances.reshape(len(vertices), k), gathered, self.extent)
 

@@ -101,7 +101,12 @@ class StoredLevels(Mapping):
 
 
 def planes_of_tiles(plan: TilePlan) -> int:
-    """Tiles in three planes of the plan's tile grid (and its ring of reached neighbours): what
-    extraction in lattice order reads around the tile it is at."""
-    extent = np.ptp(np.array(plan.tiles), axis=0) + 3
-    return int(3 * extent[1] * extent[2])
+    """Tiles in three neighbouring planes (along x) of the plan's tiles and the ring of
+    neighbours they may reach, at most: what extraction in lattice order reads around the tile
+    it is at."""
+    reach = {tuple(int(i) + d - 1 for i, d in zip(tile, offset))
+             for tile in plan.tiles for offset in np.ndindex(3, 3, 3)}
+    per_plane: dict[int, int] = {}
+    for tile in reach:
+        per_plane[tile[0]] = per_plane.get(tile[0], 0) + 1
+    return max(sum(per_plane.get(x + d, 0) for d in (-1, 0, 1)) for x in per_plane)

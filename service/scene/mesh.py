@@ -75,6 +75,8 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
             pieces = [extract_piece(levels, tile, plan, resolution, options, colour)
                       for tile in owned]
             del levels
+            if colour is not None:
+                colour.release()
         else:  # the workers read the levels from their board: these go first
             del levels
             release_memory()

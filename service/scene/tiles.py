@@ -154,6 +154,11 @@ class TiledEncoding:
             self._evicted = True
         return held
 
+    def release_encoding(self, tile: TileIndex) -> None:
+        """Let go of one tile's encoding (a tile refined on a job's board is not meshed here
+        again)."""
+        self._encoded.pop(tile, None)
+
     def release_encodings(self) -> None:
         """Let go of the tiles' encodings once some had to be let go already (a re-mesh then
         encodes again anyway): the memory goes to the mesh's assembly. A scene whose tiles all
