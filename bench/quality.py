@@ -44,14 +44,16 @@ SURFR_METHODS: dict[str, str] = {"fp32": "surfr", "int8": "surfr-int8"}
 SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
 MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble2", "ensemble4", "zero-level",
-                                  "no-projection", "no-median", "median3")
+                                  "no-projection", "no-median", "median-cross1", "median-cross2",
+                                  "median-cross3", "median-cross4", "median-box1")
 """SurfR mesh options measured side by side (``--mesh-options``): the defaults, the raw
 marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation ensemble (rows ``surfr-ensemble2``,
 ``surfr-ensemble4``), the zero set of the decoder's SDF instead of the cloud's surface level
 (rows ``surfr-zero-level``; ``MeshOptions.mesh_surface_level`` off), and dense clouds encoded as
 they came (rows ``surfr-no-projection``; ``PrepareOptions.project_dense_clouds`` off), and the
-finest lattice extracted without its median filter or with a 3³ one (rows ``surfr-no-median``,
-``surfr-median3``; ``MeshOptions.median_filter``)."""
+finest lattice extracted without its median filter, or with the cross's (1 to 4 passes) or the
+3³ box's (rows ``surfr-no-median``, ``surfr-median-cross<passes>``, ``surfr-median-box1``;
+``MeshOptions.median_filter``, ``median_passes``)."""
 
 
 def option_settings(option: str):
@@ -60,8 +62,10 @@ def option_settings(option: str):
     from surfr.options import DEFAULT_MESH, DEFAULT_PREPARE, CleanupOptions
     prepare = DEFAULT_PREPARE.replace(project_dense_clouds=option != "no-projection")
     meshing = DEFAULT_MESH.replace(mesh_surface_level=option != "zero-level")
-    if option in ("no-median", "median3"):
-        meshing = meshing.replace(median_filter=0 if option == "no-median" else 3)
+    if option == "no-median":
+        meshing = meshing.replace(median_filter="none")
+    elif option.startswith("median-"):  # median-<footprint><passes>
+        meshing = meshing.replace(median_filter=option[7:-1], median_passes=int(option[-1]))
     kwargs: dict = {"meshing": meshing}
     if option == "raw":
         kwargs["cleanup"] = CleanupOptions.none()

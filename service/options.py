@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from surfr.core.features import MODEL_EXTENT
 
 SURFACES: tuple[str, ...] = ("auto", "closed", "open")
+MEDIAN_FILTERS: tuple[str, ...] = ("none", "cross", "box")
+"""``MeshOptions.median_filter``'s neighbourhoods (``surfr.mesh.extract.MEDIAN_FOOTPRINTS``)."""
 
 
 class _Identified:
@@ -90,10 +92,13 @@ class MeshOptions(_Identified):
     resolution is ≥ ``interpolated_from``, and partly (decoded within ``decoded_near_surface``
     voxels of the surface) from ``partly_interpolated_from``. Surface level: the median SDF at
     ``surface_level_points`` of the cloud's points, within ±``max_surface_level`` model units
-    (``mesh_surface_level`` False: the zero level). Extraction: marching cubes in blocks of
-    ``marching_block`` cubes; when the zero level passes within ``coverage_reach`` voxels of
-    fewer than ``min_point_coverage`` of the points (read on ``coverage_max_points``), the level
-    of ``coverage_levels`` (voxels) covering most is meshed if it gains ``min_coverage_gain``;
+    (``mesh_surface_level`` False: the zero level). Extraction: the finest level's voxels whose
+    3³ box holds both signs take the median of their ``median_filter`` neighbourhood ("cross":
+    the voxel and its six face neighbours, "box": the 3³ box, "none"), ``median_passes`` times,
+    then marching cubes in blocks of ``marching_block`` cubes; when the zero level passes
+    within ``coverage_reach`` voxels of fewer than ``min_point_coverage`` of the points (read
+    on ``coverage_max_points``), the level of ``coverage_levels`` (voxels) covering most is
+    meshed if it gains ``min_coverage_gain``;
     an empty whole-cloud mesh falls back to the ``thin_part_level`` shell. Surfaces: ``surface``
     "closed" keeps the watertight mesh, "open" trims faces farther from every point than
     ``trim_spacings`` local point spacings (and ``trim_voxels`` voxels) and faces whose nearest
@@ -121,6 +126,8 @@ class MeshOptions(_Identified):
     surface_level_points: int = 4000
     max_surface_level: float = 0.03
     marching_block: int = 64
+    median_filter: str = "cross"
+    median_passes: int = 1
     coverage_levels: tuple[float, ...] = (0.5, 1.0)
     coverage_reach: int = 2
     coverage_max_points: int = 20_000
@@ -138,6 +145,11 @@ class MeshOptions(_Identified):
         if self.min_open_directions < 1:  # above 26 (of 26 directions) the rule never fires
             raise ValueError(f"min_open_directions must be positive, got "
                              f"{self.min_open_directions}")
+        if self.median_passes < 0:
+            raise ValueError(f"median_passes must be 0 or more, got {self.median_passes}")
+        if self.median_filter not in MEDIAN_FILTERS:
+            raise ValueError(f"median_filter must be one of {', '.join(MEDIAN_FILTERS)}, got "
+                             f"{self.median_filter!r}")
         if self.coarse_to_fine_samples < self.base_samples:
             raise ValueError("coarse_to_fine_samples must be at least base_samples")
 

@@ -22,20 +22,20 @@ REPO = Path(__file__).resolve().parents[1]
 REGION = (-0.5, -0.5, -0.5, 0.1, 0.1, 0.1)
 
 PINNED = {
-    ("sphere", "int8", 64, "default"): "f424b3ca666d948e",
-    ("sphere", "int8", 128, "default"): "ea41259c7205aaf4",
-    ("torus", "int8", 128, "default"): "61795d7c4615623a",
-    ("holed_box", "int8", 128, "default"): "1a7667ac99c87707",
-    ("holed_box", "fp32", 64, "default"): "c2047ba17fac8362",
-    ("example", "int8", 128, "default"): "6c363215436ae920",
-    ("example", "fp32", 128, "default"): "4eecb9920767ef87",
-    ("example", "int8", 128, "raw"): "c37c765324d530b8",
-    ("example", "int8", 128, "region"): "8315df1f9e70b7c2",
-    ("example", "int8", 64, "ensemble2"): "692d969b18daf8e7",
-    ("example", "int8", 256, "default"): "25bc254dbccb926b",
+    ("sphere", "int8", 64, "default"): "51565260c66b770d",
+    ("sphere", "int8", 128, "default"): "68e07e2405af18c9",
+    ("torus", "int8", 128, "default"): "2ff9f3e0c4bb380b",
+    ("holed_box", "int8", 128, "default"): "d6312b2d11e3b515",
+    ("holed_box", "fp32", 64, "default"): "235d6531f4b9a614",
+    ("example", "int8", 128, "default"): "2356770ae4cf7d5f",
+    ("example", "fp32", 128, "default"): "39dda30212106581",
+    ("example", "int8", 128, "raw"): "6936ce257728c8f7",
+    ("example", "int8", 128, "region"): "2cab4630363aa82f",
+    ("example", "int8", 64, "ensemble2"): "f3777ef4f4805d8e",
+    ("example", "int8", 256, "default"): "48082541d5ad2f7f",
 }
-PINNED_FILES = {"glb": "31121ee39f5e5c0d", "ply": "3c87f96d59350ca5",
-                "obj": "0105ae7af5dd106d", "stl": "a768e822287b0b5a"}
+PINNED_FILES = {"glb": "3800eba6d7ce0a12", "ply": "ba9197b180380055",
+                "obj": "5323357ba14f72d0", "stl": "ab6b02c8c1c51f1a"}
 """The example's mesh at 128 (int8) as each format's bytes."""
 
 

@@ -14,7 +14,8 @@ from surfr.mesh.level_store import BuiltLevels
 from surfr.model.engine import graphs_id
 from surfr.model.lattice import ValueLattice
 from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAULT_TILES,
-                           SURFACES, CleanupOptions, MeshOptions, PrepareOptions)
+                           MEDIAN_FILTERS, SURFACES, CleanupOptions, MeshOptions,
+                           PrepareOptions)
 
 
 def changed(value):
@@ -27,8 +28,9 @@ def changed(value):
         return value * 1.5 + 0.01
     if isinstance(value, tuple):
         return (*value, 2.0)
-    if value in SURFACES:
-        return SURFACES[(SURFACES.index(value) + 1) % len(SURFACES)]
+    for names in (SURFACES, MEDIAN_FILTERS):
+        if value in names:
+            return names[(names.index(value) + 1) % len(names)]
     raise TypeError(value)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from scipy import ndimage
 from skimage import measure
 
 from surfr.mesh.codes import as_model_units, is_below
@@ -153,12 +154,69 @@ def covering_level(grid: Grid, values: np.ndarray, points: np.ndarray,
     return best
 
 
+MEDIAN_CHUNK = 1 << 18
+"""Band voxels whose neighbourhoods are gathered at once (bounded temporaries at 512)."""
+
+MEDIAN_FOOTPRINTS: dict[str, np.ndarray] = {
+    "none": np.zeros((1, 3), dtype=np.int64),
+    "cross": np.array([[0, 0, 0], [-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1],
+                       [0, 0, 1]]),
+    "box": box_offsets(1)}
+"""``MeshOptions.median_filter``'s neighbourhoods: the voxel alone (no filter), the voxel and
+its six face neighbours, or its 3³ box."""
+
+
+def median_near_surface(grid: Grid, values: np.ndarray, footprint: str,
+                        options: MeshOptions) -> np.ndarray:
+    """``values`` with each voxel whose 3³ box holds both signs replaced by the median over the
+    ``footprint`` (``MEDIAN_FOOTPRINTS``) around it; int8 codes rise with their values, so the
+    median code is the median's code. The decoder's noise leaves voxel-sized pits and bumps on
+    flat faces and one-voxel tunnels and rods; a median over the cross removes them and keeps
+    what four of its seven voxels agree on: a straight edge, a corner, a wall one voxel thick
+    (the 3³ box's median also rounds edges and corners off and opens one-voxel walls). Voxels
+    whose box holds one sign keep their value: they carry no surface."""
+    offsets = MEDIAN_FOOTPRINTS[footprint]
+    if len(offsets) == 1:
+        return values
+    inside = is_below(values, 0.0, grid.voxel, options.quantised_range)
+    band = (ndimage.maximum_filter(inside, 3, mode="nearest")
+            & ~ndimage.minimum_filter(inside, 3, mode="nearest"))
+    cells = np.argwhere(band)
+    if not len(cells):
+        return values
+    shape = np.array(values.shape)
+    flat_values, out = values.reshape(-1), values.copy()
+    flat_out, middle = out.reshape(-1), len(offsets) // 2
+    for first in range(0, len(cells), MEDIAN_CHUNK):
+        part = cells[first:first + MEDIAN_CHUNK]
+        around = np.clip(part[:, None, :] + offsets, 0, shape - 1)
+        gathered = flat_values[np.ravel_multi_index(tuple(np.moveaxis(around, -1, 0)),
+                                                    values.shape)]
+        flat_out[np.ravel_multi_index(tuple(part.T), values.shape)] = np.partition(
+            gathered, middle, axis=1)[:, middle]
+    return out
+
+
 def extract_surface(grid: Grid, values: np.ndarray, points: np.ndarray, border_outside: bool,
                     options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
-    """Model-frame vertices and faces of the finest level's ``values``: at the level that passes
-    near the points (``covering_level``); a whole cloud whose zero level has no triangles (a
-    part thinner than a voxel falls between the voxel centres) gives the shell
-    ``options.thin_part_level`` voxels around the decoded surface instead of nothing."""
+    """Model-frame vertices and faces of the finest level's ``values``, median-filtered near
+    the surface (``median_near_surface``; a part the filter removes whole is meshed from the
+    values as they were): at the level that passes near the points (``covering_level``); a
+    whole cloud whose zero level has no triangles (a part thinner than a voxel falls between the
+    voxel centres) gives the shell ``options.thin_part_level`` voxels around the decoded surface
+    instead of nothing."""
+    filtered = values
+    for _ in range(options.median_passes):
+        filtered = median_near_surface(grid, filtered, options.median_filter, options)
+    vertices, faces = extract_level(grid, filtered, points, border_outside, options)
+    if len(faces) == 0 and filtered is not values:
+        vertices, faces = extract_level(grid, values, points, border_outside, options)
+    return vertices, faces
+
+
+def extract_level(grid: Grid, values: np.ndarray, points: np.ndarray, border_outside: bool,
+                  options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
+    """``extract_surface`` of values as they are."""
     coverage_level = covering_level(grid, values, points, options)
     vertices, faces = marching_cubes(grid, values, coverage_level * grid.voxel, options)
     if len(faces) == 0 and border_outside and coverage_level == 0.0:

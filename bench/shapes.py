@@ -1,0 +1,40 @@
+"""Synthetic shapes of known topology in a unit frame (largest side 1, centred at the origin,
+like the benchmark test sets), and clouds sampled on them: what the tests and
+``bench.topology`` mesh without the benchmark data."""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+
+def unit_frame(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The mesh centred on its bounding box with largest side 1."""
+    mesh = mesh.copy()
+    mesh.apply_translation(-mesh.bounds.mean(axis=0))
+    mesh.apply_scale(1.0 / mesh.extents.max())
+    return mesh
+
+
+def sample_cloud(mesh: trimesh.Trimesh, num_points: int = 6000, noise: float = 0.0,
+                 seed: int = 0) -> np.ndarray:
+    """Area-weighted surface samples [P, 3], with isotropic Gaussian noise σ = ``noise``."""
+    rng = np.random.default_rng(seed)
+    points, _ = trimesh.sample.sample_surface(mesh, num_points, seed=rng)
+    return points + rng.normal(0.0, noise, points.shape) if noise > 0 else points
+
+
+def sphere_mesh() -> trimesh.Trimesh:
+    return unit_frame(trimesh.creation.icosphere(subdivisions=5))
+
+
+def torus_mesh() -> trimesh.Trimesh:
+    """Radii 0.35 / 0.15 before normalising: a hole of 40% of the width, a tube of 30%."""
+    return unit_frame(trimesh.creation.torus(major_radius=0.35, minor_radius=0.15,
+                                             major_sections=96, minor_sections=48))
+
+
+def holed_box_mesh() -> trimesh.Trimesh:
+    """A 1 × 0.8 × 0.5 box with a cylindrical through hole of diameter 0.36 along z."""
+    box = trimesh.creation.box(extents=(1.0, 0.8, 0.5))
+    drill = trimesh.creation.cylinder(radius=0.18, height=1.0, sections=96)
+    return unit_frame(trimesh.boolean.difference([box, drill], engine="manifold"))
