@@ -199,8 +199,9 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
     def job():
         # A region is meshed without the value cache: the int8 decoder quantises per batch, so
         # values decoded for a region would change later meshes that the same ETag names.
-        result = mesh_and_colour(engine, encoding, None if colours is None else colours.points,
-                                 None if colours is None else colours.colors, engine.workers,
+        points, colors = (None, None) if colours is None else (colours.points, colours.colors)
+        result = mesh_and_colour(engine, encoding, points, colors,
+                                 None if colors is None else engine.workers,
                                  resolution=resolution, region=region, ensemble=ensemble,
                                  meshing=meshing, cleanup=cleanup, use_cache=region is None)
         start = time.perf_counter()
