@@ -14,7 +14,8 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from bench.shapes import holed_box_mesh, sample_cloud, sphere_mesh, torus_mesh, unit_frame  # noqa: F401
+from bench.shapes import (holed_box_mesh, sample_cloud, sphere_mesh,  # noqa: F401 (for the tests)
+                          torus_mesh, unit_frame)
 from surfr.model.engine import Engine
 
 REPO = Path(__file__).resolve().parents[1]

@@ -40,7 +40,6 @@ from surfr.scene.mesh import RefineRound
 from surfr.scene.pieces import ExtractRound
 from surfr.scene.plan import tile_resolution
 from surfr.scene.tiles import TiledEncoding
-from surfr.timing import StageTimer
 
 log = logging.getLogger("surfr.jobs")
 

@@ -11,7 +11,7 @@ cells whose lower corner the core holds, and colours their vertices if the cloud
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
