@@ -94,7 +94,8 @@ class MeshOptions(_Identified):
     ``surface_level_points`` of the cloud's points, within ±``max_surface_level`` model units
     (``mesh_surface_level`` False: the zero level). Extraction: the finest level's voxels whose
     3³ box holds both signs take the median of their ``median_filter`` neighbourhood ("cross":
-    the voxel and its six face neighbours, "box": the 3³ box, "none"), ``median_passes`` times,
+    the voxel and its six face neighbours, "box": the 3³ box, "none"), ``median_passes`` times
+    (a one-voxel-thin part next to the points keeps its inside),
     then marching cubes in blocks of ``marching_block`` cubes; when the zero level passes
     within ``coverage_reach`` voxels of fewer than ``min_point_coverage`` of the points (read
     on ``coverage_max_points``), the level of ``coverage_levels`` (voxels) covering most is
@@ -127,7 +128,7 @@ class MeshOptions(_Identified):
     max_surface_level: float = 0.03
     marching_block: int = 64
     median_filter: str = "cross"
-    median_passes: int = 1
+    median_passes: int = 3
     coverage_levels: tuple[float, ...] = (0.5, 1.0)
     coverage_reach: int = 2
     coverage_max_points: int = 20_000

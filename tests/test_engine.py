@@ -112,9 +112,6 @@ def test_holed_box_extra_handles_stay_few(holed_box, holed_box_meshes):
     assert np.mean(extra) <= MAX_EXTRA_HANDLES_PER_CLOUD, genus
 
 
-@pytest.mark.xfail(strict=True, reason="a small extra handle by the hole's wall on one cloud "
-                   "(docs/results.md, Topology: Euler 0, -2, 0, 0, 0, 0, 0, 0 for cloud seeds "
-                   "3..10; three median passes make it exact but cost sparse CAD scans)")
 def test_holed_box_has_exactly_its_one_handle_on_every_cloud(holed_box, holed_box_meshes):
     for mesh in holed_box_meshes:
         assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus

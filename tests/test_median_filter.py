@@ -72,3 +72,16 @@ def test_median_filter_names_a_footprint():
     with pytest.raises(ValueError, match="median_filter"):
         MeshOptions(median_filter="3")
     assert MeshOptions(median_filter="none").identity() != DEFAULT_MESH.identity()
+
+
+def test_a_thin_part_the_points_show_survives_the_passes_and_a_bare_one_does_not():
+    from surfr.mesh.extract import filtered_lattice
+
+    rods = np.full((N, N, N), 60, dtype=np.int8)
+    rods[20, 20, 5:35] = -60   # a rod one voxel across, scanned along its length
+    rods[10, 30, 5:35] = -60   # the same with no points near it: a web the decoder made
+    rods[30, 10, 5:35] = -60   # and a second, so the mesh is never empty
+    points = np.stack([np.full(30, 20.0), np.full(30, 20.0), np.arange(5, 35)], 1) * VOXEL
+    kept = inside(filtered_lattice(grid(), rods, points, DEFAULT_MESH))
+    assert kept[20, 20, 5:35].all()
+    assert not kept[10, 30].any() and not kept[30, 10].any()

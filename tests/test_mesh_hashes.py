@@ -22,20 +22,20 @@ REPO = Path(__file__).resolve().parents[1]
 REGION = (-0.5, -0.5, -0.5, 0.1, 0.1, 0.1)
 
 PINNED = {
-    ("sphere", "int8", 64, "default"): "51565260c66b770d",
-    ("sphere", "int8", 128, "default"): "68e07e2405af18c9",
-    ("torus", "int8", 128, "default"): "2ff9f3e0c4bb380b",
-    ("holed_box", "int8", 128, "default"): "d6312b2d11e3b515",
-    ("holed_box", "fp32", 64, "default"): "235d6531f4b9a614",
-    ("example", "int8", 128, "default"): "2356770ae4cf7d5f",
-    ("example", "fp32", 128, "default"): "39dda30212106581",
-    ("example", "int8", 128, "raw"): "6936ce257728c8f7",
-    ("example", "int8", 128, "region"): "2cab4630363aa82f",
-    ("example", "int8", 64, "ensemble2"): "f3777ef4f4805d8e",
-    ("example", "int8", 256, "default"): "48082541d5ad2f7f",
+    ("sphere", "int8", 64, "default"): "276ee8241fd106fb",
+    ("sphere", "int8", 128, "default"): "aa7b7222742c392f",
+    ("torus", "int8", 128, "default"): "69e8415e3f53350c",
+    ("holed_box", "int8", 128, "default"): "b555dc6e9f8e7bf9",
+    ("holed_box", "fp32", 64, "default"): "b6a2d781ac4b7a2a",
+    ("example", "int8", 128, "default"): "6c5a660fca2118d7",
+    ("example", "fp32", 128, "default"): "1403ec48d2daf09b",
+    ("example", "int8", 128, "raw"): "80f81989f10b9647",
+    ("example", "int8", 128, "region"): "712a8f75078403c9",
+    ("example", "int8", 64, "ensemble2"): "680cfa78df8c2848",
+    ("example", "int8", 256, "default"): "016136f108cf5cde",
 }
-PINNED_FILES = {"glb": "3800eba6d7ce0a12", "ply": "ba9197b180380055",
-                "obj": "5323357ba14f72d0", "stl": "ab6b02c8c1c51f1a"}
+PINNED_FILES = {"glb": "083b5c35bbaa9a9e", "ply": "4eac24b16c61749f",
+                "obj": "eee6919b441a11ce", "stl": "485b4856075963f3"}
 """The example's mesh at 128 (int8) as each format's bytes."""
 
 

@@ -9,7 +9,7 @@ from scipy import ndimage
 from skimage import measure
 
 from surfr.mesh.codes import as_model_units, is_below
-from surfr.mesh.band import box_offsets
+from surfr.mesh.band import box_offsets, near_voxels
 from surfr.mesh.grid import Grid, nearest_voxel
 from surfr.options import MeshOptions
 
@@ -197,17 +197,47 @@ def median_near_surface(grid: Grid, values: np.ndarray, footprint: str,
     return out
 
 
+def filtered_lattice(grid: Grid, values: np.ndarray, points: np.ndarray,
+                     options: MeshOptions) -> np.ndarray:
+    """``values`` after ``options.median_passes`` passes of ``median_near_surface``. An inside
+    voxel a pass would turn outside keeps its value where it is part of something one voxel
+    thin (outside on both sides along an axis) within a voxel of a point's nearest voxel: the
+    points show the rod or blade is there (a sparse scan's thin parts), where a web between two
+    parts has no points along it."""
+    filtered, near = values, None
+    for _ in range(options.median_passes):
+        out = median_near_surface(grid, filtered, options.median_filter, options)
+        if out is filtered:
+            break
+        before = is_below(filtered, 0.0, grid.voxel, options.quantised_range)
+        eroded = before & ~is_below(out, 0.0, grid.voxel, options.quantised_range)
+        if eroded.any():
+            near = near_voxels(grid, points, 1) if near is None else near
+            kept = eroded & one_voxel_thin(before) & near
+            out[kept] = filtered[kept]
+        filtered = out
+    return filtered
+
+
+def one_voxel_thin(inside: np.ndarray) -> np.ndarray:
+    """Boolean: the inside voxels whose two neighbours along some axis are both outside."""
+    thin = np.zeros_like(inside)
+    for axis in range(3):
+        middle, lower, upper = ([slice(None)] * 3 for _ in range(3))
+        middle[axis], lower[axis], upper[axis] = slice(1, -1), slice(None, -2), slice(2, None)
+        thin[tuple(middle)] |= ~inside[tuple(lower)] & ~inside[tuple(upper)]
+    return thin & inside
+
+
 def extract_surface(grid: Grid, values: np.ndarray, points: np.ndarray, border_outside: bool,
                     options: MeshOptions) -> tuple[np.ndarray, np.ndarray]:
     """Model-frame vertices and faces of the finest level's ``values``, median-filtered near
-    the surface (``median_near_surface``; a part the filter removes whole is meshed from the
+    the surface (``filtered_lattice``; a part the filter removes whole is meshed from the
     values as they were): at the level that passes near the points (``covering_level``); a
     whole cloud whose zero level has no triangles (a part thinner than a voxel falls between the
     voxel centres) gives the shell ``options.thin_part_level`` voxels around the decoded surface
     instead of nothing."""
-    filtered = values
-    for _ in range(options.median_passes):
-        filtered = median_near_surface(grid, filtered, options.median_filter, options)
+    filtered = filtered_lattice(grid, values, points, options)
     vertices, faces = extract_level(grid, filtered, points, border_outside, options)
     if len(faces) == 0 and filtered is not values:
         vertices, faces = extract_level(grid, values, points, border_outside, options)
