@@ -126,13 +126,14 @@ def mesh_and_colour(engine: Engine, encoding: object, points: np.ndarray | None,
                     **mesh_options) -> Mesh:
     """``engine.mesh(encoding, **mesh_options)``, its vertices coloured from the input
     ``points``' ``colours`` (None: none): a tiled cloud's piece by piece as the mesh is made (the
-    encoding holds the points; ``points`` may be None), an object's after clean-up."""
+    encoding holds the points; ``points`` may be None), an object's after clean-up with
+    ``threads`` (None: the engine's)."""
     from surfr.scene.tiles import TiledEncoding  # the scene package imports this one
 
     tiled = isinstance(encoding, TiledEncoding)
     mesh = engine.mesh(encoding, colours=colours if tiled else None, **mesh_options)
     if colours is not None and not tiled:
-        colour_mesh(mesh, points, colours, threads)
+        colour_mesh(mesh, points, colours, engine.workers if threads is None else threads)
     return mesh
 
 

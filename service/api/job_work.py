@@ -196,9 +196,8 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
             board = shared.board
         # As POST /v1/reconstruct: a region is meshed without the value cache (one ETag, one
         # set of bytes). A tiled mesh is coloured piece by piece as it is made.
-        mesh = mesh_and_colour(engine, encoding, points, colours, engine.workers,
-                               resolution=spec.resolution, region=region,
-                               ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
+        mesh = mesh_and_colour(engine, encoding, points, colours, resolution=spec.resolution,
+                               region=region, ensemble=spec.ensemble, meshing=spec.meshing, cleanup=cleanup,
                                use_cache=region is None, progress=clock,
                                refine_round=None if shared is None else shared.refine_round,
                                extract_round=None if shared is None else shared.extract_round)

@@ -200,10 +200,9 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         # A region is meshed without the value cache: the int8 decoder quantises per batch, so
         # values decoded for a region would change later meshes that the same ETag names.
         points, colors = (None, None) if colours is None else (colours.points, colours.colors)
-        result = mesh_and_colour(engine, encoding, points, colors,
-                                 None if colors is None else engine.workers,
-                                 resolution=resolution, region=region, ensemble=ensemble,
-                                 meshing=meshing, cleanup=cleanup, use_cache=region is None)
+        result = mesh_and_colour(engine, encoding, points, colors, resolution=resolution,
+                                 region=region, ensemble=ensemble, meshing=meshing,
+                                 cleanup=cleanup, use_cache=region is None)
         start = time.perf_counter()
         data = write_mesh(result, fmt)
         return result, data, time.perf_counter() - start

@@ -167,18 +167,20 @@ its six face neighbours, or its 3³ box."""
 
 
 def median_near_surface(grid: Grid, values: np.ndarray, footprint: str,
-                        options: MeshOptions) -> np.ndarray:
+                        options: MeshOptions, inside: np.ndarray | None = None) -> np.ndarray:
     """``values`` with each voxel whose 3³ box holds both signs replaced by the median over the
     ``footprint`` (``MEDIAN_FOOTPRINTS``) around it; int8 codes rise with their values, so the
     median code is the median's code. The decoder's noise leaves voxel-sized pits and bumps on
     flat faces and one-voxel tunnels and rods; a median over the cross removes them and keeps
     what four of its seven voxels agree on: a straight edge, a corner, a wall one voxel thick
     (the 3³ box's median also rounds edges and corners off and opens one-voxel walls). Voxels
-    whose box holds one sign keep their value: they carry no surface."""
+    whose box holds one sign keep their value: they carry no surface. ``inside``: the values'
+    signs, when the caller has them."""
     offsets = MEDIAN_FOOTPRINTS[footprint]
     if len(offsets) == 1:
         return values
-    inside = is_below(values, 0.0, grid.voxel, options.quantised_range)
+    if inside is None:
+        inside = is_below(values, 0.0, grid.voxel, options.quantised_range)
     band = (ndimage.maximum_filter(inside, 3, mode="nearest")
             & ~ndimage.minimum_filter(inside, 3, mode="nearest"))
     cells = np.argwhere(band)
@@ -205,17 +207,19 @@ def filtered_lattice(grid: Grid, values: np.ndarray, points: np.ndarray,
     points show the rod or blade is there (a sparse scan's thin parts), where a web between two
     parts has no points along it."""
     filtered, near = values, None
+    inside = is_below(values, 0.0, grid.voxel, options.quantised_range)
     for _ in range(options.median_passes):
-        out = median_near_surface(grid, filtered, options.median_filter, options)
+        out = median_near_surface(grid, filtered, options.median_filter, options, inside)
         if out is filtered:
             break
-        before = is_below(filtered, 0.0, grid.voxel, options.quantised_range)
-        eroded = before & ~is_below(out, 0.0, grid.voxel, options.quantised_range)
+        after = is_below(out, 0.0, grid.voxel, options.quantised_range)
+        eroded = inside & ~after
         if eroded.any():
             near = near_voxels(grid, points, 1) if near is None else near
-            kept = eroded & one_voxel_thin(before) & near
+            kept = eroded & one_voxel_thin(inside) & near
             out[kept] = filtered[kept]
-        filtered = out
+            after |= kept
+        filtered, inside = out, after
     return filtered
 
 
