@@ -38,3 +38,20 @@ def holed_box_mesh() -> trimesh.Trimesh:
     box = trimesh.creation.box(extents=(1.0, 0.8, 0.5))
     drill = trimesh.creation.cylinder(radius=0.18, height=1.0, sections=96)
     return unit_frame(trimesh.boolean.difference([box, drill], engine="manifold"))
+
+
+def torus_on_box_parts() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+    """The bundled example's shape (a 0.8 × 0.5 × 0.25 box with an upright torus of radii
+    0.3 / 0.09 rising from its top, one piece of genus 1) and its box alone, both in the shape's
+    unit frame: the box's faces are where the example's flat faces are judged."""
+    box = trimesh.creation.box(extents=(0.8, 0.5, 0.25))
+    torus = trimesh.creation.torus(major_radius=0.3, minor_radius=0.09,
+                                   major_sections=64, minor_sections=32)
+    torus.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
+    torus.apply_translation((0.0, 0.0, 0.125 + 0.3 - 0.05))
+    shape = trimesh.boolean.union([box, torus], engine="manifold")
+    shift, scale = -shape.bounds.mean(axis=0), 1.0 / shape.extents.max()
+    for mesh in (shape, box):
+        mesh.apply_translation(shift)
+        mesh.apply_scale(scale)
+    return shape, box

@@ -245,6 +245,7 @@ def test_cli_shards_load_into_batches_and_are_deterministic(tmp_path):
     data = ShardSet(out)
     assert len(data) == 6 and sorted(data.groups) == [(0, POINTS)]
     batch = data.sample_batch(np.random.default_rng(0), 4)
+    assert data.scene_folders == {0} and batch.scene  # object batches are distilled, crops not
     q = CHEAP.num_queries
     assert batch.points.shape == (4, POINTS, 3) and batch.queries.shape == (4, q, 3)
     assert batch.sdf.shape == (4, q) and batch.query_kind.shape == (4, q)

@@ -35,6 +35,7 @@ class Batch:
     query_kind: torch.Tensor        # [B, Q] training.samples.QUERY_*
     knn_index: list[torch.Tensor]   # per scale [B, Q, K] int64
     knn_weight: list[torch.Tensor]  # per scale [B, Q, K]
+    scene: bool = False             # drawn from a folder of scene crops (training.scene_samples)
 
 
 def symmetry_transform(points: np.ndarray, symmetry: np.ndarray) -> np.ndarray:
@@ -58,6 +59,7 @@ class ShardSet:
                              f"weights {self.weights}")
         self.split = split
         self.paths: list[Path] = []
+        self.scene_folders: set[int] = set()  # folders whose shards are scene crops
         self.groups: dict[tuple[int, int], dict[str, np.ndarray]] = {}
         self.refresh()
 
@@ -69,6 +71,8 @@ class ShardSet:
         for index, path in new:
             with np.load(path) as shard:
                 check_shard_contract(path, shard)
+                if "scene_seed" in shard:
+                    self.scene_folders.add(index)
                 group = parts.setdefault((index, int(shard["points"].shape[1])), {})
                 for key in ARRAYS:
                     group.setdefault(key, []).append(shard[key])
@@ -96,7 +100,8 @@ class ShardSet:
         odds = np.array([self.weights[f] * len(self.groups[(f, c)]["points"]) for f, c in keys],
                         dtype=np.float64)
         chooser = rng if count_rng is None else count_rng
-        group = self.groups[keys[int(chooser.choice(len(keys), p=odds / odds.sum()))]]
+        folder, count = keys[int(chooser.choice(len(keys), p=odds / odds.sum()))]
+        group = self.groups[(folder, count)]
         index = np.sort(rng.choice(len(group["points"]), batch_size,
                                    replace=len(group["points"]) < batch_size))
         arrays = {key: group[key][index] for key in ARRAYS}
@@ -104,7 +109,9 @@ class ShardSet:
             symmetry = CUBE_SYMMETRIES[rng.integers(0, len(CUBE_SYMMETRIES), batch_size)]
             arrays["points"] = symmetry_transform(arrays["points"], symmetry)
             arrays["queries"] = symmetry_transform(arrays["queries"], symmetry)
-        return to_batch(arrays)
+        batch = to_batch(arrays)
+        batch.scene = folder in self.scene_folders
+        return batch
 
 
 def check_shard_contract(path: Path, shard) -> None:

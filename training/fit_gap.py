@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from training.model import SCANNED_RADIUS, load_checkpoint
 from training.samples import DEFAULT_TRAIN_MESHES, DEFAULT_VAL_MESHES
-from training.train import thousands
+from training.curves import thousands
 from training.validation import TorchSDF, ValCloud, build_validation
 
 log = logging.getLogger("surfr.training.fit_gap")

@@ -35,7 +35,9 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from training import allocator, parallel
+from training.curves import plot_curves
 from training.dataset import Batch, ShardSet
+from training.distil import Teacher
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss, unscanned_query_weight
 from training.samples import DEFAULT_VAL_MESHES
 from training.scene_validation import build_scene_validation, validate_scenes
@@ -65,6 +67,8 @@ class TrainConfig:
     val_every_s: float = 600.0
     refresh_every_s: float = 120.0    # pick up shards that generation wrote meanwhile
     ema_decay: float = 0.0            # per-step weight EMA, validated and shipped (0: off)
+    distil_from: str = ""             # checkpoint whose answers object batches keep (training.distil)
+    distil_weight: float = 1.0
     scene_validation: bool = True     # sign accuracy on scene crops (training.scene_validation)
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
@@ -74,59 +78,6 @@ def learning_rate(cfg: TrainConfig, elapsed_s: float, steps: int) -> float:
     warmup = min(1.0, (steps + 1) / max(1, cfg.warmup_steps))
     progress = min(1.0, elapsed_s / (cfg.minutes * 60.0))
     return warmup * (cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress)))
-
-
-def thousands(samples: float, _position: int | None = None) -> str:
-    """A tick label of a sample count, in thousands: 400k."""
-    return f"{samples / 1000:.0f}k"
-
-
-LOSS_SMOOTHING = 50
-"""Log rows (of 10 steps each) in the running mean drawn over the training loss."""
-
-
-def plot_curves(log_path: Path, png_path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    rows = [json.loads(line) for line in log_path.read_text().splitlines()]
-    train = [r for r in rows if "loss" in r]
-    val = [r for r in rows if "val_mesh_cd" in r]
-    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(16, 4.2))
-    seen_train, loss = [r["samples_seen"] for r in train], np.array([r["loss"] for r in train])
-    ax1.plot(seen_train, loss, lw=0.4, alpha=0.5, label="per 10 steps")
-    window = min(LOSS_SMOOTHING, len(loss))
-    if window > 1:
-        smooth = np.convolve(loss, np.ones(window) / window, mode="valid")
-        ax1.plot(seen_train[window - 1:], smooth, lw=1.5, color="C1",
-                 label=f"mean of {window * 10} steps")
-        ax1.legend(fontsize=7)
-    ax1.set(xlabel="samples seen", ylabel="training loss", yscale="log", title="training loss")
-    seen = [r["samples_seen"] for r in val]
-    for key, label in (("sign_abc_clean_0.02", "val-abc clean ±0.02"),
-                       ("sign_abc_clean_0.005", "val-abc clean ±0.005"),
-                       ("sign_procedural_clean_0.02", "organic/thin clean ±0.02"),
-                       ("sign_procedural_clean_0.005", "organic/thin clean ±0.005"),
-                       ("sign_abc_noise0.01_0.02", "val-abc σ0.01 ±0.02")):
-        ax2.plot(seen, [r.get(key, np.nan) for r in val], "o-", ms=3, label=label)
-    ax2.set(xlabel="samples seen", ylabel="sign accuracy", title="sign at fixed offsets")
-    ax2.legend(fontsize=7)
-    ax3.plot(seen, [r["val_mesh_cd"] for r in val], "s-", color="C3")
-    ax3.set(xlabel="samples seen", ylabel="CD×100 (mesh at 64)", title="validation meshes")
-    # each resumed run starts with the learning rate back at its peak: mark where it jumps
-    lr = [r.get("lr", np.nan) for r in train]
-    restarts = [train[i]["samples_seen"] for i in range(1, len(lr) - 1)
-                if lr[i - 1] >= lr[i] < lr[i + 1]]
-    for ax in (ax1, ax2, ax3):
-        for i, at in enumerate(restarts):
-            ax.axvline(at, color="0.6", ls=":", lw=1, label="lr restart" if i == 0 else None)
-    if restarts:
-        ax3.legend(fontsize=7)
-    for ax in (ax1, ax2, ax3):
-        ax.xaxis.set_major_formatter(thousands)
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=110)
-    plt.close(fig)
 
 
 def save_checkpoint(path: Path, model: SurfR, optimizer, state: dict, cfg: TrainConfig,
@@ -251,6 +202,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     ckpt_path, log_path = out / "checkpoint.pt", out / "train_log.jsonl"
     model, optimizer, state, checkpoint = build_model(cfg, ckpt_path)
     ema = weight_average(model, cfg.ema_decay, checkpoint) if lead else None
+    teacher = Teacher(Path(cfg.distil_from), cfg.distil_weight) if cfg.distil_from else None
     del checkpoint
     if parallel_run:
         parallel.broadcast_parameters(model)
@@ -292,6 +244,10 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                             if cfg.loss.unscanned != 1.0 else None)
             loss, parts = surfr_loss(model, sign_logit.float(), magnitude.float(), b.sdf,
                                      query_weight=query_weight, weights=cfg.loss)
+            if teacher is not None and not b.scene:
+                term, parts["distil"] = teacher.loss(b, sign_logit.float(), magnitude.float(),
+                                                     query_weight, cfg.loss)
+                loss = loss + term
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if parallel_run:
@@ -314,7 +270,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
             bar.set_postfix(loss=f"{parts['loss']:.3f}", lr=f"{lr:.1e}",
                             samples=state["samples_seen"])
             if state["steps"] % 10 == 0:
-                row = {key: float(np.mean([r[key] for r in running])) for key in running[0]}
+                row = {key: float(np.mean([r[key] for r in running if key in r]))
+                       for key in set().union(*running)}
                 row.update(samples_seen=state["samples_seen"], lr=lr,
                            elapsed_s=round(state["elapsed_s"], 1),
                            samples_per_s=round(cfg.batch_size / dt, 2),
@@ -355,7 +312,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for name in ("data", "data_weights", "val_meshes", "out", "init_from", "minutes", "batch_size", "lr",
                  "min_lr", "warmup_steps", "threads", "processes", "seed", "val_every_s",
-                 "ema_decay"):
+                 "ema_decay", "distil_from", "distil_weight"):
         value = getattr(defaults, name)
         parser.add_argument("--" + name.replace("_", "-"), type=type(value), default=value)
     parser.add_argument("--no-bf16", action="store_true", help="train in float32")
