@@ -28,6 +28,8 @@ CHEAP = SceneSampleConfig(
     kinds=(("room", 0.5, 4.0, 4.0), ("kerb", 0.5, 6.0, 6.0)), drone_fraction=0.5,
     stations=(1, 1), angular_step_deg=(1.0, 1.0), tiles_per_scan=2, point_counts=(POINTS,),
     point_count_weights=(1.0,))
+ON_SERVING_GRID = SceneSampleConfig(origin_jitter=0.0)
+"""Tiles on serving's own grid, so a crop can be checked against ``plan_tiles``'s tiles."""
 BOX_LO, BOX_HI = np.array([2.0, 2.0, -0.05]), np.array([3.0, 3.0, 1.0])
 SLAB_BOTTOM = -0.1
 """The flat yard's slab is thin, so tiles reach below it: there the deep ground must hold."""
@@ -104,7 +106,7 @@ def yard_samples(yard, yard_scan):
     counts = scene_samples.span_counts(plan, yard_scan.points)
     tiles = sorted(plan.tiles, key=lambda t: -counts[t])[:6]
     return scan_samples(yard, yard_scan, SIGMA, POINTS, np.random.default_rng(1),
-                        SceneSampleConfig(), tiles)
+                        ON_SERVING_GRID, tiles)
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +116,7 @@ def room_crops():
                             TerrestrialConfig(angular_step_deg=1.0, range_noise=SIGMA))
     plan, _ = tile_plan(scan.points)
     samples = scan_samples(room, scan, SIGMA, POINTS, np.random.default_rng(3),
-                           SceneSampleConfig(), list(plan.tiles))
+                           ON_SERVING_GRID, list(plan.tiles))
     return room, samples
 
 
@@ -212,6 +214,27 @@ def test_room_interior_is_outside_and_its_walls_inside(room_crops):
         assert np.all(sample["sdf"][beyond] > 0)
         free, wall = free + inside_room.sum(), wall + in_wall.sum()
     assert free > 1000 and wall > 100
+
+
+def test_a_jittered_grid_holds_every_point_and_moves_the_crops(yard, yard_scan):
+    """Training moves the tile grid back by a random share of a core: every point still lies in
+    a planned core, and the crops' frames leave serving's grid (with no jitter they are on it)."""
+    points = yard_scan.points
+    plan, _ = tile_plan(points)
+    shares = np.array([0.25, 0.5, 0.75])
+    shifted = scene_samples.shifted_plan(plan, points, shares)
+    np.testing.assert_allclose(plan.origin - shifted.origin, shares * plan.core_side)
+    owners = np.floor((points - shifted.origin) / shifted.core_side).astype(int)
+    assert {tuple(int(i) for i in row) for row in owners} == set(shifted.tiles)
+
+    def off_grid(config):
+        samples = scan_samples(yard, yard_scan, SIGMA, POINTS, np.random.default_rng(4), config)
+        assert samples
+        phase = ((np.stack([s["centre"] for s in samples]) - plan.origin) / plan.core_side) % 1
+        return np.abs(phase - 0.5).max()
+
+    assert off_grid(ON_SERVING_GRID) < 1e-3   # tile centres half a core past the grid lines
+    assert off_grid(SceneSampleConfig()) > 0.01
 
 
 def test_queries_follow_the_object_samples_mix(yard_samples):

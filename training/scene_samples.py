@@ -18,6 +18,7 @@ Shard i of a seed is a pure function of (seed, i); existing shards are kept.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -35,7 +36,7 @@ from surfr.core.contract import K, SCALES
 from surfr.core.features import MODEL_EXTENT, InCellKNN, Normalisation
 from surfr.options import DEFAULT_TILES, TileOptions
 from surfr.prepare.checks import MIN_POINTS
-from surfr.scene.plan import TileIndex, TilePlan, plan_tiles
+from surfr.scene.plan import TileIndex, TilePlan, occupied_cells, plan_tiles
 from surfr.scene.tiles import TiledEncoding, local_frame
 from training.samples import QUERY_NEAR_POINTS, QUERY_SURFACE, QUERY_UNIFORM, SampleConfig
 from training.scene_scanner import (RANGE_NOISE_RANGE, DroneConfig, Scan, TerrestrialConfig,
@@ -90,6 +91,11 @@ class SceneSampleConfig:
     point a ray): a step drawn finer than that allows is coarsened to it."""
     range_noise: tuple[float, float] = RANGE_NOISE_RANGE
     """Range noise σ (m) of both scanners, uniform in this range."""
+    origin_jitter: float = 1.0
+    """The tile grid's origin moves back by U[0, ``origin_jitter``) of a core along each axis, per
+    scan (0: serving's origin, the scan's lowest corner): serving puts a scan's surfaces anywhere
+    in a tile (one more point moves every tile), and with the grid pinned to the lowest corner
+    a room's near walls always lay on a core's first voxel, its far ones anywhere."""
     tiles_per_scan: int = 6
     """Tiles taken from one scan (fewer where fewer qualify)."""
     min_fill: float = 0.5
@@ -176,6 +182,13 @@ def tile_plan(points: np.ndarray, options: TileOptions = DEFAULT_TILES
         options = options.replace(tile_above_points=len(points) - 1)
         plan = plan_tiles(points, options)
     return plan, options
+
+
+def shifted_plan(plan: TilePlan, points: np.ndarray, shares: np.ndarray) -> TilePlan:
+    """``plan`` with its origin moved back by ``shares`` [3] of a core and its tiles re-found."""
+    origin = plan.origin - np.asarray(shares, np.float64) * plan.core_side
+    return dataclasses.replace(plan, origin=origin,
+                               tiles=occupied_cells(points, origin, plan.core_side))
 
 
 def span_counts(plan: TilePlan, points: np.ndarray) -> dict[TileIndex, int]:
@@ -342,6 +355,8 @@ def scan_samples(scene: Scene, scan: Scan, sigma: float, num_points: int,
     ``views``: the scan's stations, a drone's views) plus the tile's index, the points its
     cloud held, and the scene's kind (a row of ``SCENE_KINDS``) and seed."""
     plan, options = tile_plan(scan.points)
+    if cfg.origin_jitter > 0:
+        plan = shifted_plan(plan, scan.points, rng.uniform(0.0, cfg.origin_jitter, 3))
     tiled = TiledEncoding(plan=plan, local_points=local_frame(scan.points, plan.origin),
                           model_version=MODEL_VERSION, options=options)
     if tiles is None:
