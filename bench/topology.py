@@ -3,10 +3,12 @@ box, Euler 0) at 128 (int8) and the holed box (one through hole, Euler 0) over e
 (fp32), as ``tests/test_engine.py`` meshes them; the largest component's Euler number. Beside
 it, how flat the example's box faces come back: the mean angle between the truth's normal and
 the mesh's nearest sample's over truth samples on the box's faces at least 2 voxels from any
-edge or from the torus (``bench.error_kinds``'s roughness, on those samples alone).
+edge or from the torus (``bench.error_kinds``'s roughness, on those samples alone). Screened
+Poisson (``bench.poisson``) on the same clouds beside; its meshes are trimmed where its density
+is low, so its Euler numbers count the holes the trim opens as well.
 
     python -m bench.topology [--mesh-options no-median,default,median-cross2,median-cross3]
-                             [--out bench/results/topology.json]
+                             [--artifacts DIR] [--no-poisson] [--out bench/results/topology.json]
 
 ``--mesh-options`` are ``bench.quality``'s names (``default``: the shipped settings).
 """
@@ -20,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from bench import poisson
 from bench.error_kinds import FAR_VOXELS, Truth, unoriented_angle
 from bench.quality import MESH_OPTIONS, option_settings
 from bench.shapes import holed_box_mesh, sample_cloud, torus_on_box_parts
@@ -32,7 +35,9 @@ HOLED_BOX_SEEDS = tuple(range(3, 11))
 
 
 def largest_euler(mesh) -> int:
-    pieces = mesh.to_trimesh().split(only_watertight=False)
+    """The Euler number of the largest piece (by area) of a mesh with vertices and faces."""
+    pieces = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).split(
+        only_watertight=False)
     return int(max(pieces, key=lambda piece: piece.area).euler_number)
 
 
@@ -62,18 +67,24 @@ class BoxFaces:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--mesh-options", default="no-median,default,median-cross2,median-cross3")
+    parser.add_argument("--artifacts", type=Path, default=None,
+                        help="another exported model's folder (default: the shipped model)")
+    parser.add_argument("--no-poisson", action="store_true",
+                        help="leave out screened Poisson (bench.poisson) on the same clouds")
     parser.add_argument("--out", type=Path, default=RESULTS / "topology.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     from surfr import Engine
 
-    int8, fp32 = Engine(), Engine(precision="fp32")
+    int8 = Engine(artifacts=args.artifacts)
+    fp32 = Engine(artifacts=args.artifacts, precision="fp32")
     example = np.asarray(trimesh.load(REPO / "examples" / "example.ply", process=False).vertices,
                          np.float64)
     example_encoding = int8.encode(example)
     box_faces = BoxFaces(128)
     box = holed_box_mesh()
-    box_encodings = [fp32.encode(sample_cloud(box, seed=seed)) for seed in HOLED_BOX_SEEDS]
+    box_clouds = [sample_cloud(box, seed=seed) for seed in HOLED_BOX_SEEDS]
+    box_encodings = [fp32.encode(cloud) for cloud in box_clouds]
     rows = []
     print("| mesh option | example Euler (truth 0) | example box faces (deg) "
           "| holed box Euler per cloud (truth 0) |")
@@ -86,6 +97,14 @@ def main(argv: list[str] | None = None) -> int:
                "holed_box": [largest_euler(fp32.mesh(encoding, 64, **kwargs))
                              for encoding in box_encodings]}
         rows.append(row)
+    if not args.no_poisson:
+        example_mesh = poisson.reconstruct(example)
+        rows.append({"option": "poisson", "example": largest_euler(example_mesh),
+                     "example_box_faces_deg": box_faces.deviation_deg(example_mesh),
+                     "holed_box": [largest_euler(poisson.reconstruct(cloud))
+                                   for cloud in box_clouds]})
+    for row in rows:
+        option = row["option"]
         print(f"| {option} | {row['example']} | {row['example_box_faces_deg']:.2f} "
               f"| {', '.join(map(str, row['holed_box']))} |")
     args.out.parent.mkdir(parents=True, exist_ok=True)
