@@ -171,7 +171,11 @@ class TileOptions(_Identified):
     points that gives that spacing (``TilePlan.keep_share``). Tiles
     are kept encoded up to ``max_encoded_bytes`` (least recently used first out; a tile is
     refined with its own encoding alone, so one mesh needs one at a time, and a re-mesh encodes
-    again what was let go)."""
+    again what was let go). A tile whose core's points all lie within ``sliver_share`` of a
+    core of one of its faces, with a tile across that face whose core holds points deeper in,
+    is not meshed (``TilePlan.slivers``): a sliver of a few noisy points past the edge of a
+    wall's tile saw that wall from behind and its values took the wall away; its points stay
+    context for the tiles around it."""
 
     tile_above_points: int = 500_000
     min_model_spacing: float = 0.0075
@@ -184,6 +188,7 @@ class TileOptions(_Identified):
     max_tile_points: int = 32_768
     max_tiles: int = 1024
     max_encoded_bytes: int = 128 * 2 ** 20
+    sliver_share: float = 0.005
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 
 from surfr import CleanupOptions, Engine, MeshOptions
 from surfr.options import DEFAULT_TILES
-from surfr.scene.plan import plan_tiles
+from surfr.scene.plan import plan_tiles, sliver_tiles
 from surfr.scene.tiles import TiledEncoding, encoding_from_bytes
 
 MAJOR, MINOR = 0.35, 0.15  # conftest's torus
@@ -64,6 +64,28 @@ def test_the_plan_follows_the_point_spacing():
     assert plan.span_side == pytest.approx(plan.spacing * 1.8 / DEFAULT_TILES.target_model_spacing)
     cores = np.floor((ground - plan.origin) / plan.core_side).astype(int)
     assert {tuple(c) for c in np.unique(cores, axis=0)} == set(plan.tiles)
+
+
+def test_a_sliver_of_points_past_a_cores_edge_is_not_meshed():
+    """Cores of side 1: (0, 0, 0) holds points deep inside; (1, 0, 0) and (0, 1, 0) only points
+    within 0.005 of the face they share with it (a wall's noise past its tile's edge): slivers.
+    Not slivers: such a sliver with no deep core across its face, one near two faces, and one
+    that also holds a point deeper in."""
+    rng = np.random.default_rng(0)
+    def near(centre, axis, at, count=200):
+        cloud = rng.uniform(-0.3, 0.3, (count, 3)) + centre
+        cloud[:, axis] = at + rng.uniform(0, 0.004, count)
+        return cloud
+    points = np.vstack([
+        rng.uniform(0.2, 0.8, (500, 3)),                     # (0, 0, 0): deep
+        near([1.5, 0.5, 0.5], 0, 1.0),                       # (1, 0, 0): a sliver at x = 1
+        near([0.5, 1.5, 0.5], 1, 1.0),                       # (0, 1, 0): a sliver at y = 1
+        near([5.5, 5.5, 5.5], 0, 5.0),                       # (5, 5, 5): nothing deep across
+        near([0.5, 0.5, 2.5], 2, 2.0), near([0.5, 0.5, 2.5], 2, 2.996),  # (0, 0, 2): two faces
+        near([1.5, 0.5, 1.5], 0, 1.0), [[1.5, 0.5, 1.5]],   # (1, 0, 1): one deep point
+        rng.uniform(0.2, 0.8, (50, 3)) + [0, 0, 1]])         # (0, 0, 1): deep
+    assert sliver_tiles(points, np.zeros(3), 1.0, 0.005) == {(1, 0, 0), (0, 1, 0)}
+    assert sliver_tiles(points, np.zeros(3), 1.0, 0.0) == set()
 
 
 def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):

@@ -44,6 +44,8 @@ class TilePlan:
     tile_spacing: float | None = None
     """The spacing the tiles are sized for (None: ``spacing``); coarser for a survey whose own
     spacing would need more than ``TileOptions.max_tiles`` tiles."""
+    slivers: tuple[TileIndex, ...] = ()
+    """Cores holding points that are not meshed (``sliver_tiles``)."""
 
     @property
     def keep_share(self) -> float:
@@ -92,6 +94,8 @@ class TilePlan:
                  "spacing": round(self.spacing, 6)}
         if self.keep_share < 1.0:
             about["keep_share"] = round(self.keep_share, 4)
+        if self.slivers:
+            about["slivers"] = len(self.slivers)
         if resolution is not None:
             about["voxel"] = round(self.voxel(resolution), 6)
         return about
@@ -146,8 +150,13 @@ def plan_tiles(points: np.ndarray, options: TileOptions, workers: int = 1) -> Ti
         log.info("a scan of %d points at spacing %.4g would need more than %d tiles: tiled "
                  "for spacing %.4g (%d tiles)", len(points), spacing, options.max_tiles,
                  tile_spacing, len(tiles))
+    slivers = sliver_tiles(points, origin, float(core), options.sliver_share)
+    if slivers:
+        log.info("%d of %d tiles hold slivers of points at a neighbour's edge: not meshed",
+                 len(slivers), len(tiles))
+        tiles = tuple(tile for tile in tiles if tile not in slivers)
     return TilePlan(origin=origin, core_side=float(core), margin_share=options.margin_share,
-                    tiles=tiles, spacing=spacing,
+                    tiles=tiles, spacing=spacing, slivers=tuple(sorted(slivers)),
                     tile_spacing=None if tile_spacing == spacing else float(tile_spacing))
 
 
@@ -207,3 +216,40 @@ def occupied_cells(points: np.ndarray, origin: np.ndarray, side: float) -> tuple
             table[flat] = True
         cells = np.stack(np.unravel_index(np.flatnonzero(table), tuple(shape)), axis=1) + first
     return tuple(tuple(int(i) for i in cell) for cell in cells)
+
+
+FACE_DIRECTIONS = np.concatenate([-np.eye(3, dtype=np.int64), np.eye(3, dtype=np.int64)])
+"""The tile across each face of a core: its three low faces, then its three high ones."""
+
+
+def sliver_tiles(points: np.ndarray, origin: np.ndarray, side: float,
+                 share: float) -> set[TileIndex]:
+    """The cores (of ``side`` from ``origin``) whose points all lie within ``share`` of a core
+    of one and the same face, where the core across that face holds a point deeper than
+    ``share`` from all of its faces. Empty for a cloud whose box has more than
+    ``MAX_CELL_TABLE`` cores (its cores are found by sorting, not in a table)."""
+    lo, hi = bounds(points)
+    first = np.floor((lo - origin) / side).astype(np.int64)
+    shape = np.floor((hi - origin) / side).astype(np.int64) - first + 1
+    if share <= 0 or int(np.prod(shape)) > MAX_CELL_TABLE:
+        return set()
+    deep = np.zeros(int(np.prod(shape)), dtype=bool)
+    near_face = np.zeros((int(np.prod(shape)), 6), dtype=bool)
+    for begin in range(0, len(points), CELL_CHUNK):
+        position = (points[begin:begin + CELL_CHUNK] - origin) / side
+        index = np.floor(position)
+        fraction = position - index
+        index = np.clip(index.astype(np.int64) - first, 0, shape - 1)
+        flat = np.ravel_multi_index(tuple(index.T), tuple(shape))
+        to_faces = np.concatenate([fraction, 1.0 - fraction], axis=1)
+        is_deep = to_faces.min(axis=1) > share
+        deep[flat[is_deep]] = True
+        near_face[flat[~is_deep], np.argmin(to_faces[~is_deep], axis=1)] = True
+    slivers = set()
+    for flat in np.flatnonzero(~deep & (near_face.sum(axis=1) == 1)):
+        cell = np.array(np.unravel_index(flat, tuple(shape)))
+        across = cell + FACE_DIRECTIONS[int(np.argmax(near_face[flat]))]
+        if np.all((across >= 0) & (across < shape)) and deep[np.ravel_multi_index(
+                tuple(across), tuple(shape))]:
+            slivers.add(tuple(int(i) for i in cell + first))
+    return slivers
