@@ -88,6 +88,28 @@ def test_a_sliver_of_points_past_a_cores_edge_is_not_meshed():
     assert sliver_tiles(points, np.zeros(3), 1.0, 0.0) == set()
 
 
+def test_a_plan_leaves_its_slivers_out_and_reports_them():
+    """A few points just past the edge of the torus's outermost cores (a wall's noise) make
+    cores of their own: the plan leaves them out, says so, and a stored encoding keeps it."""
+    torus = sample_cloud(torus_mesh(), 8000, seed=2)
+    before = plan_tiles(torus, SMALL_TILES)
+    rim = torus[np.argmax(torus[:, 0])]
+    edge = before.origin[0] + (np.floor((rim[0] - before.origin[0]) / before.core_side)
+                               + 1) * before.core_side
+    rng = np.random.default_rng(1)
+    noise = np.column_stack([edge + rng.uniform(0, 0.001, 40) * before.core_side,
+                             rim[1] + rng.uniform(-0.02, 0.02, 40),
+                             rim[2] + rng.uniform(-0.02, 0.02, 40)])
+    cloud = np.vstack([torus, noise])
+    plan = plan_tiles(cloud, SMALL_TILES)
+    beyond = {tuple(int(i) for i in row)
+              for row in np.floor((noise - plan.origin) / plan.core_side).astype(int)}
+    assert beyond and beyond <= set(plan.slivers) and not beyond & set(plan.tiles)
+    assert plan.tiles == before.tiles and plan.describe()["slivers"] == len(plan.slivers)
+    stored = Engine(threads=2, tiles=SMALL_TILES).encode(cloud)
+    assert encoding_from_bytes(stored.to_bytes()).plan.slivers == stored.plan.slivers
+
+
 def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):
     engine, encoding = exact_torus
     assert isinstance(encoding, TiledEncoding)

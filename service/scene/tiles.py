@@ -186,6 +186,7 @@ class TiledEncoding:
                   "outliers": int(self.outliers), "core_side": plan.core_side,
                   "margin_share": plan.margin_share, "spacing": plan.spacing,
                   "tile_spacing": plan.tile_spacing,
+                  "slivers": [list(tile) for tile in plan.slivers],
                   "options": dataclasses.asdict(self.options)}
         buffer = io.BytesIO()
         kept = {} if self.kept is None else {"kept": np.packbits(self.kept),
@@ -215,7 +216,9 @@ class TiledEncoding:
                                 tiles=tuple(tuple(int(i) for i in tile) for tile in tiles),
                                 spacing=float(header["spacing"]),
                                 tile_spacing=(None if header.get("tile_spacing") is None
-                                              else float(header["tile_spacing"])))
+                                              else float(header["tile_spacing"])),
+                                slivers=tuple(tuple(int(i) for i in tile)
+                                              for tile in header.get("slivers", [])))
                 options = TileOptions(**header["options"])
         except InputError:
             raise
