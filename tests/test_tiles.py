@@ -110,6 +110,62 @@ def test_a_plan_leaves_its_slivers_out_and_reports_them():
     assert encoding_from_bytes(stored.to_bytes()).plan.slivers == stored.plan.slivers
 
 
+def test_a_wall_at_a_cores_edge_keeps_its_own_tiles_values():
+    """A wall one voxel before the edge of its cores: the tiles past the edge hold no points of
+    their own, are refined because the wall's thin solid runs into them, and answer wrongly
+    there (outside on both sides, as a tile that sees the wall in its margin from behind did).
+    Each voxel past the edge that a wall tile's grid holds takes the wall tile's value, so the
+    wall stays; with every voxel taken from its core's tile it is lost."""
+    from surfr.errors import NoSurfaceError
+    from surfr.scene import pieces
+    from surfr.scene.plan import tile_resolution
+
+    def cloud(wall_y):  # grids of one pitch: the spacing, so the plan, is the same for any wall_y
+        x, y = np.meshgrid(np.arange(0, 3, 0.02), np.arange(-2, -0.5, 0.02), indexing="ij")
+        floor = np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+        x, z = np.meshgrid(np.arange(0, 3, 0.02), np.arange(0, 1.5, 0.02), indexing="ij")
+        wall = np.column_stack([x.ravel(), np.full(x.size, wall_y), z.ravel()])
+        return np.vstack([floor, wall])
+    plan = plan_tiles(cloud(0.0), SMALL_TILES)
+    resolution = tile_resolution(64)
+    voxel = plan.voxel(resolution)
+    edge = plan.origin[1] + np.ceil((0.0 - plan.origin[1]) / plan.core_side) * plan.core_side
+    wall_y = edge - 0.5 * voxel  # between the core's last voxel and the first one past it
+    points = cloud(wall_y)
+    engine = Engine(threads=2, tiles=SMALL_TILES)
+
+    def model_sdf(encoding, queries, timer, knn):
+        norm = encoding.normalisation
+        y = norm.to_input(queries)[:, 1]
+        if norm.centre[1] < edge:   # a wall tile: a thin solid just behind the wall
+            sdf = np.abs(y - (wall_y + 0.75 * voxel)) - 0.75 * voxel
+        else:                       # past the edge: outside on both sides of the wall
+            sdf = np.abs(y - wall_y) + 0.5 * voxel
+        return (sdf * norm.scale).astype(np.float32)
+    engine.model_sdf = model_sdf
+    encoding = engine.encode(points)
+    assert plan_tiles(points, SMALL_TILES).core_side == plan.core_side
+
+    def wall_faces(mesh):
+        centres = mesh.to_trimesh().triangles_center
+        return int(np.sum((np.abs(centres[:, 1] - wall_y) < 0.5 * voxel)
+                          & (centres[:, 0] > 0.2) & (centres[:, 0] < 2.8)
+                          & (centres[:, 2] > 0.2) & (centres[:, 2] < 1.3)))
+    kept = wall_faces(engine.mesh(encoding, 64, meshing=CLOSED, use_cache=False))
+    assert kept > 2 * (2.6 / voxel) * (1.1 / voxel) * 0.9  # two triangles a voxel, nearly all
+    original = pieces.take_owners_values
+    try:
+        pieces.take_owners_values = lambda levels, tile, cores, planned=frozenset(): original(
+            levels, tile, cores)
+        try:
+            lost = wall_faces(engine.mesh(encoding, 64, meshing=CLOSED, use_cache=False))
+        except NoSurfaceError:  # the wall was the only surface
+            lost = 0
+    finally:
+        pieces.take_owners_values = original
+    assert lost < 0.1 * kept
+
+
 def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):
     engine, encoding = exact_torus
     assert isinstance(encoding, TiledEncoding)

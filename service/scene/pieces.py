@@ -74,22 +74,74 @@ def overlaps(level: TileLevel, tile: TileIndex, cores: int):
             yield other, a, b
 
 
-def take_owners_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int
-                       ) -> np.ndarray:
-    """``tile``'s values with every voxel that another refined tile's core holds replaced by
-    that tile's own value: each voxel has one value in every grid that holds it, so the cells
-    on both sides of a seam see the same corners."""
+def take_owners_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int,
+                       planned: frozenset[TileIndex] = frozenset()) -> np.ndarray:
+    """``tile``'s values with every voxel given the one value all grids that hold it use: a
+    voxel of a planned core (one with points of its own: ``planned``) takes that tile's value; a
+    voxel of any other core takes the value of the nearest planned tile whose grid holds it
+    (first in lattice order on a tie), and only where none does the value of the tile whose core
+    holds it. A tile without points of its own, refined because the surface ran into it, sees a
+    wall in its margin from behind; its values past a planned tile's core had taken the wall
+    away. (Empty ``planned``: every voxel takes its core's tile's value.)"""
     level = levels[tile]
     values = level.values.copy()
     lo, _ = level.box()
+    claimed = np.zeros(values.shape, dtype=bool)
+    if planned:
+        claimed = claim_values(levels, tile, cores, planned, values)
     for owner, a, b in overlaps(level, tile, cores):
         if owner not in levels:
             continue
         source, source_lo = levels[owner].values, levels[owner].first
         here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))
         there = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, source_lo, b))
-        values[here] = source[there]
+        keep = claimed[here]
+        values[here] = np.where(keep, values[here], source[there])
     return values
+
+
+def claim_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: int,
+                 planned: frozenset[TileIndex], values: np.ndarray) -> np.ndarray:
+    """Writes into ``values`` (``tile``'s grid) the planned tiles' values for the voxels of
+    cores without points of their own that a planned tile's grid holds (the nearest such
+    tile's); the boolean mask of the voxels so set, or kept as ``tile``'s own."""
+    level = levels[tile]
+    lo, hi = level.box()
+    claimed = np.zeros(values.shape, dtype=bool)
+    best = np.full(values.shape, np.iinfo(np.int64).max, dtype=np.int64)
+    grid_index = [np.arange(l, h + 1) for l, h in zip(lo, hi)]
+    core_of = [np.floor_divide(index, cores) for index in grid_index]
+    unplanned = np.ones(values.shape, dtype=bool)
+    for other in {tuple(int(i) + d - 1 for i, d in zip(tile, offset))
+                  for offset in np.ndindex(3, 3, 3)} & planned:
+        inside = np.ix_(*[core == o for core, o in zip(core_of, other)])
+        unplanned[inside] = False
+    if not unplanned.any():
+        return claimed
+    candidates = sorted(t for t in planned if t in levels and all(
+        abs(a - b) <= 2 for a, b in zip(t, tile)))
+    for candidate in candidates:  # lattice order: a later tile wins only when nearer
+        c_lo, c_hi = levels[candidate].box()
+        a, b = np.maximum(lo, c_lo), np.minimum(hi, c_hi)
+        if np.any(a > b):
+            continue
+        here = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, lo, b))
+        core_lo = np.asarray(candidate) * cores
+        distance = np.zeros(tuple(b - a + 1), dtype=np.int64)
+        for axis in range(3):
+            index = np.arange(a[axis], b[axis] + 1)
+            gap = np.maximum(np.maximum(core_lo[axis] - index, index - core_lo[axis] - cores + 1),
+                             0)
+            distance = np.maximum(distance, gap.reshape([-1 if i == axis else 1
+                                                         for i in range(3)]))
+        take = unplanned[here] & (distance < best[here])
+        if not take.any():
+            continue
+        best[here] = np.where(take, distance, best[here])
+        there = tuple(slice(i - j, k - j + 1) for i, j, k in zip(a, levels[candidate].first, b))
+        values[here] = np.where(take, levels[candidate].values[there], values[here])
+        claimed[here] |= take
+    return claimed
 
 
 def extract_piece(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: TilePlan,
@@ -99,7 +151,7 @@ def extract_piece(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: 
     use, coloured by ``colour`` (if any)."""
     cores = plan.core_voxels(resolution)
     level = levels[tile]
-    values = take_owners_values(levels, tile, cores)
+    values = take_owners_values(levels, tile, cores, frozenset(plan.tiles))
     coordinates, faces = marching_cubes_indexed(level.grid, values, 0.0, options)
     coordinates = coordinates + level.first
     cells = np.floor(coordinates[faces].mean(axis=1)).astype(np.int64)
