@@ -103,8 +103,10 @@ class MeshOptions(_Identified):
     an empty whole-cloud mesh falls back to the ``thin_part_level`` shell. Surfaces: ``surface``
     "closed" keeps the watertight mesh, "open" trims faces farther from every point than
     ``trim_spacings`` local point spacings (and ``trim_voxels`` voxels) and faces whose nearest
-    point lies more than ``trim_behind_voxels`` voxels behind them, "auto" is closed for a
-    cloud meshed in one cube (an object) and open for one meshed in tiles (a scene)."""
+    point lies more than ``trim_behind_voxels`` voxels behind them or, farther than
+    ``trim_hidden_voxels`` voxels from it, behind another sheet of the mesh (the one nearest to
+    that point lies that far ahead of them), "auto" is closed for a cloud meshed in one cube
+    (an object) and open for one meshed in tiles (a scene)."""
 
     padding: int = 3
     region_margin: float = 0.05
@@ -139,6 +141,7 @@ class MeshOptions(_Identified):
     trim_spacings: float = 1.0
     trim_voxels: float = 1.0
     trim_behind_voxels: float = 0.5
+    trim_hidden_voxels: float = 1.0
 
     def __post_init__(self):
         if self.surface not in SURFACES:

@@ -279,6 +279,37 @@ def test_the_underside_of_a_thin_slab_is_trimmed_as_behind_the_points():
     assert gap.max() < 3 * encoding.plan.spacing  # the top has no holes
 
 
+def test_a_second_sheet_under_the_ground_is_trimmed_as_hidden():
+    """A ground scanned sparsely (points 10 voxels apart) and, 5 voxels under it, a second sheet
+    facing up towards the points (what a scene-trained network leaves under sparse ground): a
+    trim that reaches that far keeps both unless the lower one is hidden behind the sheet that
+    explains the points; the ground between its sparse points stays."""
+    from surfr.mesh.trim import trim_far_faces
+
+    voxel = 0.02
+    def sheet(z):  # a 4 × 4 m grid of triangles a voxel wide, facing up
+        n = 200
+        x, y = np.meshgrid(np.linspace(-2, 2, n), np.linspace(-2, 2, n), indexing="ij")
+        vertices = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, z)])
+        i = np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]
+        a, b, c, d = i.ravel(), i.ravel() + n, i.ravel() + n + 1, i.ravel() + 1
+        return vertices, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    top, top_faces = sheet(0.0)
+    low, low_faces = sheet(-5 * voxel)
+    vertices = np.vstack([top, low])
+    faces = np.vstack([top_faces, low_faces + len(top)])
+    g = np.arange(-1.9, 1.9, 10 * voxel)
+    points = np.column_stack([np.repeat(g, len(g)), np.tile(g, len(g)), np.zeros(len(g) ** 2)])
+    reach = MeshOptions(trim_spacings=20.0, trim_voxels=20.0)
+    kept = trim_far_faces(vertices, faces, points, voxel, reach.replace(trim_hidden_voxels=np.inf))
+    assert np.all(kept >= len(top), axis=1).sum() > 0.9 * len(low_faces)  # the lower sheet stays
+    trimmed = trim_far_faces(vertices, faces, points, voxel, reach)
+    centres = vertices[trimmed].mean(axis=1)
+    assert np.all(centres[:, 2] > -voxel)                        # the lower sheet is gone
+    inner = np.all(np.abs(vertices[top_faces].mean(axis=1)[:, :2]) < 1.8, axis=1)
+    assert np.sum(centres[:, 2] > -voxel) >= inner.sum()         # the ground between points stays
+
+
 def test_surface_closed_keeps_objects_watertight(engine, sphere):
     closed = engine.mesh(engine.encode(sphere.points), 48)
     opened = engine.mesh(engine.encode(sphere.points), 48, meshing=MeshOptions(surface="open"))

@@ -24,23 +24,55 @@ def trim_far_faces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, 
     point spacings (the nearest point's distance to its 8th neighbour, on an order-independent
     sample) or ``trim_voxels`` voxels of a point, and whose nearest point does not lie more than
     ``trim_behind_voxels`` voxels behind them (inside the solid: the underside of a ground
-    closed as a slab, the outer side of a wall scanned from within). ``workers``: threads of
-    the neighbour searches."""
+    closed as a slab, the outer side of a wall scanned from within), nor hidden behind the
+    scanned surface (``hidden_behind_the_surface``). ``workers``: threads of the neighbour
+    searches."""
     if not len(faces):
         return faces
     sample = points[hashed_sample(points, TRIM_SAMPLE)]
     tree = cKDTree(sample)
     spacing = tree.query(sample, 9, workers=workers)[0][:, -1]
-    near = np.empty(len(faces), dtype=bool)
+    distance = np.empty(len(faces), dtype=np.float32)
+    nearest = np.empty(len(faces), dtype=np.int64)
     for begin in range(0, len(faces), TRIM_CHUNK):  # chunks: a scene's mesh has millions
         chunk = faces[begin:begin + TRIM_CHUNK]
         centroids = (vertices[chunk[:, 0]] + vertices[chunk[:, 1]] + vertices[chunk[:, 2]]) / 3
-        distance, nearest = tree.query(centroids, 1, workers=workers)
-        near[begin:begin + TRIM_CHUNK] = distance <= np.maximum(
-            options.trim_spacings * spacing[nearest], options.trim_voxels * voxel)
-    behind = behind_the_points(vertices, faces, tree, sample, options.trim_behind_voxels * voxel,
-                               workers)
-    return without_crumbs(vertices, faces[near & ~behind])
+        distance[begin:begin + TRIM_CHUNK], nearest[begin:begin + TRIM_CHUNK] = tree.query(
+            centroids, 1, workers=workers)
+    near = distance <= np.maximum(options.trim_spacings * spacing[nearest],
+                                  options.trim_voxels * voxel)
+    keep = near & ~behind_the_points(vertices, faces, tree, sample,
+                                     options.trim_behind_voxels * voxel, workers)
+    keep &= ~hidden_behind_the_surface(vertices, faces, sample, distance, nearest,
+                                       options.trim_hidden_voxels * voxel, keep, workers)
+    return without_crumbs(vertices, faces[keep])
+
+
+def hidden_behind_the_surface(vertices: np.ndarray, faces: np.ndarray, sample: np.ndarray,
+                              distance: np.ndarray, nearest: np.ndarray, depth: float,
+                              among: np.ndarray, workers: int = 1) -> np.ndarray:
+    """Boolean [F]: faces of ``among`` farther than ``depth`` from their nearest point
+    (``sample[nearest]``, at ``distance``) where the mesh vertex nearest to that point lies more
+    than ``depth`` ahead of the face, along its normal: the point is explained by a sheet in
+    front, so the face is a second sheet behind the scanned surface (a ground closed as a slab
+    over a gap, whose lower sheet faces up towards the points). Sparse ground keeps its faces
+    between the points: there the nearest vertex lies beside the face, not ahead of it."""
+    hidden = np.zeros(len(faces), dtype=bool)
+    candidates = np.flatnonzero(among & (distance > depth))
+    if not len(candidates) or not np.isfinite(depth):
+        return hidden
+    used = np.unique(nearest[candidates])
+    explained = np.full(len(sample), -1, dtype=np.int64)
+    explained[used] = cKDTree(vertices).query(sample[used], 1, workers=workers)[1]
+    for begin in range(0, len(candidates), TRIM_CHUNK):
+        rows = candidates[begin:begin + TRIM_CHUNK]
+        corners = vertices[faces[rows]]
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        lengths = np.linalg.norm(normals, axis=1)
+        ahead = np.sum((vertices[explained[nearest[rows]]] - corners.mean(axis=1)) * normals,
+                       axis=1)
+        hidden[rows] = ahead > depth * np.maximum(lengths, 1e-30)
+    return hidden
 
 
 def behind_the_points(vertices: np.ndarray, faces: np.ndarray, tree: cKDTree,
