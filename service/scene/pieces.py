@@ -118,8 +118,9 @@ def claim_values(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, cores: 
         unplanned[inside] = False
     if not unplanned.any():
         return claimed
-    candidates = sorted(t for t in planned if t in levels and all(
-        abs(a - b) <= 2 for a, b in zip(t, tile)))
+    candidates = sorted(t for t in (tuple(int(i) + d - 2 for i, d in zip(tile, offset))
+                                    for offset in np.ndindex(5, 5, 5))
+                        if t in planned and t in levels)
     for candidate in candidates:  # lattice order: a later tile wins only when nearer
         c_lo, c_hi = levels[candidate].box()
         a, b = np.maximum(lo, c_lo), np.minimum(hi, c_hi)
@@ -151,7 +152,7 @@ def extract_piece(levels: Mapping[TileIndex, TileLevel], tile: TileIndex, plan: 
     use, coloured by ``colour`` (if any)."""
     cores = plan.core_voxels(resolution)
     level = levels[tile]
-    values = take_owners_values(levels, tile, cores, frozenset(plan.tiles))
+    values = take_owners_values(levels, tile, cores, plan.planned)
     coordinates, faces = marching_cubes_indexed(level.grid, values, 0.0, options)
     coordinates = coordinates + level.first
     cells = np.floor(coordinates[faces].mean(axis=1)).astype(np.int64)

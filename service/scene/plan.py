@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -46,6 +47,11 @@ class TilePlan:
     spacing would need more than ``TileOptions.max_tiles`` tiles."""
     slivers: tuple[TileIndex, ...] = ()
     """Cores holding points that are not meshed (``sliver_tiles``)."""
+
+    @cached_property
+    def planned(self) -> frozenset[TileIndex]:
+        """``tiles`` as a set, for membership tests."""
+        return frozenset(self.tiles)
 
     @property
     def keep_share(self) -> float:
