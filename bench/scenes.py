@@ -1,6 +1,6 @@
 """Scene benchmark: SurfR and Open3D screened Poisson on terrestrial scans of procedural scenes.
 
-    python -m bench.scenes [--scenes yard,room] [--points 1000000] [--resolution 256]
+    python -m bench.scenes [--scenes yard,room] [--points 1000000] [--voxel-cm 3 | --resolution 64]
                            [--methods poisson,surfr] [--out bench/results/scenes.json] [--quick]
 
 Builds each scene from its benchmark seed (``training.scenes``, benchmark split), scans it with
@@ -15,9 +15,10 @@ method that crashes, times out or returns an empty mesh is a failure row, never 
   ``NORMAL_NEIGHBOURS`` neighbours oriented towards the scanner station nearest each point
   (the stations are more than SurfR is given), the ``DENSITY_TRIM_QUANTILE`` lowest-density
   vertices trimmed.
-- ``surfr``: the public Python API, ``surfr.reconstruct(points, resolution=R)`` (or the engine,
-  ``Engine().mesh(Engine().encode(points), R)``, where that API is not there), points only.
-  SurfR meshes the whole cloud as one normalised cube: a scene's detail is far below its voxel.
+- ``surfr``: the public Python API, ``Engine().mesh(Engine().encode(points), R)``, points only.
+  A scene is tiled, and R is the resolution whose voxel is the scene's ``SceneSetup.voxel``
+  (``TilePlan.resolution_for_voxel``; ``--voxel-cm`` for another) unless ``--resolution`` gives
+  R itself (voxels along a tile's span).
 
 ``--quick`` builds smaller scenes (``QUICK_SIZES``), scans ~``QUICK_POINTS`` points and writes
 next to the full results (``scenes_quick.json``) unless ``--out`` is given.
@@ -53,7 +54,6 @@ RESULTS = REPO / "bench" / "results"
 METHODS: tuple[str, ...] = ("poisson", "surfr")
 DEFAULT_POINTS: int = 1_000_000
 QUICK_POINTS: int = 100_000
-DEFAULT_RESOLUTION: int = 256
 CHILD_TIMEOUT_S: float = 1800.0
 SCAN_STREAM: int = 1
 """The scan's random stream: ``default_rng([scene seed, SCAN_STREAM])``."""
@@ -72,11 +72,13 @@ class SceneSetup:
     seed_index: int
     size: float | None
     stations: int
+    voxel: float
+    """SurfR's voxel (m): what a user meshing such a scene would ask for."""
 
 
 SCENES: dict[str, SceneSetup] = {
-    "yard": SceneSetup("yard", 0, None, 6),
-    "room": SceneSetup("room", 1, None, 3),
+    "yard": SceneSetup("yard", 0, None, 6, 0.03),
+    "room": SceneSetup("room", 1, None, 3, 0.02),
 }
 QUICK_SIZES: dict[str, float] = {"yard": 12.0, "room": 4.5}
 QUICK_STATIONS: dict[str, int] = {"yard": 3, "room": 2}
@@ -84,10 +86,10 @@ QUICK_STATIONS: dict[str, int] = {"yard": 3, "room": 2}
 
 # --- the methods (run in the child process) ----------------------------------------------------
 
-def run_poisson(points: np.ndarray, stations: np.ndarray, resolution: int
-                ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Screened Poisson with normals oriented towards the nearest station (``resolution`` is
-    SurfR's and unused here)."""
+def run_poisson(points: np.ndarray, stations: np.ndarray, resolution: int | None,
+                voxel: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Screened Poisson with normals oriented towards the nearest station (``resolution`` and
+    ``voxel`` are SurfR's and unused here)."""
     import open3d as o3d
     from scipy.spatial import cKDTree
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
@@ -106,50 +108,55 @@ def run_poisson(points: np.ndarray, stations: np.ndarray, resolution: int
             {"api": f"open3d {o3d.__version__}"})
 
 
-def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int,
+def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int | None, voxel: float,
               artifacts: Path | None = None, tile_above_points: int | None = None
               ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """SurfR through its public Python API, from the points alone (``artifacts``: another
-    exported model; ``tile_above_points``: tile smaller clouds than the default)."""
+    """SurfR through its public Python API, from the points alone, at ``resolution`` or, when
+    that is None, at the resolution whose voxel is ``voxel`` (``artifacts``: another exported
+    model; ``tile_above_points``: tile smaller clouds than the default)."""
     import surfr
-    if artifacts is None and tile_above_points is None:
-        mesh, api = surfr.reconstruct(points, resolution=resolution), "surfr.reconstruct"
-    else:
-        tiles = surfr.TileOptions()
-        if tile_above_points is not None:
-            tiles = tiles.replace(tile_above_points=tile_above_points)
-        engine = surfr.Engine(artifacts=artifacts, tiles=tiles)
-        mesh, api = engine.mesh(engine.encode(points), resolution), "surfr.Engine"
+    tiles = surfr.TileOptions()
+    if tile_above_points is not None:
+        tiles = tiles.replace(tile_above_points=tile_above_points)
+    engine = surfr.Engine(artifacts=artifacts, tiles=tiles)
+    encoding = engine.encode(points)
+    if resolution is None:
+        resolution = surfr.resolution_for_voxel(encoding, voxel)
+    mesh = engine.mesh(encoding, resolution)
     return (np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, np.int64),
-            {"api": api})
+            {"api": "surfr.Engine", "resolution": resolution,
+             "voxel": mesh.tiles["voxel"] if mesh.tiles else None})
 
 
 RUNNERS = {"poisson": run_poisson, "surfr": run_surfr}
 
 
-def child_main(method: str, cloud: Path, mesh_out: Path, resolution: int,
+def child_main(method: str, cloud: Path, mesh_out: Path, resolution: int | None, voxel: float,
                surfr_options: dict) -> int:
     """Load the cloud, run one method, write its mesh, seconds and peak memory."""
     data = np.load(cloud)
     points, stations = data["points"], data["stations"]
     start = time.perf_counter()
     options = surfr_options if method == "surfr" else {}
-    vertices, faces, extra = RUNNERS[method](points, stations, resolution, **options)
+    vertices, faces, extra = RUNNERS[method](points, stations, resolution, voxel, **options)
     seconds = time.perf_counter() - start
     np.savez(mesh_out, vertices=vertices, faces=faces, seconds=seconds,
-             api=extra["api"], ru_maxrss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+             meta=json.dumps(extra),
+             ru_maxrss_kib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     return 0
 
 
 # --- the parent --------------------------------------------------------------------------------
 
-def run_child(method: str, cloud: Path, folder: Path, resolution: int, timeout: float,
-              extra_args: tuple[str, ...] = ()) -> dict:
+def run_child(method: str, cloud: Path, folder: Path, resolution: int | None, voxel: float,
+              timeout: float, extra_args: tuple[str, ...] = ()) -> dict:
     """One method in a fresh process: its mesh and figures, or a failure reason."""
     mesh_out = folder / f"{method}_mesh.npz"
     stderr_path = folder / f"{method}.stderr"
     command = [sys.executable, "-m", "bench.scenes", "--child", method, "--cloud", str(cloud),
-               "--mesh-out", str(mesh_out), "--resolution", str(resolution), *extra_args]
+               "--mesh-out", str(mesh_out), "--voxel-cm", str(voxel * 100), *extra_args]
+    if resolution is not None:
+        command += ["--resolution", str(resolution)]
     start = time.perf_counter()
     with open(stderr_path, "wb") as stderr:
         child = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=stderr)
@@ -175,7 +182,7 @@ def run_child(method: str, cloud: Path, folder: Path, resolution: int, timeout: 
         return {**record, "failure": f"exit {child.returncode}: {last}"}
     mesh = np.load(mesh_out)
     return {**record, "vertices": mesh["vertices"], "faces": mesh["faces"],
-            "seconds": float(mesh["seconds"]), "api": str(mesh["api"])}
+            "seconds": float(mesh["seconds"]), **json.loads(str(mesh["meta"]))}
 
 
 def scan_scene(name: str, quick: bool, points: int) -> tuple[scenes.Scene, scene_scanner.Scan,
@@ -231,7 +238,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", default=",".join(SCENES))
     parser.add_argument("--points", type=int, default=None,
                         help=f"least scan points (default {DEFAULT_POINTS}, quick {QUICK_POINTS})")
-    parser.add_argument("--resolution", type=int, default=DEFAULT_RESOLUTION)
+    parser.add_argument("--resolution", type=int, default=None,
+                        help="SurfR: voxels along a tile's span (default: the scene's voxel)")
+    parser.add_argument("--voxel-cm", type=float, default=None,
+                        help="SurfR: the voxel in cm, for every scene (default: each "
+                             "scene's own, SceneSetup.voxel)")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--quick", action="store_true")
@@ -250,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
     extra_args = tuple(arg for name, value in surfr_options.items() if value is not None
                        for arg in (f"--{name.replace('_', '-')}", str(value)))
     if args.child:
-        return child_main(args.child, args.cloud, args.mesh_out, args.resolution, surfr_options)
+        return child_main(args.child, args.cloud, args.mesh_out, args.resolution,
+                          args.voxel_cm / 100, surfr_options)
     from training import scene_metrics
 
     names = [s for s in args.scenes.split(",") if s]
@@ -275,7 +287,8 @@ def main(argv: list[str] | None = None) -> int:
             scene_info[name]["seen_truth_samples"] = len(truth.seen)
             for method in methods:
                 progress.set_postfix_str(f"{name} {method}")
-                result = run_child(method, cloud, folder, args.resolution, args.timeout,
+                voxel = SCENES[name].voxel if args.voxel_cm is None else args.voxel_cm / 100
+                result = run_child(method, cloud, folder, args.resolution, voxel, args.timeout,
                                    extra_args)
                 if "failure" in result:
                     scores = scene_metrics.SceneScores.failed_because(result["failure"])
@@ -283,7 +296,9 @@ def main(argv: list[str] | None = None) -> int:
                     scores = scene_metrics.score_scene(result["vertices"], result["faces"],
                                                        truth)
                 rows.append({"scene": name, "method": method, "points": len(scan.points),
-                             "resolution": args.resolution if method == "surfr" else None,
+                             "resolution": result.get("resolution"),
+                             "voxel_cm": (100 * result["voxel"] if result.get("voxel")
+                                          else None),
                              **scores.to_dict(), "seconds": result.get("seconds", math.nan),
                              "peak_mb": result["peak_mb"],
                              "process_seconds": result["process_seconds"],
@@ -302,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
                           "platform": platform.platform()},
               "settings": {"quick": args.quick, "target_points": points,
                            "surfr_resolution": args.resolution,
+                           "surfr_voxel_cm": ({n: 100 * SCENES[n].voxel for n in names}
+                                              if args.voxel_cm is None else args.voxel_cm),
                            "poisson": {"depth": POISSON_DEPTH,
                                        "normal_neighbours": NORMAL_NEIGHBOURS,
                                        "orientation": "towards the nearest scanner station",

@@ -11,10 +11,10 @@ from surfr.model.artifacts import ModelIntegrityError
 from surfr.model.encoding import Encoding
 from surfr.model.engine import Engine
 from surfr.options import CleanupOptions, MeshOptions, PrepareOptions, TileOptions
-from surfr.pipeline import reconstruct
+from surfr.pipeline import reconstruct, resolution_for_voxel
 from surfr.result import Mesh
 from surfr.scene.tiles import TiledEncoding
 
-__all__ = ["reconstruct", "Engine", "Encoding", "TiledEncoding", "Mesh", "Region",
+__all__ = ["reconstruct", "resolution_for_voxel", "Engine", "Encoding", "TiledEncoding", "Mesh", "Region",
            "PrepareOptions", "MeshOptions", "CleanupOptions", "TileOptions", "InputError",
            "NoSurfaceError", "ModelIntegrityError"]

@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="mesh file, format by extension: .glb, .ply, .obj, .stl")
     rec.add_argument("--resolution", type=int, default=128,
                      help="voxels along the largest side of the meshed box, 32..512 (default 128)")
+    rec.add_argument("--voxel", type=float, default=None, metavar="SIZE",
+                     help="mesh at this voxel size (the cloud's units) instead of a "
+                          "resolution: a scene at 0.03 for 3 cm in metres")
     rec.add_argument("--region", type=_region, default=None,
                      metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                      help="mesh only this box (the cloud's units) at its own resolution")
@@ -163,7 +166,7 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
     survey's colours wait on disk meanwhile (``spill_colours``)."""
     from surfr.io.formats import read_cloud_file, write_mesh
     from surfr.model.engine import Engine
-    from surfr.pipeline import mesh_and_colour
+    from surfr.pipeline import mesh_and_colour, resolution_for_voxel
     from surfr.scene.tiles import TiledEncoding
 
     progress.stage("read")
@@ -184,6 +187,9 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
         progress.stage("encode")
         encoding = engine.encode(points)
         log.info("encode: %.3f s", encoding.timings["encode"])
+        if args.voxel is not None:
+            args.resolution = resolution_for_voxel(encoding, args.voxel)
+            log.info("voxel %g: resolution %d", args.voxel, args.resolution)
         if isinstance(encoding, TiledEncoding):
             log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))
             points = None  # the encoding holds the points its tiles and colours need

@@ -165,14 +165,16 @@ class TileOptions(_Identified):
     ``min_model_spacing`` (the median distance to the ``spacing_neighbour``-th nearest point, on
     ``spacing_sample`` points), or a flat one (its least principal spread below
     ``max_flatness`` of its largest: a ground, a façade) of more than ``flat_above_points``
-    points, is cut into cubic tiles whose span puts that spacing at
-    ``target_model_spacing`` (what the training clouds have); each tile's core is meshed, with
-    ``margin_share`` of the span on each side as context, and a tile keeps at most
-    ``max_tile_points`` points (an order-independent sample) where the scan is denser. A scan
-    that would need more than ``max_tiles`` tiles (a survey far denser than its surfaces need)
-    is planned for a coarser spacing, with as few tiles, and each tile keeps the share of its
-    points that gives that spacing (``TilePlan.keep_share``). Tiles
-    are kept encoded up to ``max_encoded_bytes`` (least recently used first out; a tile is
+    points, is cut into cubic tiles whose span puts the ``spacing_quantile`` of those distances
+    at ``target_model_spacing`` (what the training clouds have): a terrestrial scan's density
+    falls with range, and tiles sized for its median left the far ground too sparse for the
+    network to join, while its dense parts stay well within what it was trained on. Each
+    tile's core is meshed, with ``margin_share`` of the span on each side as context, and a
+    tile keeps at most ``max_tile_points`` points (an order-independent sample) where the scan
+    is denser. A scan that would need more than ``max_tiles`` tiles (a survey far denser than
+    its surfaces need) is planned for a coarser spacing, with as few tiles, and each tile keeps
+    the share of its points that gives that spacing (``TilePlan.keep_share``). Tiles are kept
+    encoded up to ``max_encoded_bytes`` (least recently used first out; a tile is
     refined with its own encoding alone, so one mesh needs one at a time, and a re-mesh encodes
     again what was let go). A tile whose core's points all lie within ``sliver_share`` of a
     core of one of its faces, with a tile across that face whose core holds points deeper in,
@@ -185,6 +187,7 @@ class TileOptions(_Identified):
     flat_above_points: int = 64_000
     max_flatness: float = 0.1
     target_model_spacing: float = 0.03
+    spacing_quantile: float = 0.7
     spacing_neighbour: int = 8
     spacing_sample: int = 20_000
     margin_share: float = 0.125
@@ -192,6 +195,11 @@ class TileOptions(_Identified):
     max_tiles: int = 1024
     max_encoded_bytes: int = 128 * 2 ** 20
     sliver_share: float = 0.005
+
+    def __post_init__(self):
+        if not 0.0 < self.spacing_quantile < 1.0:
+            raise ValueError(f"spacing_quantile must lie between 0 and 1, got "
+                             f"{self.spacing_quantile}")
 
 
 @dataclass(frozen=True)

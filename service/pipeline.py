@@ -20,9 +20,11 @@ import numpy as np
 
 from surfr.cleanup import clean_up
 from surfr.colour import check_colors, vertex_colours
-from surfr.errors import NoSurfaceError
+from surfr.core.features import MODEL_EXTENT
+from surfr.errors import InputError, NoSurfaceError
 from surfr.mesh.extract import extract_surface
-from surfr.mesh.grid import Evaluate, Grid, check_resolution, lattice_resolution, mesh_levels
+from surfr.mesh.grid import (MAX_RESOLUTION, MIN_RESOLUTION, Evaluate, Grid, check_resolution,
+                             lattice_resolution, mesh_levels)
 from surfr.mesh.level_store import BuiltLevels
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
@@ -162,6 +164,26 @@ def mesh_field(levels: list[Grid], points: np.ndarray, evaluate: Evaluate, level
                                     timer, meshing, store)
     with timer.stage("marching_cubes"):
         return extract_surface(levels[0], values, points, whole, meshing)
+
+
+def resolution_for_voxel(encoding: Encoding, voxel: float) -> int:
+    """The mesh resolution whose voxel (input units) is nearest ``voxel``: along a tile's span
+    for a tiled cloud (``TilePlan.resolution_for_voxel``), along the bounding box's largest
+    side for an object. A surveyor asks for 3 cm, not for voxels per tile; InputError where
+    that is outside the resolutions allowed."""
+    from surfr.scene.tiles import TiledEncoding  # the scene package imports this module
+
+    if not (isinstance(voxel, (int, float)) and voxel > 0 and np.isfinite(voxel)):
+        raise InputError(f"a voxel must be a positive size, got {voxel!r}")
+    if isinstance(encoding, TiledEncoding):
+        return encoding.plan.resolution_for_voxel(float(voxel))
+    largest = MODEL_EXTENT / encoding.normalisation.scale
+    resolution = int(round(largest / voxel))
+    if not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION:
+        raise InputError(f"a voxel of {voxel:g} is {resolution} voxels along the cloud's largest "
+                         f"side ({largest:.4g}); choose one between {largest / MAX_RESOLUTION:.3g} "
+                         f"and {largest / MIN_RESOLUTION:.3g}")
+    return resolution
 
 
 def check_mesh_request(encoding: Encoding, resolution: object,

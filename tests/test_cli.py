@@ -80,6 +80,16 @@ def test_region_option_meshes_only_the_region(tmp_path, cloud):
     assert np.all(mesh.vertices <= np.array([3, 4, 5.2]) + voxel)
 
 
+def test_a_voxel_size_gives_the_resolution_of_that_voxel(tmp_path, cloud):
+    """The sphere's box is 4 wide: a voxel of 0.125 is resolution 32, the same bytes."""
+    source = tmp_path / "cloud.npy"
+    source.write_bytes(cloud_file(cloud, "npy")[0])
+    by_voxel, by_resolution = tmp_path / "voxel.ply", tmp_path / "resolution.ply"
+    assert main(["reconstruct", str(source), "-o", str(by_voxel), "--voxel", "0.125"]) == 0
+    assert main(["reconstruct", str(source), "-o", str(by_resolution), "--resolution", "32"]) == 0
+    assert by_voxel.read_bytes() == by_resolution.read_bytes()
+
+
 def test_info_prints_the_model_card(capsys):
     assert main(["info"]) == 0
     card = json.loads(capsys.readouterr().out)
@@ -112,6 +122,8 @@ def test_npy_pickle_is_refused(tmp_path, capsys):
     (["--resolution", "31"], "resolution"),
     (["--resolution", "513"], "resolution"),
     (["--region", "10,10,10,11,11,11"], "region"),
+    (["--voxel", "0.001"], "choose one between"),
+    (["--voxel", "0"], "positive"),
 ])
 def test_bad_options_exit_2(tmp_path, capsys, cloud, arguments, message):
     source = tmp_path / "cloud.npy"

@@ -24,8 +24,8 @@ def changed(value):
         return not value
     if isinstance(value, int):
         return value + 1
-    if isinstance(value, float):
-        return value * 1.5 + 0.01
+    if isinstance(value, float):  # shares stay below 1
+        return value * 0.5 + 0.01
     if isinstance(value, tuple):
         return (*value, 2.0)
     for names in (SURFACES, MEDIAN_FILTERS):

@@ -40,7 +40,7 @@ def exact_ground_with_strays(ground_with_strays):
 
 def test_a_tile_gathers_the_points_a_whole_cloud_search_finds(exact_ground_with_strays):
     _, tiled = exact_ground_with_strays
-    assert isinstance(tiled, TiledEncoding) and len(tiled.plan.tiles) > 20
+    assert isinstance(tiled, TiledEncoding) and len(tiled.plan.tiles) >= 16  # 4 × 4 and more
     around = list(tiled.plan.tiles) + [(-5, -5, 0), (1000, 0, 0)]  # and two without points
     for tile in around:
         expected = np.flatnonzero(tiled.plan.span_points(tiled.input_points(), tile))

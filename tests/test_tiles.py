@@ -66,6 +66,35 @@ def test_the_plan_follows_the_point_spacing():
     assert {tuple(c) for c in np.unique(cores, axis=0)} == set(plan.tiles)
 
 
+def test_tiles_are_sized_for_the_sparser_part_of_a_scan():
+    """A ground scanned from one station, its density falling with range: the tiles are sized
+    for the spacing at ``spacing_quantile`` (bigger tiles for a higher quantile, in proportion
+    to that spacing), while whether to tile at all follows the median (an object stays one
+    cube at any quantile); a voxel size gives the resolution whose voxel is nearest it."""
+    rng = np.random.default_rng(4)
+    radius = 20 * rng.uniform(0, 1, 150_000)   # uniform in range: denser near the station
+    angle = rng.uniform(0, 2 * np.pi, len(radius))
+    ground = np.column_stack([radius * np.cos(angle), radius * np.sin(angle),
+                              rng.normal(0, 0.003, len(radius))])
+    median = plan_tiles(ground, DEFAULT_TILES.replace(spacing_quantile=0.5))
+    sparse = plan_tiles(ground, DEFAULT_TILES.replace(spacing_quantile=0.8))
+    assert sparse.spacing > 1.2 * median.spacing
+    assert sparse.span_side / median.span_side == pytest.approx(sparse.spacing / median.spacing)
+    assert len(sparse.tiles) < len(median.tiles)
+    sphere = sample_cloud(sphere_mesh(), 6000, seed=1)
+    assert plan_tiles(sphere, DEFAULT_TILES.replace(spacing_quantile=0.95)) is None
+    for voxel in (0.02, 0.05, 0.3):
+        resolution = sparse.resolution_for_voxel(voxel)
+        assert resolution % 8 == 0
+        assert abs(sparse.voxel(resolution) - voxel) <= abs(sparse.voxel(resolution + 8) - voxel)
+        assert abs(sparse.voxel(resolution) - voxel) <= abs(sparse.voxel(max(resolution - 8, 8))
+                                                            - voxel)
+    with pytest.raises(ValueError, match="positive"):
+        sparse.resolution_for_voxel(0.0)
+    with pytest.raises(ValueError, match="spacing_quantile"):
+        DEFAULT_TILES.replace(spacing_quantile=1.0)
+
+
 def test_a_sliver_of_points_past_a_cores_edge_is_not_meshed():
     """Cores of side 1: (0, 0, 0) holds points deep inside; (1, 0, 0) and (0, 1, 0) only points
     within 0.005 of the face they share with it (a wall's noise past its tile's edge): slivers.
@@ -247,7 +276,8 @@ def test_an_open_ground_comes_back_as_one_sheet_without_holes(exact_ground):
     assert np.abs(closed.vertices[:, :2]).max() > reach + 0.1  # a skirt beyond the scan
     assert np.abs(opened.vertices[:, :2]).max() <= reach
     sheet = opened.to_trimesh()
-    assert len(sheet.split(only_watertight=False)) == 1
+    # one piece by shared vertices, as the trim counts pieces (a face may hang by a corner)
+    assert len(np.unique(trimesh.graph.connected_component_labels(sheet.edges))) == 1
     centroids = sheet.triangles_center
     gap, _ = cKDTree(centroids).query(encoding.input_points()[::7])
     assert gap.max() < 3 * encoding.plan.spacing

@@ -41,7 +41,8 @@ class TilePlan:
     margin_share: float
     tiles: tuple[TileIndex, ...]
     spacing: float
-    """The cloud's median distance to its ``spacing_neighbour``-th nearest point (input units)."""
+    """The cloud's distance to its ``spacing_neighbour``-th nearest point at
+    ``TileOptions.spacing_quantile`` (input units): what the tiles are sized for."""
     tile_spacing: float | None = None
     """The spacing the tiles are sized for (None: ``spacing``); coarser for a survey whose own
     spacing would need more than ``TileOptions.max_tiles`` tiles."""
@@ -74,6 +75,13 @@ class TilePlan:
 
     def voxel(self, resolution: int) -> float:
         return self.span_side / resolution
+
+    def resolution_for_voxel(self, voxel: float) -> int:
+        """The mesh resolution (``tile_resolution``) whose voxel is nearest ``voxel`` (input
+        units): a scene is meshed at a size of its own, not at a count per tile."""
+        if not voxel > 0:
+            raise ValueError(f"a voxel must be positive, got {voxel}")
+        return tile_resolution(self.span_side / voxel)
 
     def normalisation(self, tile: TileIndex) -> Normalisation:
         """The tile's model frame: its span centred, its side ``MODEL_EXTENT``."""
@@ -113,15 +121,18 @@ def tile_resolution(resolution: int) -> int:
     return max(32, int(round(resolution / 8)) * 8)
 
 
-def cloud_spacing(points: np.ndarray, options: TileOptions, workers: int = 1) -> float:
-    """Median distance (input units) to the ``spacing_neighbour``-th nearest point, measured on
-    an order-independent sample of the cloud against the whole cloud (``workers`` threads)."""
+def cloud_spacing(points: np.ndarray, options: TileOptions, workers: int = 1,
+                  quantiles: tuple[float, ...] = (0.5,)) -> list[float]:
+    """The distances (input units) to the ``spacing_neighbour``-th nearest point at
+    ``quantiles`` (the median by default), measured on an order-independent sample of the
+    cloud against the whole cloud (``workers`` threads)."""
     sample = points[hashed_sample(points, options.spacing_sample)]
     # unbalanced and with big leaves: built in half the time, a third of the memory on a
     # survey, the same distances
     tree = cKDTree(points, leafsize=64, balanced_tree=False)
     distance, _ = tree.query(sample, options.spacing_neighbour + 1, workers=workers)
-    return float(np.median(distance[:, -1]))
+    return [float(np.median(distance[:, -1]) if q == 0.5 else np.quantile(distance[:, -1], q))
+            for q in quantiles]
 
 
 def is_flat_and_dense(points: np.ndarray, options: TileOptions) -> bool:
@@ -137,8 +148,8 @@ def plan_tiles(points: np.ndarray, options: TileOptions, workers: int = 1) -> Ti
     """The tile plan of an input-frame cloud [P, 3], or None when one cube fits it (it is then
     reconstructed exactly as an object); ``workers``: threads of the spacing's search."""
     lo, hi = bounds(points)
-    spacing = cloud_spacing(points, options, workers)
-    model_spacing = spacing * MODEL_EXTENT / float((hi - lo).max())
+    median, spacing = cloud_spacing(points, options, workers, (0.5, options.spacing_quantile))
+    model_spacing = median * MODEL_EXTENT / float((hi - lo).max())
     if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
             and not is_flat_and_dense(points, options)):
         return None
