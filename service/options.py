@@ -138,7 +138,7 @@ class MeshOptions(_Identified):
     min_coverage_gain: float = 0.15
     thin_part_level: float = 0.5
     surface: str = "auto"
-    trim_spacings: float = 1.0
+    trim_spacings: float = 1.25
     trim_voxels: float = 1.0
     trim_behind_voxels: float = 0.5
     trim_hidden_voxels: float = 1.0
