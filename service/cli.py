@@ -188,7 +188,7 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
         encoding = engine.encode(points)
         log.info("encode: %.3f s", encoding.timings["encode"])
         if args.voxel is not None:
-            args.resolution = resolution_for_voxel(encoding, args.voxel)
+            args.resolution = resolution_for_voxel(encoding, args.voxel, args.region)
             log.info("voxel %g: resolution %d", args.voxel, args.resolution)
         if isinstance(encoding, TiledEncoding):
             log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution)))

@@ -20,7 +20,7 @@ import numpy as np
 
 from surfr.cleanup import clean_up
 from surfr.colour import check_colors, vertex_colours
-from surfr.core.features import MODEL_EXTENT
+from surfr.core.features import bounds
 from surfr.errors import InputError, NoSurfaceError
 from surfr.mesh.extract import extract_surface
 from surfr.mesh.grid import (MAX_RESOLUTION, MIN_RESOLUTION, Evaluate, Grid, check_resolution,
@@ -166,23 +166,28 @@ def mesh_field(levels: list[Grid], points: np.ndarray, evaluate: Evaluate, level
         return extract_surface(levels[0], values, points, whole, meshing)
 
 
-def resolution_for_voxel(encoding: Encoding, voxel: float) -> int:
+def resolution_for_voxel(encoding: Encoding, voxel: float,
+                         region: Region | Sequence[float] | None = None) -> int:
     """The mesh resolution whose voxel (input units) is nearest ``voxel``: along a tile's span
-    for a tiled cloud (``TilePlan.resolution_for_voxel``), along the bounding box's largest
-    side for an object. A surveyor asks for 3 cm, not for voxels per tile; InputError where
-    that is outside the resolutions allowed."""
+    for a tiled cloud (``TilePlan.resolution_for_voxel``), along the largest side of the box
+    meshed for an object (its bounding box, or ``region`` clipped to it). A surveyor asks for
+    3 cm, not for voxels per tile; InputError where that is outside the resolutions allowed."""
     from surfr.scene.tiles import TiledEncoding  # the scene package imports this module
 
     if not (isinstance(voxel, (int, float)) and voxel > 0 and np.isfinite(voxel)):
         raise InputError(f"a voxel must be a positive size, got {voxel!r}")
     if isinstance(encoding, TiledEncoding):
         return encoding.plan.resolution_for_voxel(float(voxel))
-    largest = MODEL_EXTENT / encoding.normalisation.scale
+    lo, hi = (encoding.normalisation.to_input(corner) for corner in bounds(encoding.points))
+    if region is not None:
+        region = region if isinstance(region, Region) else Region.parse(region)
+        lo, hi = np.maximum(lo, region.lo), np.minimum(hi, region.hi)
+    largest = float(np.max(hi - lo))
     resolution = int(round(largest / voxel))
     if not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION:
-        raise InputError(f"a voxel of {voxel:g} is {resolution} voxels along the cloud's largest "
-                         f"side ({largest:.4g}); choose one between {largest / MAX_RESOLUTION:.3g} "
-                         f"and {largest / MIN_RESOLUTION:.3g}")
+        raise InputError(f"a voxel of {voxel:g} is {resolution} voxels along the largest side of "
+                         f"the box meshed ({largest:.4g}); choose one between "
+                         f"{largest / MAX_RESOLUTION:.3g} and {largest / MIN_RESOLUTION:.3g}")
     return resolution
 
 

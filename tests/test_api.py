@@ -152,6 +152,21 @@ def test_remesh_at_another_resolution_reuses_the_encoding(client, cloud_id, enco
     assert len(encode_calls) == calls_before
 
 
+def test_a_voxel_size_meshes_at_the_resolution_of_that_voxel(client, cloud_id):
+    """``voxel`` instead of ``resolution``: the cloud's box over the voxel, the same bytes as
+    asking for that resolution; a voxel too small for any resolution is a 422 that says why."""
+    extent = float(np.max(CLOUD.max(axis=0) - CLOUD.min(axis=0)))
+    by_voxel = client.get(f"/v1/clouds/{cloud_id}/mesh",
+                          params={"voxel": extent / 40, "format": "ply"})
+    by_resolution = client.get(f"/v1/clouds/{cloud_id}/mesh",
+                               params={"resolution": 40, "format": "ply"})
+    assert by_voxel.status_code == by_resolution.status_code == 200, by_voxel.text
+    assert by_voxel.content == by_resolution.content and len(by_voxel.content) > 1000
+    too_fine = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"voxel": extent / 5000})
+    assert too_fine.status_code == 422 and "choose one between" in too_fine.text
+    assert client.get(f"/v1/clouds/{cloud_id}/mesh", params={"voxel": -1}).status_code == 422
+
+
 @pytest.mark.parametrize("fmt, media_type", [("obj", "model/obj"), ("stl", "model/stl")])
 def test_mesh_formats(client, cloud_id, fmt, media_type):
     response = client.get(f"/v1/clouds/{cloud_id}/mesh",

@@ -88,6 +88,13 @@ def test_a_voxel_size_gives_the_resolution_of_that_voxel(tmp_path, cloud):
     assert main(["reconstruct", str(source), "-o", str(by_voxel), "--voxel", "0.125"]) == 0
     assert main(["reconstruct", str(source), "-o", str(by_resolution), "--resolution", "32"]) == 0
     assert by_voxel.read_bytes() == by_resolution.read_bytes()
+    # a region's own box: [0, 2] × [0, 2] × [3, 5] of the cloud, 2 wide, so 0.0625 is 32 again
+    region = ["--region", "0,0,3,2,2,9"]
+    assert main(["reconstruct", str(source), "-o", str(by_voxel), "--voxel", "0.0625",
+                 *region]) == 0
+    assert main(["reconstruct", str(source), "-o", str(by_resolution), "--resolution", "32",
+                 *region]) == 0
+    assert by_voxel.read_bytes() == by_resolution.read_bytes()
 
 
 def test_info_prints_the_model_card(capsys):

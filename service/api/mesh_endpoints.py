@@ -34,6 +34,10 @@ CLOUD_ID = re.compile(r"^[0-9a-f]{64}$")
 Resolution = Annotated[int, Query(
     ge=MIN_RESOLUTION, le=MAX_RESOLUTION,
     description="Voxels along the largest side of the cloud's (or the region's) bounding box.")]
+Voxel = Annotated[float | None, Query(
+    gt=0, description="Mesh at this voxel size (the upload's units) instead of ``resolution``: "
+                      "a scene at 0.03 for 3 cm in metres (for a cloud in tiles the resolution "
+                      "along a tile's span, in steps of 8).")]
 MeshFormat = Annotated[str, Query(
     description=f"Mesh file format: {', '.join(MESH_MEDIA_TYPES)} (415 for any other).",
     json_schema_extra={"enum": list(MESH_MEDIA_TYPES)})]
@@ -71,7 +75,7 @@ def cleanup_options(raw: bool) -> CleanupOptions:
     return CleanupOptions.none() if raw else DEFAULT_CLEANUP
 
 
-def mesh_etag(engine: Engine, cloud_id: str, resolution: int, fmt: str,
+def mesh_etag(engine: Engine, cloud_id: str, resolution: int | str, fmt: str,
               region: MeshRegion | None, ensemble: int, meshing: MeshOptions,
               cleanup: CleanupOptions) -> str:
     """The ETag of a mesh: a hash of everything it is a function of (the engine's

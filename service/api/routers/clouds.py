@@ -16,11 +16,10 @@ from surfr.api.encodings import encoding_for
 from surfr.api.errors import PayloadTooLarge, UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
-                                        Region, Resolution, Surface, cached_encoding,
-                                        cleanup_options,
-                                        distance_box, encoding_bounds, encoding_tiles, mesh_etag,
-                                        mesh_format,
-                                        mesh_response, not_modified, parse_region)
+                                        Region, Resolution, Surface, Voxel, cached_encoding,
+                                        cleanup_options, distance_box, encoding_bounds,
+                                        encoding_tiles, mesh_etag, mesh_format, mesh_response,
+                                        not_modified, parse_region)
 from surfr.api.metrics import Metrics
 from surfr.api.ownership import Ownership
 from surfr.api.schemas import (Bounds, CloudCreated, CloudInfo, SdfRequest, SdfResponse,
@@ -31,6 +30,7 @@ from surfr.api.uploads import (UPLOAD_FIELD, BodyBudget, CloudFormat, read_cloud
 from surfr.cache import EncodingCache
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
+from surfr.pipeline import resolution_for_voxel
 from surfr.scene.tiles import TiledEncoding
 from surfr.singleflight import SingleFlight
 
@@ -133,12 +133,15 @@ async def delete_cloud(cloud_id: str, cache: CacheDep, ownership: OwnershipDep,
 async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: CacheDep,
                      jobs: JobsDep, meshing: MeshOptionsDep,
                      metrics: MetricsDep, ownership: OwnershipDep, owner: OwnerDep,
-                     resolution: Resolution = 128, format: MeshFormat = "glb",
+                     resolution: Resolution = 128, voxel: Voxel = None,
+                     format: MeshFormat = "glb",
                      region: Region = None, ensemble: Ensemble = 1,
                      raw: Raw = False, surface: Surface = "auto") -> Response:
     """A watertight mesh from the cached encoding, in the upload's coordinates.
 
-    Re-meshing at another resolution or region reuses the encoding: no encoder run, and the
+    ``voxel``, when given, chooses the resolution whose voxel is nearest it
+    (``surfr.resolution_for_voxel``). Re-meshing at another resolution or region reuses the
+    encoding: no encoder run, and the
     decoder runs only where the cloud's value cache lacks a value (``X-Decoder-Queries``). 422
     ``no_surface`` when the cloud (or the region) has no surface to mesh. 304 when
     ``If-None-Match`` names the mesh's ``ETag`` and the cloud is still cached.
@@ -147,12 +150,15 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     box = parse_region(region)
     meshing = meshing.replace(surface=surface)
     await check_owner(ownership, owner, cloud_id)
+    asked = resolution if voxel is None else f"voxel {voxel!r}"  # a voxel names its resolution
     unchanged = await not_modified(request, cache, cloud_id,
-                                   mesh_etag(engine, cloud_id, resolution, fmt, box, ensemble,
+                                   mesh_etag(engine, cloud_id, asked, fmt, box, ensemble,
                                              meshing, cleanup_options(raw)))
     if unchanged is not None:
         return unchanged
     encoding = await cached_encoding(cache, metrics, cloud_id, "mesh")
+    if voxel is not None:
+        resolution = resolution_for_voxel(encoding, voxel, box)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
                                meshing, cache=cache, ensemble=ensemble, raw=raw)
 
