@@ -1,8 +1,14 @@
 """Data-parallel training (``training.parallel``): two processes, averaged gradients, one set
-of weights."""
+of weights; a rank stops when its parent is killed."""
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import torch
+from conftest import REPO
 
 from training import parallel
 
@@ -36,3 +42,39 @@ def test_two_processes_average_gradients_and_keep_one_set_of_weights(tmp_path):
     for weights, weights_there in zip(first["weights"], second["weights"]):
         assert torch.equal(weights, weights_there)
     assert first["said"] == second["said"] == [0.5, 7.0]  # rank 0's values everywhere
+
+
+SPAWNING_PARENT = """
+import sys, time, torch
+from training import parallel
+
+def child(rank):
+    parallel.die_with_parent()
+    time.sleep(120)
+
+if __name__ == "__main__":
+    context = torch.multiprocessing.spawn(child, nprocs=1, join=False)
+    print(context.processes[0].pid, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_rank_stops_when_its_parent_is_killed(tmp_path):
+    """A run's parent killed (SIGKILL: no clean-up of its own) takes its ranks with it."""
+    script = tmp_path / "parent.py"
+    script.write_text(SPAWNING_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                              cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)})
+    child = int(parent.stdout.readline())
+    os.kill(child, 0)  # running
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(child, signal.SIGKILL)
+    raise AssertionError("the rank outlived its killed parent")

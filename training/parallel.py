@@ -9,7 +9,10 @@ steps keep them identical.
 """
 from __future__ import annotations
 
+import ctypes
 import datetime
+import os
+import signal
 from pathlib import Path
 
 import torch
@@ -18,6 +21,22 @@ import torch.distributed as dist
 GROUP_TIMEOUT = datetime.timedelta(hours=2)
 """How long a process waits at a collective: rank 0 validates and saves checkpoints while the
 others wait at the next step's all-reduce."""
+
+
+PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal a process gets when the thread that started it exits."""
+
+
+def die_with_parent() -> None:
+    """Have this process sent SIGTERM when its parent dies (Linux; elsewhere nothing): a run
+    whose parent is killed stops, rather than leaving its ranks training on the cores."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):  # no prctl here
+        return
+    if os.getppid() == 1:  # the parent died before the call: nothing will send the signal
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def start(rank: int, processes: int, rendezvous: Path) -> None:

@@ -192,6 +192,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     lead = rank == 0
     allocator.tune_glibc_malloc()  # under jemalloc (spawned ranks) this tunes an unused heap
     if parallel_run:
+        parallel.die_with_parent()
         logging.basicConfig(level=logging.INFO if lead else logging.WARNING,
                             format="%(asctime)s %(name)s %(message)s")
         parallel.start(rank, cfg.processes, Path(cfg.out) / ".rendezvous")
