@@ -246,7 +246,7 @@ def serve(args: argparse.Namespace) -> None:
 
 
 def worker(args: argparse.Namespace) -> None:
-    from surfr.api.job_work import run_worker
+    from surfr.api.worker import run_worker
     from surfr.api.settings import Settings
 
     logging.getLogger("surfr").setLevel(logging.INFO)

@@ -177,8 +177,15 @@ def test_redis_killed_mid_job_fails_cleanly_and_serves_no_half_result(tmp_path):
             gone = client.get(f"/v1/jobs/{job_id}")
             assert gone.status_code == 404 and gone.json()["error"] == "unknown_job"
             assert client.get(f"/v1/jobs/{job_id}/result").status_code == 404
-            time.sleep(2.0)  # the worker has met the dead connection by now
-            assert not list(tmp_path.glob(f"{job_id}/result.*"))  # no half result anywhere
+            # the worker drops the job and its files (no half result anywhere), and never
+            # writes the job back into the Redis that forgot it
+            wait_until(lambda: not (tmp_path / job_id).exists(), 60, "the lost job dropped")
+            assert client.get(f"/v1/jobs/{job_id}").status_code == 404
+            assert not server.client().keys(f"rq:job:{job_id}*")
+            # and goes on taking jobs from the new Redis
+            again = client.post("/v1/jobs", params={**PARAMS, "input_format": "npy"},
+                                content=npy_bytes(scanned_ground(4_000))).json()["id"]
+            assert wait_for_job(client, again)["state"] == "finished"
     finally:
         stop_process(worker)
         server.close()

@@ -24,11 +24,12 @@ from rq.exceptions import InvalidJobOperation, NoSuchJobError
 from rq.job import Job
 
 from surfr.api.errors import QueueUnavailable
-from surfr.api.job_work import (QUEUE_NAME, JobSpec, failure_body, finished_progress, rq_job,
+from surfr.api.job_work import (QUEUE_NAME, JobSpec, failure_body, finished_progress,
                                  run_controlled)
 from surfr.api.schemas import ErrorBody, JobInfo, JobProgress, JobState
 from surfr.api.settings import Settings
 from surfr.api.spool import JOB_ID, Spool
+from surfr.api.worker import rq_job
 from surfr.cache import EncodingCache
 from surfr.cancellation import WorkCancelled, WorkControl
 from surfr.model.engine import Engine

@@ -4,31 +4,28 @@ the spool; progress reported as it goes.
 
 The same :func:`run_job` runs in the API process's background thread (no Redis,
 ``surfr.api.job_queue.LocalJobs``) and in a ``surfr worker`` process (:func:`rq_job`, called by
-RQ in :class:`SurfrWorker`), so a job's bytes are the synchronous endpoint's bytes.
+RQ in ``surfr.api.worker``), so a job's bytes are the synchronous endpoint's bytes.
 """
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from redis import Redis, RedisError
-from rq import Queue, SimpleWorker, Worker, get_current_job
+from redis import Redis
+from rq import Queue, Worker
 from rq.timeouts import JobTimeoutException
 
 from surfr.api.errors import ApiError, engine_error_body
-from surfr.api.heartbeat import LIVE_BEATS, heartbeats
 from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
-from surfr.api.settings import Settings
 from surfr.api.spool import Spool
 from surfr.api.tile_work import (TileBoard, TileExtractor, TileHelp, TileRefiner,
-                                 help_with_tiles, shared_extraction, shared_rounds)
+                                 shared_extraction, shared_rounds)
 from surfr.cache import CacheUnavailable, EncodingCache
-from surfr.cancellation import WorkCancelled, WorkControl, checked
+from surfr.cancellation import WorkControl, checked
 from surfr.errors import InputError
 from surfr.io.formats import write_mesh
 from surfr.memory import release_memory
@@ -112,6 +109,8 @@ def invite_helpers(sharing: TileSharing, spec: JobSpec, most: int) -> TileBoard:
                          resolution=spec.resolution, meshing=spec.meshing,
                          lease_s=sharing.lease_s, ttl_s=sharing.ttl_s)
     board.open(3 * sharing.lease_s)
+    from surfr.api.worker import rq_tile_help  # (the worker module runs this module's jobs)
+
     for _ in range(max(0, min(Worker.count(queue=queue) - 1, most))):
         queue.enqueue(rq_tile_help, help_spec, at_front=True, job_timeout=sharing.ttl_s,
                       result_ttl=600, failure_ttl=600,
@@ -256,139 +255,3 @@ def run_controlled(spec: JobSpec, engine: Engine, cache: EncodingCache | None, s
         spool.end(spec.job_id)
         if trim_memory:
             release_memory()
-
-
-# --- The worker side: ``surfr worker`` -------------------------------------------------------
-
-@dataclass
-class WorkerState:
-    """What a worker process loads once and keeps between jobs."""
-
-    settings: Settings
-    engine: Engine
-    cache: EncodingCache | None
-    spool: Spool
-    redis: Redis | None = None
-    name: str = ""
-    worker: Worker | None = None
-    running: WorkControl | None = None
-
-
-_WORKER: WorkerState | None = None
-
-PROGRESS_SAVE_S = 0.5
-"""A worker writes a job's progress to Redis at most this often (stage changes always)."""
-
-
-def rq_job(spec: JobSpec) -> dict:
-    """The function RQ runs for each job, in a :class:`SurfrWorker` process."""
-    state = _WORKER
-    if state is None:
-        raise RuntimeError("SurfR jobs run in `surfr worker` processes")
-    job = get_current_job()
-    saved = {"at": 0.0, "stage": ""}
-    last = [JobProgress()]
-
-    def report(progress: JobProgress) -> None:
-        last[0] = progress
-        now = time.monotonic()
-        if progress.stage == saved["stage"] and now - saved["at"] < PROGRESS_SAVE_S:
-            return
-        saved.update(at=now, stage=progress.stage)
-        job.meta["progress"] = progress.model_dump()
-        job.save_meta()
-
-    state.running = WorkControl()
-    sharing = None if state.redis is None else TileSharing(
-        state.redis, state.name, state.settings.tile_lease_s, state.settings.job_timeout_s)
-    try:
-        with heartbeats(state.worker, job, state.settings.worker_heartbeat_s):
-            result = run_controlled(spec, state.engine, state.cache, state.spool, report,
-                                    state.running, state.settings.trim_memory, sharing)
-    except WorkCancelled:
-        log.info("job %s cancelled", spec.job_id)
-        raise  # RQ marks it stopped (send_stop_job_command asked for it)
-    except BaseException as error:
-        job.retries_left = 0  # retries are for a worker that died, not for the job's own fault
-        job.meta["error"] = failure_body(error, state.settings.job_timeout_s).model_dump(
-            exclude_none=True)
-        job.save_meta()
-        raise
-    finally:
-        state.running = None
-    job.meta["progress"] = finished_progress(last[0]).model_dump()
-    job.save_meta()
-    return result
-
-
-def rq_tile_help(help_spec: TileHelp) -> int:
-    """The function RQ runs for a helper: refine tiles of another worker's job (its cloud from
-    the encoding cache, else from the spool) until that job's board closes."""
-    state = _WORKER
-    if state is None or state.redis is None:
-        raise RuntimeError("SurfR jobs run in `surfr worker` processes")
-    tiled = None
-    if state.cache is not None:
-        try:
-            tiled = state.cache.get(help_spec.cloud_id)
-        except CacheUnavailable:
-            tiled = None
-    if not isinstance(tiled, TiledEncoding):
-        try:
-            points = state.spool.cloud(help_spec.job_id)
-        except (FileNotFoundError, InputError):
-            return 0  # the job has ended
-        tiled = state.engine.encode(points)
-    if not isinstance(tiled, TiledEncoding):
-        return 0
-    state.running = WorkControl()
-    try:
-        with checked(state.running):
-            return help_with_tiles(help_spec, state.engine, tiled, state.redis, state.name,
-                                   state.spool.colours(help_spec.job_id))
-    except WorkCancelled:
-        return 0
-    finally:
-        state.running = None
-
-
-def run_worker(settings: Settings, burst: bool = False) -> None:
-    """Load the engine once, then take jobs from the queue on SURFR_REDIS_URL until stopped
-    (``burst``: until the queue is empty)."""
-    global _WORKER
-    from surfr.api.app import build_cache  # the app module builds an app: only when needed
-
-    if settings.redis_url is None:
-        raise InputError("`surfr worker` needs SURFR_REDIS_URL (redis://host:6379/0); without "
-                         "Redis, `surfr serve` runs jobs in its own process")
-    engine = Engine(settings.artifacts, threads=settings.threads, precision=settings.precision)
-    if settings.warm_up:
-        log.info("engine warmed up in %.2f s", engine.warm_up())
-    cache = build_cache(settings, engine.graphs_id, engine.scales)
-    _WORKER = WorkerState(settings, engine, cache, Spool.from_settings(settings))
-    connection = Redis.from_url(settings.redis_url)
-    try:
-        connection.ping()
-    except RedisError as error:
-        raise InputError(f"cannot reach Redis at SURFR_REDIS_URL={settings.redis_url}: "
-                         f"{error}") from None
-    # an idle worker looks for abandoned jobs (RqJobs' retries) every few heartbeats
-    beat = settings.worker_heartbeat_s
-    worker = SurfrWorker([QUEUE_NAME], connection=connection,
-                         worker_ttl=max(16, math.ceil(6 * beat)),
-                         maintenance_interval=max(2, math.ceil(LIVE_BEATS * beat)))
-    _WORKER.redis, _WORKER.name, _WORKER.worker = connection, worker.name, worker
-    log.info("SurfR worker %s: model %s, queue %r on %s, spool %s", worker.name,
-             engine.model_version, QUEUE_NAME, settings.redis_url, _WORKER.spool.folder)
-    worker.work(burst=burst, with_scheduler=False)
-
-
-class SurfrWorker(SimpleWorker):
-    """RQ's SimpleWorker (each job in the worker's own process, where the engine stays loaded;
-    no fork per job). RQ "kills the horse" to stop a job (``send_stop_job_command``); here that
-    cancels the running job's work control, which stops it at its next decoder batch."""
-
-    def kill_horse(self, sig=None) -> None:  # noqa: ARG002 - RQ's signature
-        state = _WORKER
-        if state is not None and state.running is not None:
-            state.running.cancel()

@@ -145,6 +145,10 @@ class Settings(BaseSettings):
     worker_heartbeat_s: float = Field(
         10.0, gt=0, description="How often a worker running a job tells Redis it is alive; a "
         "job not heard of for 4 beats counts as abandoned (SURFR_JOB_RETRIES).")
+    redis_outage_s: float = Field(
+        10.0, ge=0, description="Seconds a worker whose Redis went away mid-job waits for it "
+        "to answer again before it settles the job: back and still holding the job, its "
+        "failure (or result) is recorded; back empty, the job is dropped with its files.")
     tile_lease_s: float = Field(
         30.0, gt=0, description="Seconds a worker may hold one tile of a shared scene job "
         "before the tile is given to another worker (its own worker presumed lost).")

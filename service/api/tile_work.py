@@ -7,7 +7,7 @@ it, in whatever order, the job's mesh has the same bytes. The worker that took t
 round, refines tiles itself like any helper, puts back tiles whose claim ran out (a helper killed
 mid-tile) and assembles the mesh. Once every level is refined, the tiles' pieces are extracted
 (and coloured) the same way, on a second board, and the job's worker joins them. Helpers are RQ
-jobs (:func:`rq_tile_help`) put at the front of the queue for the workers that are there; one
+jobs (``surfr.api.worker.rq_tile_help``) put at the front of the queue for the workers that are there; one
 that starts after the board closed returns at once.
 """
 from __future__ import annotations
