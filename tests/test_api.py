@@ -162,6 +162,10 @@ def test_a_voxel_size_meshes_at_the_resolution_of_that_voxel(client, cloud_id):
                                params={"resolution": 40, "format": "ply"})
     assert by_voxel.status_code == by_resolution.status_code == 200, by_voxel.text
     assert by_voxel.content == by_resolution.content and len(by_voxel.content) > 1000
+    again = client.get(f"/v1/clouds/{cloud_id}/mesh",
+                       params={"voxel": extent / 40, "format": "ply"},
+                       headers={"If-None-Match": by_voxel.headers["etag"]})
+    assert again.status_code == 304  # the ETag sent names what the 304 check names
     too_fine = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"voxel": extent / 5000})
     assert too_fine.status_code == 422 and "choose one between" in too_fine.text
     assert client.get(f"/v1/clouds/{cloud_id}/mesh", params={"voxel": -1}).status_code == 422

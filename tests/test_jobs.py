@@ -69,6 +69,29 @@ def test_a_job_gives_the_bytes_of_reconstruct(client):
     assert result.headers["x-cloud-id"] == direct.headers["x-cloud-id"] == done["cloud_id"]
 
 
+def test_a_voxel_size_job_meshes_at_that_voxel_with_the_bytes_of_get_mesh(client):
+    """``voxel`` instead of ``resolution``: resolved once the cloud is encoded, the bytes and
+    ETag of ``GET /v1/clouds/{id}/mesh?voxel=``, the resolution in the result; a voxel no
+    resolution fits fails the job with the sync endpoint's 422."""
+    cloud = sphere_cloud(2000, seed=12)
+    data = ply_bytes(cloud)
+    voxel = float(np.max(cloud.max(axis=0) - cloud.min(axis=0))) / 40
+    job = submit(client, data, voxel=voxel).json()
+    assert job["parameters"]["voxel"] == voxel
+    done = wait_for_job(client, job["id"])
+    assert done["state"] == "finished" and done["result"]["resolution"] == 40, done
+    result = client.get(f"/v1/jobs/{job['id']}/result")
+    assert result.headers["content-disposition"].endswith('-40.ply"')
+    cloud_id = client.post("/v1/clouds", files={"file": ("sphere.ply", data)}).json()["id"]
+    direct = client.get(f"/v1/clouds/{cloud_id}/mesh", params={"voxel": voxel, "format": "ply"})
+    assert direct.status_code == 200 and len(direct.content) > 1000
+    assert result.content == direct.content and result.headers["etag"] == direct.headers["etag"]
+    too_fine = wait_for_job(client, submit(client, data, voxel=voxel / 200).json()["id"])
+    assert too_fine["state"] == "failed" and too_fine["error"]["status"] == 422
+    assert "choose one between" in too_fine["error"]["message"]
+    assert submit(client, data, voxel=-1).status_code == 422
+
+
 class GatedEngine:
     """The engine, but a mesh waits for ``gate`` (checking for cancellation meanwhile)."""
 

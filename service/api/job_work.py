@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from redis import Redis
@@ -31,7 +31,7 @@ from surfr.io.formats import write_mesh
 from surfr.memory import release_memory
 from surfr.model.engine import Engine
 from surfr.options import MeshOptions
-from surfr.pipeline import mesh_and_colour
+from surfr.pipeline import mesh_and_colour, resolution_for_voxel
 from surfr.scene.colours import PieceColours
 from surfr.scene.mesh import RefineRound
 from surfr.scene.pieces import ExtractRound
@@ -63,10 +63,14 @@ class JobSpec:
     meshing: MeshOptions
     owner: str | None
     created_at: float
+    voxel: float | None = None
+    """Mesh at this voxel size instead of ``resolution``: resolved once the cloud is encoded
+    (``surfr.resolution_for_voxel``; a scene's tile span is known only then)."""
 
     def parameters(self) -> dict:
-        return {"resolution": self.resolution, "format": self.fmt, "region": self.region,
-                "ensemble": self.ensemble, "raw": self.raw, "surface": self.surface}
+        return {"resolution": self.resolution, "voxel": self.voxel, "format": self.fmt,
+                "region": self.region, "ensemble": self.ensemble, "raw": self.raw,
+                "surface": self.surface}
 
 
 class TileClock:
@@ -172,7 +176,8 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     cleanup = cleanup_options(spec.raw)
     colours = spool.colours(spec.job_id)
     try:
-        if sharing is not None and spec.points > engine.tiles.tile_above_points:
+        if (sharing is not None and spec.points > engine.tiles.tile_above_points
+                and spec.voxel is None):
             # surely tiled: the helpers encode the survey while this worker does
             board = invite_helpers(sharing, spec, len(points))
         encoding = None
@@ -185,6 +190,8 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
             encoding = engine.encode(points)
             if cache is not None:
                 cache.put(spec.cloud_id, encoding)
+        if spec.voxel is not None:
+            spec = replace(spec, resolution=resolution_for_voxel(encoding, spec.voxel, region))
         tiled = isinstance(encoding, TiledEncoding)
         if tiled:
             points = None  # the encoding holds the points its tiles and colours need
@@ -223,10 +230,12 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     seconds = {stage: round(value, 3) for stage, value in seconds.items()}
     seconds["wall"] = round(time.monotonic() - started, 3)
     log.info("job %s: %s", spec.job_id, seconds)
-    return {"format": spec.fmt, "bytes": len(data), "vertices": len(mesh.vertices),
+    asked = spec.resolution if spec.voxel is None else f"voxel {spec.voxel!r}"  # as GET mesh
+    return {"format": spec.fmt, "resolution": spec.resolution, "bytes": len(data),
+            "vertices": len(mesh.vertices),
             "faces": len(mesh.faces), "decoder_queries": mesh.decoder_queries,
             "tiles": mesh.tiles, "pieces_by_worker": pieces_by, "seconds": seconds,
-            "etag": mesh_etag(engine, spec.cloud_id, spec.resolution, spec.fmt, region,
+            "etag": mesh_etag(engine, spec.cloud_id, asked, spec.fmt, region,
                               spec.ensemble, spec.meshing, cleanup)}
 
 

@@ -191,12 +191,13 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
                         cloud_id: str, resolution: int, fmt: str, region: MeshRegion | None,
                         meshing: MeshOptions, cache: EncodingCache | None = None,
                         ensemble: int = 1, raw: bool = False,
-                        colours: Cloud | None = None) -> Response:
+                        colours: Cloud | None = None, asked: int | str | None = None) -> Response:
     """Mesh in a job slot and answer with the file; stage times go to the metrics and to a
     ``Server-Timing`` header (milliseconds), the decoder queries that ran to
     ``X-Decoder-Queries`` (0 when every value came from the cloud's value cache). New decoded
     values (and levels built) are stored in ``cache`` beside the encoding. ``colours``: the
-    uploaded cloud, whose colours (when it has them) colour the mesh's vertices."""
+    uploaded cloud, whose colours (when it has them) colour the mesh's vertices. ``asked``:
+    what the ETag names instead of ``resolution`` (a voxel asked for, as the 304 check does)."""
 
     cleanup = cleanup_options(raw)
 
@@ -224,7 +225,8 @@ async def mesh_response(jobs: JobRunner, engine: Engine, metrics: Metrics, encod
         "X-Mesh-Vertices": str(len(result.vertices)),
         "X-Mesh-Faces": str(len(result.faces)),
         "X-Decoder-Queries": str(result.decoder_queries),
-        "ETag": mesh_etag(engine, cloud_id, resolution, fmt, region, ensemble, meshing, cleanup),
+        "ETag": mesh_etag(engine, cloud_id, resolution if asked is None else asked, fmt, region,
+                          ensemble, meshing, cleanup),
         "Cache-Control": MESH_CACHE_CONTROL,
         "Server-Timing": ", ".join(f"{stage};dur={seconds * 1000:.1f}"
                                    for stage, seconds in timings.items()),

@@ -159,7 +159,7 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     if voxel is not None:
         resolution = resolution_for_voxel(encoding, voxel, box)
     return await mesh_response(jobs, engine, metrics, encoding, cloud_id, resolution, fmt, box,
-                               meshing, cache=cache, ensemble=ensemble, raw=raw)
+                               meshing, cache=cache, ensemble=ensemble, raw=raw, asked=asked)
 
 
 SDF_BODY = {

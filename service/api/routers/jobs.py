@@ -20,7 +20,7 @@ from surfr.api.errors import JobNotFinished, UnknownJob
 from surfr.api.job_queue import ENDED_STATES, JobQueue
 from surfr.api.job_work import JobSpec
 from surfr.api.mesh_endpoints import (MESH_CACHE_CONTROL, Ensemble, MeshFormat, Raw, Region,
-                                      Resolution, Surface, mesh_format, parse_region)
+                                      Resolution, Surface, Voxel, mesh_format, parse_region)
 from surfr.api.routers.clouds import (CLOUD_BODY, BudgetDep, MeshOptionsDep, OwnerDep,
                                       OwnershipDep, SettingsDep)
 from surfr.api.schemas import JobInfo, error_responses
@@ -56,13 +56,15 @@ def job_body(info: JobInfo) -> dict:
 async def submit_job(request: Request, settings: SettingsDep, budget: BudgetDep,
                      queue: QueueDep, ownership: OwnershipDep, owner: OwnerDep,
                      meshing: MeshOptionsDep, resolution: Resolution = 128,
-                     format: MeshFormat = "glb", region: Region = None,
+                     voxel: Voxel = None, format: MeshFormat = "glb", region: Region = None,
                      input_format: CloudFormat = None, ensemble: Ensemble = 1, raw: Raw = False,
                      surface: Surface = "auto") -> JSONResponse:
     """Submit a reconstruction: the body and parameters of ``POST /v1/reconstruct`` (limits:
     SURFR_MAX_JOB_POINTS, SURFR_MAX_JOB_BYTES); LAS and LAZ surveys too. A raw body is
     streamed to the job spool as it arrives (SURFR_SPOOL_BYTES). 202 with the job and its
-    ``Location``; the mesh's vertices are coloured when the cloud has colours."""
+    ``Location``; the mesh's vertices are coloured when the cloud has colours. ``voxel``
+    (instead of ``resolution``) is resolved once the cloud is encoded: a voxel no resolution
+    fits fails the job with 422 ``invalid_input``; the result names the resolution used."""
     fmt = mesh_format(format)
     parse_region(region)  # a region that is not a box: 422 now, not a failed job
     job_id = uuid.uuid4().hex
@@ -75,7 +77,7 @@ async def submit_job(request: Request, settings: SettingsDep, budget: BudgetDep,
     spec = JobSpec(job_id=job_id, cloud_id=cloud_id, points=len(cloud.points),
                    resolution=resolution, fmt=fmt, region=region, ensemble=ensemble, raw=raw,
                    surface=surface, meshing=meshing.replace(surface=surface), owner=owner,
-                   created_at=time.time())
+                   created_at=time.time(), voxel=voxel)
     try:
         await run_in_threadpool(queue.spool.put_cloud, spec.job_id, cloud.points, cloud.colors)
     except BaseException:
@@ -112,12 +114,13 @@ async def job_result(job_id: JobId, queue: QueueDep, owner: OwnerDep) -> Respons
                              "GET /v1/jobs/{id} says finished")
     result = info.result or {}
     fmt = result.get("format", info.parameters["format"])
+    spec_resolution = info.parameters["resolution"]
     path = await run_in_threadpool(queue.spool.result, job_id, fmt)
     if path is None:
         raise UnknownJob(job_id)
     headers = {
         "Content-Disposition": f'attachment; filename="{info.cloud_id[:16]}-'
-                               f'{info.parameters["resolution"]}.{fmt}"',
+                               f'{result.get("resolution", spec_resolution)}.{fmt}"',
         "X-Cloud-Id": info.cloud_id,
         "X-Mesh-Vertices": str(result.get("vertices", "")),
         "X-Mesh-Faces": str(result.get("faces", "")),
