@@ -286,6 +286,8 @@ def test_a_scene_is_shown_z_up_and_the_link_keeps_the_choice(scene_service, brow
     browser.get(f"{service.url}/?cloud={cloud_id}&resolution=44")
     data = wait_for_mesh(browser, 48)  # snapped to a multiple of 8 for tiles
     assert data["up"] == "z" and int(data["faces"]) > 100
+    voxel = float(browser.find_element(By.ID, "voxel-size").text.split()[-1])
+    assert voxel == pytest.approx(created.json()["tiles"]["span_side"] / 48, rel=0.01)
     browser.get(f"{service.url}/?cloud={cloud_id}&resolution=48&up=y")
     data = wait_for_mesh(browser, 48)
     assert data["up"] == "y"

@@ -103,8 +103,8 @@ function showCloud(info, encodingText) {
   // a scene is meshed in tiles whose resolution is a multiple of 8
   slider.step = info.tiles ? "8" : "1";
   if (info.tiles) slider.value = String(Math.max(32, Math.round(slider.value / 8) * 8));
-  $("#resolution-value").textContent = slider.value;
   state.info = info;
+  showResolution();
   viewer.setUp(upAxis(info), info.bounds);
   enableControls(true);
 }
@@ -114,6 +114,17 @@ function upAxis(info) {
   if (upSelect.value !== "auto") return upSelect.value;
   const [dx, dy, dz] = info.bounds.max.map((hi, axis) => hi - info.bounds.min[axis]);
   return info.tiles || dz < 0.35 * Math.min(dx, dy) ? "z" : "y";
+}
+
+/** The slider's value and the voxel it gives (cloud units): a scene's tile span, else the
+ * bounding box's largest side, over the resolution. */
+function showResolution() {
+  $("#resolution-value").textContent = slider.value;
+  const info = state.info;
+  if (!info) return;
+  const side = info.tiles ? info.tiles.span_side
+    : Math.max(...info.bounds.max.map((hi, axis) => hi - info.bounds.min[axis]));
+  $("#voxel-size").textContent = `· voxel ${(side / Number(slider.value)).toPrecision(3)}`;
 }
 
 function updateLink() {
@@ -385,7 +396,7 @@ function wire() {
     if (file) openFile(file);
   });
 
-  slider.addEventListener("input", () => { $("#resolution-value").textContent = slider.value; });
+  slider.addEventListener("input", showResolution);
   slider.addEventListener("change", remesh);
   ensembleSelect.addEventListener("change", remesh);
 
@@ -418,7 +429,7 @@ function start() {
   if (params.has("resolution") && Number.isFinite(resolution)) {
     slider.value = String(Math.round(resolution));  // the range input clamps to 32..512
   }
-  $("#resolution-value").textContent = slider.value;
+  showResolution();
   if (["y", "z"].includes(params.get("up"))) upSelect.value = params.get("up");
   if ([...ensembleSelect.options].some((option) => option.value === params.get("ensemble"))) {
     ensembleSelect.value = params.get("ensemble");
