@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
@@ -70,6 +71,7 @@ class TrainConfig:
     distil_from: str = ""             # checkpoint whose answers object batches keep (training.distil)
     distil_weight: float = 1.0
     scene_validation: bool = True     # sign accuracy on scene crops (training.scene_validation)
+    freeze_norm: bool = False         # BatchNorm keeps the checkpoint's statistics (freeze_batch_norm)
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -168,6 +170,18 @@ def build_model(cfg: TrainConfig, ckpt_path: Path):
     return model, optimizer, state, checkpoint
 
 
+def freeze_batch_norm(model: nn.Module) -> None:
+    """Put every BatchNorm layer in eval mode: it normalises with the checkpoint's running
+    statistics and never updates them, while its scale and shift still train. A warm start on
+    a new mix of data (scene crops beside objects) would otherwise move the statistics the
+    served network uses towards the mix (the network is sensitive to them: the shipped weights
+    with a scene run's statistics lose 0.5 CD on famous), and the teacher of ``distil_from``
+    (eval mode) would be matched by a student normalised with batch statistics."""
+    for module in model.modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.eval()
+
+
 def train(cfg: TrainConfig) -> None:
     """Train in this process, or in ``cfg.processes`` data-parallel ones (``training.parallel``:
     each takes an equal share of every batch on ``threads // processes`` threads; rank 0
@@ -202,6 +216,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = out / "checkpoint.pt", out / "train_log.jsonl"
     model, optimizer, state, checkpoint = build_model(cfg, ckpt_path)
+    if cfg.freeze_norm:
+        freeze_batch_norm(model)
     ema = weight_average(model, cfg.ema_decay, checkpoint) if lead else None
     teacher = Teacher(Path(cfg.distil_from), cfg.distil_weight) if cfg.distil_from else None
     del checkpoint
@@ -328,15 +344,18 @@ def main(argv: list[str] | None = None) -> None:
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
     parser.add_argument("--no-scene-validation", action="store_true",
                         help="validate on the object shapes alone (no scene crops)")
+    parser.add_argument("--freeze-norm", action="store_true",
+                        help="BatchNorm keeps the checkpoint's statistics (warm starts on a "
+                             "new data mix; training.train.freeze_batch_norm)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss",
-             "unscanned_weight", "no_scene_validation")
+             "unscanned_weight", "no_scene_validation", "freeze_norm")
     options = {k: v for k, v in vars(args).items() if k not in flags}
     loss = LossWeights(expected=args.expected_loss, unscanned=args.unscanned_weight)
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
                       augment=not args.no_augment, loss=loss,
-                      scene_validation=not args.no_scene_validation,
+                      scene_validation=not args.no_scene_validation, freeze_norm=args.freeze_norm,
                       model=SurfRConfig(feature_transform=args.feature_transform))
     if cfg.bf16 and not native_bf16():
         log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "
