@@ -19,7 +19,7 @@ from rq import Queue, Worker
 from rq.timeouts import JobTimeoutException
 
 from surfr.api.errors import ApiError, engine_error_body
-from surfr.api.mesh_endpoints import cleanup_options, mesh_etag, parse_region
+from surfr.api.mesh_endpoints import asked_size, cleanup_options, mesh_etag, parse_region
 from surfr.api.schemas import ErrorBody, JobProgress
 from surfr.api.spool import Spool
 from surfr.api.tile_work import (TileBoard, TileExtractor, TileHelp, TileRefiner,
@@ -230,12 +230,12 @@ def run_job(spec: JobSpec, engine: Engine, cache: EncodingCache | None, spool: S
     seconds = {stage: round(value, 3) for stage, value in seconds.items()}
     seconds["wall"] = round(time.monotonic() - started, 3)
     log.info("job %s: %s", spec.job_id, seconds)
-    asked = spec.resolution if spec.voxel is None else f"voxel {spec.voxel!r}"  # as GET mesh
     return {"format": spec.fmt, "resolution": spec.resolution, "bytes": len(data),
             "vertices": len(mesh.vertices),
             "faces": len(mesh.faces), "decoder_queries": mesh.decoder_queries,
             "tiles": mesh.tiles, "pieces_by_worker": pieces_by, "seconds": seconds,
-            "etag": mesh_etag(engine, spec.cloud_id, asked, spec.fmt, region,
+            "etag": mesh_etag(engine, spec.cloud_id, asked_size(spec.resolution, spec.voxel),
+                              spec.fmt, region,
                               spec.ensemble, spec.meshing, cleanup)}
 
 

@@ -75,6 +75,12 @@ def cleanup_options(raw: bool) -> CleanupOptions:
     return CleanupOptions.none() if raw else DEFAULT_CLEANUP
 
 
+def asked_size(resolution: int, voxel: float | None) -> int | str:
+    """What a mesh's ETag names for its size: the resolution, or the voxel asked for (known
+    before the encoding that turns it into a resolution is read, as the 304 check needs)."""
+    return resolution if voxel is None else f"voxel {voxel!r}"
+
+
 def mesh_etag(engine: Engine, cloud_id: str, resolution: int | str, fmt: str,
               region: MeshRegion | None, ensemble: int, meshing: MeshOptions,
               cleanup: CleanupOptions) -> str:

@@ -71,9 +71,9 @@ def save_progress(job: Job, progress: JobProgress) -> None:
     """Write ``progress`` to the job's RQ meta: skipped while Redis does not answer (the work
     goes on through a short outage); JobLost once Redis answers without the job (a save would
     write a fragment of a job into it)."""
+    if not job_recorded(job):
+        raise JobLost(f"job {job.id} is no longer in Redis")
     try:
-        if not job.connection.exists(job.key):
-            raise JobLost(f"job {job.id} is no longer in Redis")
         job.meta["progress"] = progress.model_dump()
         job.save_meta()
     except RedisError as error:

@@ -15,7 +15,8 @@ from surfr.api.encodings import encoding_for
 from surfr.api.errors import PayloadTooLarge, UnknownCloud
 from surfr.api.jobs import RequestJobs
 from surfr.api.mesh_endpoints import (CLOUD_ID, MESH_RESPONSES, Ensemble, MeshFormat, Raw,
-                                        Region, Resolution, Surface, Voxel, cached_encoding,
+                                        Region, Resolution, Surface, Voxel, asked_size,
+                                        cached_encoding,
                                         cleanup_options, distance_box, encoding_bounds,
                                         encoding_tiles, mesh_etag, mesh_format, mesh_response,
                                         not_modified, parse_region)
@@ -149,7 +150,7 @@ async def mesh_cloud(request: Request, cloud_id: str, engine: EngineDep, cache: 
     box = parse_region(region)
     meshing = meshing.replace(surface=surface)
     await check_owner(ownership, owner, cloud_id)
-    asked = resolution if voxel is None else f"voxel {voxel!r}"  # a voxel names its resolution
+    asked = asked_size(resolution, voxel)
     unchanged = await not_modified(request, cache, cloud_id,
                                    mesh_etag(engine, cloud_id, asked, fmt, box, ensemble,
                                              meshing, cleanup_options(raw)))
