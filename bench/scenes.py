@@ -109,15 +109,18 @@ def run_poisson(points: np.ndarray, stations: np.ndarray, resolution: int | None
 
 
 def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int | None, voxel: float,
-              artifacts: Path | None = None, tile_above_points: int | None = None
-              ) -> tuple[np.ndarray, np.ndarray, dict]:
+              artifacts: Path | None = None, tile_above_points: int | None = None,
+              grid_shift: str | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """SurfR through its public Python API, from the points alone, at ``resolution`` or, when
     that is None, at the resolution whose voxel is ``voxel`` (``artifacts``: another exported
-    model; ``tile_above_points``: tile smaller clouds than the default)."""
+    model; ``tile_above_points``: tile smaller clouds than the default; ``grid_shift``: "x,y,z"
+    shares of a core the tile grid moves by, ``TileOptions.grid_shift``)."""
     import surfr
     tiles = surfr.TileOptions()
     if tile_above_points is not None:
         tiles = tiles.replace(tile_above_points=tile_above_points)
+    if grid_shift is not None:
+        tiles = tiles.replace(grid_shift=parse_shift(grid_shift))
     engine = surfr.Engine(artifacts=artifacts, tiles=tiles)
     encoding = engine.encode(points)
     if resolution is None:
@@ -126,6 +129,14 @@ def run_surfr(points: np.ndarray, stations: np.ndarray, resolution: int | None, 
     return (np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, np.int64),
             {"api": "surfr.Engine", "resolution": resolution,
              "voxel": mesh.tiles["voxel"] if mesh.tiles else None})
+
+
+def parse_shift(text: str) -> tuple[float, float, float]:
+    """``TileOptions.grid_shift`` from "x,y,z"."""
+    shares = tuple(float(part) for part in text.split(","))
+    if len(shares) != 3:
+        raise ValueError(f"--grid-shift takes three shares of a core, x,y,z; got {text!r}")
+    return shares
 
 
 RUNNERS = {"poisson": run_poisson, "surfr": run_surfr}
@@ -252,12 +263,16 @@ def main(argv: list[str] | None = None) -> int:
                         help="SurfR: another exported model's folder")
     parser.add_argument("--tile-above-points", type=int, default=None,
                         help="SurfR: tile clouds of more points than this (TileOptions)")
+    parser.add_argument("--grid-shift", default=None,
+                        help="SurfR: move the tile grid by x,y,z shares of a core "
+                             "(TileOptions.grid_shift), a placement the network never saw")
     parser.add_argument("--child", choices=METHODS, help=argparse.SUPPRESS)
     parser.add_argument("--cloud", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--mesh-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    surfr_options = {"artifacts": args.artifacts, "tile_above_points": args.tile_above_points}
+    surfr_options = {"artifacts": args.artifacts, "tile_above_points": args.tile_above_points,
+                     "grid_shift": args.grid_shift}
     extra_args = tuple(arg for name, value in surfr_options.items() if value is not None
                        for arg in (f"--{name.replace('_', '-')}", str(value)))
     if args.child:
@@ -317,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
                           "platform": platform.platform()},
               "settings": {"quick": args.quick, "target_points": points,
                            "surfr_resolution": args.resolution,
+                           "surfr_grid_shift": (parse_shift(args.grid_shift)
+                                                if args.grid_shift else [0.0, 0.0, 0.0]),
                            "surfr_voxel_cm": ({n: 100 * SCENES[n].voxel for n in names}
                                               if args.voxel_cm is None else args.voxel_cm),
                            "poisson": {"depth": POISSON_DEPTH,

@@ -2,6 +2,9 @@
 
     python -m export --checkpoint runs/shipped/checkpoint.pt --out model_artifacts
 
+A network with a tile context (``training.tile_context``) exports each context as its own
+graphs: the object graphs from the shared weights, the ``tile_`` graphs from the merged ones.
+
 Graph names and tensor names come from ``surfr.core.contract``; the card (``export.card``) records
 the architecture, whose scales and K the engine reads.
 """
@@ -20,9 +23,11 @@ from export.card import write_model_card
 from export.quantize import quantize_graphs
 from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
 from surfr.core import contract
+from surfr.model.artifacts import TILE_PREFIX, network_graph
 from surfr.core.features import cell_ids
 from surfr.core.features import InCellKNN
 from training.model import SurfR, load_checkpoint
+from training.tile_context import context_network, has_tile_context
 
 OPSET = 18
 GRAPH_FILES = {"encoder": "encoder.onnx", "cells": "cells.onnx", "decoder": "decoder.onnx"}
@@ -75,14 +80,16 @@ def decoder_feed(model: SurfR, folded: SurfR, points: np.ndarray, queries: np.nd
     return (q_t, p_t, *per_scale, *knn)
 
 
-def export_graphs(model: SurfR, out: Path) -> dict[str, Path]:
-    """Write the encoder, cells and decoder graphs of ``model`` to ``out``; their paths."""
+def export_graphs(model: SurfR, out: Path, network: str = "object") -> dict[str, Path]:
+    """Write the encoder, cells and decoder graphs of ``model`` (no tile context) to ``out`` as
+    ``network``'s; their paths by card name."""
     folded = fold_batchnorm(model)
     scales = model.cfg.scales
     points, queries, neighbours = example_inputs(model)
     feed = decoder_feed(model, folded, points, queries, neighbours)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {role: out / name for role, name in GRAPH_FILES.items()}
+    prefix = "" if network == "object" else TILE_PREFIX
+    paths = {role: out / (prefix + name) for role, name in GRAPH_FILES.items()}
     per_point = {name: {0: "P"} for name in contract.encoder_outputs(scales)}
     torch.onnx.export(EncoderGraph(folded), (torch.from_numpy(points),), paths["encoder"],
                       input_names=contract.encoder_inputs(scales),
@@ -108,7 +115,15 @@ def export_graphs(model: SurfR, out: Path) -> dict[str, Path]:
                       dynamic_axes=axes, dynamo=False)
     for path in paths.values():
         onnx.checker.check_model(onnx.load(path))
-    return paths
+    return {network_graph(role, network): path for role, path in paths.items()}
+
+
+def network_contexts(model: SurfR) -> dict[str, SurfR]:
+    """The plain networks to export: the object one, and the tile one where ``model`` has a
+    tile context."""
+    if not has_tile_context(model):
+        return {"object": model}
+    return {"object": context_network(model, tile=False), "tile": context_network(model, tile=True)}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -121,7 +136,9 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     model, ckpt = load_checkpoint(args.checkpoint)
     ckpt["log_path"] = args.checkpoint.parent / "train_log.jsonl"
-    paths = export_graphs(model, args.out)
+    paths = {}
+    for network, plain in network_contexts(model).items():
+        paths.update(export_graphs(plain, args.out, network))
     paths.update(quantize_graphs(args.out, paths))
     extra = json.loads(args.validation.read_text()) if args.validation else None
     card = write_model_card(args.out, model.cfg.to_dict(),

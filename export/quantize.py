@@ -26,7 +26,7 @@ from onnx import helper, numpy_helper
 from onnxruntime.quantization import QuantType, quantize_dynamic
 
 from export.card import record_graph
-from surfr.model.artifacts import CARD_FILE, PRECISION_GRAPHS
+from surfr.model.artifacts import CARD_FILE, NETWORKS, PRECISION_GRAPHS, network_graph
 
 log = logging.getLogger("surfr.export.quantize")
 
@@ -56,10 +56,14 @@ class Int8Graph:
 
 
 INT8_GRAPHS: dict[str, Int8Graph] = {
-    name: Int8Graph(f"{name}.int8.onnx", PRECISION_GRAPHS["int8"][name], keep_float)
+    network_graph(name, network): Int8Graph(f"{network_graph(name, network)}.int8.onnx",
+                                            network_graph(PRECISION_GRAPHS["int8"][name], network),
+                                            keep_float)
     for name, keep_float in (("encoder", ENCODER_FLOAT_LAYERS), ("decoder", DECODER_FLOAT_LAYERS))
+    for network in NETWORKS
 }
-"""The float32 graph's card name → its int8 copy (card names: ``PRECISION_GRAPHS``)."""
+"""The float32 graph's card name → its int8 copy (card names: ``PRECISION_GRAPHS``, with the
+tile network's prefix)."""
 
 
 def gemm_to_matmul_add(model: onnx.ModelProto) -> onnx.ModelProto:
@@ -130,7 +134,7 @@ def quantize_graphs(folder: Path, graphs: dict[str, Path]) -> dict[str, Path]:
     """The int8 copies (card name → path, written to ``folder``) of the float32 ``graphs``
     (card name → path) that ``INT8_GRAPHS`` names."""
     return {spec.card_name: quantize_graph(graphs[name], folder / spec.file, spec.keep_float)
-            for name, spec in INT8_GRAPHS.items()}
+            for name, spec in INT8_GRAPHS.items() if name in graphs}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -141,7 +145,8 @@ def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     card_path = args.artifacts / CARD_FILE
     card = json.loads(card_path.read_text())
-    sources = {name: args.artifacts / card["graphs"][name]["file"] for name in INT8_GRAPHS}
+    sources = {name: args.artifacts / card["graphs"][name]["file"] for name in INT8_GRAPHS
+               if name in card["graphs"]}
     for card_name, path in quantize_graphs(args.artifacts, sources).items():
         record_graph(card_path, card_name, path)
         log.info("wrote %s and its sha256 to %s", path, card_path)

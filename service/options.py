@@ -180,7 +180,10 @@ class TileOptions(_Identified):
     core of one of its faces, with a tile across that face whose core holds points deeper in,
     is not meshed (``TilePlan.slivers``): a sliver of a few noisy points past the edge of a
     wall's tile saw that wall from behind and its values took the wall away; its points stay
-    context for the tiles around it."""
+    context for the tiles around it. The tile grid starts at the scan's lowest corner, moved
+    back by ``grid_shift`` shares of a core along x, y and z (default none): where the grid
+    falls decides where surfaces lie in their tiles, which the network must not depend on
+    (``bench.scenes --grid-shift`` measures it)."""
 
     tile_above_points: int = 500_000
     min_model_spacing: float = 0.0075
@@ -195,11 +198,15 @@ class TileOptions(_Identified):
     max_tiles: int = 1024
     max_encoded_bytes: int = 128 * 2 ** 20
     sliver_share: float = 0.005
+    grid_shift: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         if not 0.0 < self.spacing_quantile < 1.0:
             raise ValueError(f"spacing_quantile must lie between 0 and 1, got "
                              f"{self.spacing_quantile}")
+        if len(self.grid_shift) != 3 or not all(0.0 <= s < 1.0 for s in self.grid_shift):
+            raise ValueError(f"grid_shift takes three shares of a core in [0, 1), got "
+                             f"{self.grid_shift}")
 
 
 @dataclass(frozen=True)

@@ -552,6 +552,6 @@ def test_warm_up_meshes_the_sphere_with_the_shipped_model():
 ])
 def test_warm_up_refuses_a_model_that_cannot_mesh_a_sphere(sdf, message):
     engine = Engine(threads=1)
-    engine._decoder = _ModelFrameDecoder(sdf)
+    engine.sessions("object").decoder = _ModelFrameDecoder(sdf)
     with pytest.raises(ModelIntegrityError, match=message):
         engine.warm_up()

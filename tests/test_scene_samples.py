@@ -275,6 +275,17 @@ def test_cli_shards_load_into_batches_and_are_deterministic(tmp_path):
     assert len(batch.knn_index) == len(SCALES)
     assert all(i.shape == (4, q, K) and w.shape == (4, q, K)
                for i, w in zip(batch.knn_index, batch.knn_weight))
+    # upright: every crop keeps its z (its up) under augmentation, while x and y still move
+    upright = ShardSet(out, upright_scenes=True)
+    stored = {tuple(np.round(z, 5)) for z in np.sort(
+        np.concatenate([g["points"][..., 2] for g in upright.groups.values()]), axis=1)}
+    moved_xy = False
+    for seed in range(6):
+        batch = upright.sample_batch(np.random.default_rng(seed), 4)
+        assert all(tuple(np.round(np.sort(z.numpy()), 5)) in stored for z in batch.points[..., 2])
+        moved_xy |= not ShardSet(out).sample_batch(np.random.default_rng(seed), 4,
+                                                   augment=False).points.equal(batch.points)
+    assert moved_xy
     with np.load(out / "train-00000.npz") as shard:
         assert (shard["scene_seed"] < scenes.BENCHMARK_SEED_START).all()
         again = scene_samples.write_shard(tmp_path, "train", 5, 0, 3, CHEAP)

@@ -66,6 +66,24 @@ def test_the_plan_follows_the_point_spacing():
     assert {tuple(c) for c in np.unique(cores, axis=0)} == set(plan.tiles)
 
 
+def test_the_grid_shift_moves_the_tile_grid_and_keeps_every_point_in_a_core():
+    """``grid_shift`` moves the origin back by its shares of a core (the benchmark's way to put
+    surfaces elsewhere in their tiles); the ground then lies half a core up in its tiles."""
+    rng = np.random.default_rng(1)
+    ground = np.column_stack([rng.uniform(0, 20, (100_000, 2)), rng.normal(0, 0.003, 100_000)])
+    plan = plan_tiles(ground, DEFAULT_TILES)
+    shifted = plan_tiles(ground, DEFAULT_TILES.replace(grid_shift=(0.25, 0.0, 0.5)))
+    assert shifted.core_side == plan.core_side
+    assert shifted.origin == pytest.approx(plan.origin - [0.25 * plan.core_side, 0.0,
+                                                          0.5 * plan.core_side])
+    cores = np.floor((ground - shifted.origin) / shifted.core_side).astype(int)
+    assert {tuple(c) for c in np.unique(cores, axis=0)} == set(shifted.tiles)
+    height = (ground[:, 2] - shifted.origin[2]) / shifted.core_side
+    assert np.median(height) == pytest.approx(0.5, abs=0.01)  # half a core up in its tiles
+    with pytest.raises(ValueError, match="grid_shift"):
+        DEFAULT_TILES.replace(grid_shift=(0.0, 0.0, 1.5))
+
+
 def test_tiles_are_sized_for_the_sparser_part_of_a_scan():
     """A ground scanned from one station, its density falling with range: the tiles are sized
     for the spacing at ``spacing_quantile`` (bigger tiles for a higher quantile, in proportion
@@ -206,6 +224,7 @@ def test_a_torus_three_tiles_wide_comes_back_closed_with_genus_one(exact_torus):
     assert np.abs(torus_sdf(mesh.vertices)).max() < 0.5 * encoding.plan.voxel(64)
     assert chamfer_distance(result, torus_mesh()) < 0.012
     assert mesh.tiles["tiles"] == len(encoding.plan.tiles)
+    assert mesh.tiles["network"] == engine.tile_network
 
 
 def test_no_faces_doubled_at_the_seams(exact_torus):
@@ -423,4 +442,5 @@ def test_the_command_reports_the_tiles(tmp_path, caplog):
                      "--threads", "2", "--verbose"]) == 0
     reported = [r.getMessage() for r in caplog.records if r.getMessage().startswith("tiles: ")]
     assert reported and '"tiles":' in reported[0] and '"voxel":' in reported[0]
+    assert '"network":' in reported[0]  # which of the model's networks ran the tiles
     assert len(trimesh.load(target, process=False).faces) > 1000

@@ -25,6 +25,8 @@ CUBE_SYMMETRIES = np.array([np.eye(3)[list(perm)] * np.array(signs)[:, None]
                             for signs in itertools.product((1.0, -1.0), repeat=3)],
                            dtype=np.float32)
 """The 48 signed permutation matrices [48, 3, 3]; a row vector x maps to x @ M."""
+UPRIGHT_SYMMETRIES = CUBE_SYMMETRIES[(CUBE_SYMMETRIES[:, 2] == [0, 0, 1]).all(axis=1)]
+"""The 8 that keep +z up (x and y swapped and flipped): a scene's up stays up."""
 
 
 @dataclass
@@ -51,13 +53,13 @@ class ShardSet:
     can be mixed in a chosen share whatever their sample counts."""
 
     def __init__(self, folders: list[Path] | Path, split: str = "train",
-                 weights: list[float] | None = None):
+                 weights: list[float] | None = None, upright_scenes: bool = False):
         self.folders = [Path(f) for f in (folders if isinstance(folders, list) else [folders])]
         self.weights = [1.0] * len(self.folders) if weights is None else [float(w) for w in weights]
         if len(self.weights) != len(self.folders) or min(self.weights) <= 0:
             raise ValueError(f"one positive weight per data folder: {len(self.folders)} folders, "
                              f"weights {self.weights}")
-        self.split = split
+        self.split, self.upright_scenes = split, upright_scenes
         self.paths: list[Path] = []
         self.scene_folders: set[int] = set()  # folders whose shards are scene crops
         self.groups: dict[tuple[int, int], dict[str, np.ndarray]] = {}
@@ -106,7 +108,9 @@ class ShardSet:
                                    replace=len(group["points"]) < batch_size))
         arrays = {key: group[key][index] for key in ARRAYS}
         if augment:
-            symmetry = CUBE_SYMMETRIES[rng.integers(0, len(CUBE_SYMMETRIES), batch_size)]
+            upright = self.upright_scenes and folder in self.scene_folders
+            symmetries = UPRIGHT_SYMMETRIES if upright else CUBE_SYMMETRIES
+            symmetry = symmetries[rng.integers(0, len(symmetries), batch_size)]
             arrays["points"] = symmetry_transform(arrays["points"], symmetry)
             arrays["queries"] = symmetry_transform(arrays["queries"], symmetry)
         batch = to_batch(arrays)

@@ -31,6 +31,7 @@ class SurfRConfig:
     feature_transform: bool = False # per-cell PointNet feature T-Net after the local encoder
     ffn_dim: int = 512             # cross-scale attention feed-forward width
     head_dims: tuple[int, ...] = (512, 256, 128, 64)  # 4 hidden layers + output = 5 layers
+    tile_rank: int = 0             # rank of the tile context's deltas (training.tile_context; 0: none)
 
     @property
     def query_dim(self) -> int:
@@ -224,6 +225,9 @@ class SurfR(nn.Module):
         self.attention = CrossScaleAttention(self.cfg.query_dim, self.cfg.ffn_dim)
         dims = [len(self.cfg.scales) * self.cfg.query_dim, *self.cfg.head_dims, 2]
         self.head = mlp(dims, final_activation=False)
+        if self.cfg.tile_rank:
+            from training.tile_context import add_tile_context
+            add_tile_context(self, self.cfg.tile_rank)
 
     def encode(self, points: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """points [B, P, 3] → per scale (point features [B, P, F1], cell features [B, s³, F2])."""

@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from training.model import SurfR, load_checkpoint
+from training.tile_context import has_tile_context, tile_context
 from training.scene_samples import SceneSampleConfig, scan_samples, scan_scene
 from training.scenes import BENCHMARK, benchmark_seed, build_scene
 from training.validation import TorchSDF
@@ -68,7 +69,8 @@ def validate_scenes(model: SurfR, crops: list[SceneCrop]) -> dict[str, float]:
     model.eval()
     hits: dict[str, list[np.ndarray]] = {}
     for crop in crops:
-        predicted = TorchSDF(model, crop.points)(crop.queries)
+        with tile_context(model, has_tile_context(model)):
+            predicted = TorchSDF(model, crop.points)(crop.queries)
         judged = np.abs(crop.sdf) >= MIN_DISTANCE
         correct = ((predicted > 0) == (crop.sdf > 0))[judged]
         hits.setdefault(f"val_scene_sign_{crop.kind}", []).append(correct)

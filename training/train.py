@@ -42,6 +42,8 @@ from training.distil import Teacher
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss, unscanned_query_weight
 from training.samples import DEFAULT_VAL_MESHES
 from training.scene_validation import build_scene_validation, validate_scenes
+from training.tile_context import (freeze_shared, has_tile_context, keep_shared_norms_frozen,
+                                   set_tile_context)
 from training.validation import build_validation, validate
 
 log = logging.getLogger("surfr.train")
@@ -72,6 +74,8 @@ class TrainConfig:
     distil_weight: float = 1.0
     scene_validation: bool = True     # sign accuracy on scene crops (training.scene_validation)
     freeze_norm: bool = False         # BatchNorm keeps the checkpoint's statistics (freeze_batch_norm)
+    tile_only: bool = False           # train the tile context alone on scene crops (training.tile_context)
+    upright_scenes: bool = False      # scene crops keep +z up: 8 of the 48 symmetries (training.dataset)
     model: SurfRConfig = field(default_factory=SurfRConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
@@ -137,9 +141,11 @@ class Prefetcher:
             return self.data.refresh()
 
 
-def is_better(figures: dict, best: dict | None) -> bool:
+def is_better(figures: dict, best: dict | None, tile_only: bool = False) -> bool:
     if best is None:
         return True
+    if tile_only:  # the objects' figures cannot move: the scene crops' sign decides
+        return figures["val_scene_sign"] > best["val_scene_sign"]
     return (figures["val_mesh_failures"], figures["val_mesh_cd"]) < (
         best["val_mesh_failures"], best["val_mesh_cd"])
 
@@ -218,13 +224,22 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     model, optimizer, state, checkpoint = build_model(cfg, ckpt_path)
     if cfg.freeze_norm:
         freeze_batch_norm(model)
+    if cfg.tile_only:
+        if not has_tile_context(model):
+            raise ValueError("--tile-only trains a tile context: start from a checkpoint with "
+                             "one (python -m training.tile_context)")
+        log.info("training the tile context alone: %d parameters", freeze_shared(model))
     ema = weight_average(model, cfg.ema_decay, checkpoint) if lead else None
     teacher = Teacher(Path(cfg.distil_from), cfg.distil_weight) if cfg.distil_from else None
     del checkpoint
     if parallel_run:
         parallel.broadcast_parameters(model)
     data = ShardSet([Path(p) for p in cfg.data.split(",")],
-                    weights=[float(w) for w in cfg.data_weights.split(",")] if cfg.data_weights else None)
+                    weights=[float(w) for w in cfg.data_weights.split(",")] if cfg.data_weights else None,
+                    upright_scenes=cfg.upright_scenes)
+    if cfg.tile_only and len(data.scene_folders) != len(data.folders):
+        raise ValueError("--tile-only trains on scene crops alone: every data folder must hold "
+                         "scene shards (training.scene_samples)")
     if lead:
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
         val = build_validation(Path(cfg.val_meshes))
@@ -253,6 +268,8 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
             lr = learning_rate(cfg, state["elapsed_s"], state["steps"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
+            if has_tile_context(model):
+                set_tile_context(model, b.scene)
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 _, sign_logit, magnitude = forward(b.points, b.queries, b.knn_index, b.knn_weight)
             query_weight = (unscanned_query_weight(b.points, b.queries,
@@ -302,6 +319,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                     log.info("now %d training samples", len(data))
             if validate_now and lead:
                 validated = ema.module if ema is not None else model
+                set_tile_context(validated, False)  # the objects' figures: the shared context
                 figures = validate(validated, val)
                 if scene_val:
                     figures.update(validate_scenes(validated, scene_val))
@@ -312,7 +330,11 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                 log.info("samples %d: sign clean ±0.02 %.3f, mesh CD %.3f (%d failed)",
                          state["samples_seen"], figures["val_sign_clean_0.02"],
                          figures["val_mesh_cd"], figures["val_mesh_failures"])
-                if is_better(figures, state["best"]):
+                if cfg.freeze_norm:  # validation put the model back in training mode
+                    freeze_batch_norm(model)
+                if cfg.tile_only:
+                    keep_shared_norms_frozen(model)
+                if is_better(figures, state["best"], cfg.tile_only):
                     state["best"] = {"samples_seen": state["samples_seen"], **figures}
                     save_checkpoint(out / "best.pt", model, optimizer, state, cfg, ema)
                 save_checkpoint(ckpt_path, model, optimizer, state, cfg, ema)
@@ -344,18 +366,25 @@ def main(argv: list[str] | None = None) -> None:
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
     parser.add_argument("--no-scene-validation", action="store_true",
                         help="validate on the object shapes alone (no scene crops)")
+    parser.add_argument("--tile-only", action="store_true",
+                        help="train the tile context alone, the shared (object) weights frozen; "
+                             "scene data only (training.tile_context)")
+    parser.add_argument("--upright-scenes", action="store_true",
+                        help="scene crops keep +z up under augmentation (8 symmetries, not 48)")
     parser.add_argument("--freeze-norm", action="store_true",
                         help="BatchNorm keeps the checkpoint's statistics (warm starts on a "
                              "new data mix; training.train.freeze_batch_norm)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     flags = ("no_bf16", "compile", "no_augment", "feature_transform", "expected_loss",
-             "unscanned_weight", "no_scene_validation", "freeze_norm")
+             "unscanned_weight", "no_scene_validation", "freeze_norm", "tile_only",
+             "upright_scenes")
     options = {k: v for k, v in vars(args).items() if k not in flags}
     loss = LossWeights(expected=args.expected_loss, unscanned=args.unscanned_weight)
     cfg = TrainConfig(**options, bf16=not args.no_bf16, compile=args.compile,
                       augment=not args.no_augment, loss=loss,
                       scene_validation=not args.no_scene_validation, freeze_norm=args.freeze_norm,
+                      tile_only=args.tile_only, upright_scenes=args.upright_scenes,
                       model=SurfRConfig(feature_transform=args.feature_transform))
     if cfg.bf16 and not native_bf16():
         log.warning("this CPU has no AMX or AVX-512 BF16: bf16 autocast is emulated and several "

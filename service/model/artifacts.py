@@ -16,6 +16,21 @@ CARD_FILE = "model.json"
 EXPORT_HINT = ("python -m export --checkpoint model_artifacts/training/checkpoint.pt "
                "--out model_artifacts")
 
+NETWORKS = ("object", "tile")
+"""The network's two contexts: a whole object in one cube, and a tile of a scene (a low-rank
+tile context on the shared weights, ``training.tile_context``). A card whose model has no tile
+context lists no tile graphs, and its tiles run the object graphs."""
+TILE_PREFIX = "tile_"
+"""Card names and files of the tile context's graphs: the object graph's with this prefix."""
+
+
+def network_graph(name: str, network: str) -> str:
+    """The card name of graph ``name`` (an object graph's card name) in ``network``."""
+    if network not in NETWORKS:
+        raise ValueError(f"network must be one of {NETWORKS}, got {network!r}")
+    return name if network == "object" else TILE_PREFIX + name
+
+
 PRECISION_GRAPHS = {"fp32": {"encoder": "encoder", "decoder": "decoder"},
                     "int8": {"encoder": "encoder_int8", "decoder": "decoder_int8"}}
 """The model card's encoder and decoder graphs for each precision (int8: ``python -m
@@ -72,10 +87,10 @@ def check_graph_interface(role: str, inputs: list[str], outputs: list[str],
 
 
 def load_artifacts(artifacts: str | os.PathLike | Traversable | None = None,
-                   names: tuple[str, ...] = ("encoder", "cells", "decoder")
-                   ) -> tuple[dict, dict[str, bytes]]:
-    """The model card and the bytes of the graphs it names ``names``, after checking each sha256
-    against the card.
+                   names: tuple[str, ...] = ("encoder", "cells", "decoder"),
+                   optional: tuple[str, ...] = ()) -> tuple[dict, dict[str, bytes]]:
+    """The model card and the bytes of the graphs it names ``names`` (and those of ``optional``
+    it lists), after checking each sha256 against the card.
 
     Raises ModelIntegrityError when the card lacks a graph, a file is missing or a hash differs.
     """
@@ -93,7 +108,7 @@ def load_artifacts(artifacts: str | os.PathLike | Traversable | None = None,
         card = json.loads(card_file.read_text())
         listed = card["graphs"]
         missing = [name for name in names if name not in listed]
-        graphs_on_card = {name: listed[name] for name in names if name in listed}
+        graphs_on_card = {name: listed[name] for name in (*names, *optional) if name in listed}
     except (ValueError, KeyError, TypeError) as error:
         raise ModelIntegrityError(f"unreadable model card {card_file}: {error}") from error
     if missing:

@@ -105,6 +105,7 @@ class Encoding:
     cell_projections: list[np.ndarray]
     model_version: str
     outliers: int = 0
+    network: str = "object"  # the graphs it was encoded with (surfr.model.artifacts.NETWORKS)
     values: ValueLattice = field(default_factory=ValueLattice, compare=False)
     timings: dict[str, float] = field(default_factory=dict, compare=False)
 
@@ -128,6 +129,8 @@ class Encoding:
         header = {"format": ENCODING_FORMAT, "model_version": self.model_version,
                   "outliers": int(self.outliers),
                   "scale": self.normalisation.scale, "scales": len(self.point_features)}
+        if self.network != "object":  # an object's bytes stay as they were
+            header["network"] = self.network
         arrays = {"header": np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
                   "centre": np.asarray(self.normalisation.centre, dtype=np.float64),
                   "points": self.points}
@@ -159,7 +162,8 @@ class Encoding:
                     cell_features=[archive[f"cell_features_{i}"] for i in scales],
                     cell_projections=[archive[f"cell_projections_{i}"] for i in scales],
                     model_version=str(header["model_version"]),
-                    outliers=int(header["outliers"]))
+                    outliers=int(header["outliers"]),
+                    network=str(header.get("network", "object")))
         except InputError:
             raise
         except Exception as error:  # zip, npy, JSON and key errors all mean the same to a caller

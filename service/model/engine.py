@@ -16,7 +16,6 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-import onnxruntime as ort
 
 from surfr import cancellation, pipeline
 from surfr.core import contract
@@ -25,12 +24,13 @@ from surfr.errors import InputError, NoSurfaceError
 from surfr.mesh.region import Region
 from surfr.mesh.surface_level import surface_level_of
 from surfr.model.artifacts import (DEFAULT_PRECISION, PRECISION_GRAPHS, ModelIntegrityError,
-                                   check_graph_interface, load_artifacts, model_contract)
+                                   load_artifacts, model_contract)
 from surfr.model.encoding import CellMaxima, Encoding, cell_order
 from surfr.model.ensemble import check_ensemble, ensemble_field
 from surfr.model.far_field import box_distance, in_model_cube
 from surfr.model.lattice import CachedEvaluator, MeanEvaluator, ValueLattice
-from surfr.model.sessions import cloud_feed, session_options
+from surfr.model.sessions import (NetworkSessions, cloud_feed, load_networks,
+                                  network_graph_names)
 from surfr.options import (DEFAULT_CLEANUP, DEFAULT_MESH, DEFAULT_PREPARE, DEFAULT_TILES,
                            CleanupOptions, MeshOptions, PrepareOptions, TileOptions)
 from surfr.prepare.checks import check_queries
@@ -107,10 +107,10 @@ class Engine:
                              f"got {precision!r}")
         self.precision = precision
         self.prepare, self.tiles = prepare, tiles
-        encoder_graph, decoder_graph = (PRECISION_GRAPHS[precision][role]
-                                        for role in ("encoder", "decoder"))
-        self.model_card, graphs = load_artifacts(artifacts,
-                                                 (encoder_graph, "cells", decoder_graph))
+        names = network_graph_names(*(PRECISION_GRAPHS[precision][role]
+                                      for role in ("encoder", "decoder")))
+        self.model_card, graphs = load_artifacts(artifacts, names["object"],
+                                                 optional=names["tile"])
         self.model_version: str = str(self.model_card.get("version", "unknown"))
         model = model_contract(self.model_card)
         self.scales: tuple[int, ...] = model.scales
@@ -119,22 +119,9 @@ class Engine:
         self.workers = threads or len(os.sched_getaffinity(0))
         self._pool = (ThreadPoolExecutor(self.workers, "surfr-engine")
                       if self.workers > 1 else None)
-        per_worker = session_options(1)  # the encoder and decoder: parallel across chunks
-        options = session_options(threads or 0)
-        sessions = {}
-        try:
-            for role, graph, role_options in (("encoder", encoder_graph, per_worker),
-                                              ("cells", "cells", options),
-                                              ("decoder", decoder_graph, per_worker)):
-                sessions[role] = ort.InferenceSession(graphs[graph], role_options,
-                                                      providers=["CPUExecutionProvider"])
-        except Exception as error:  # onnxruntime raises its own untyped failures
-            raise ModelIntegrityError(f"onnxruntime cannot load the graphs: {error}") from error
-        for role, session in sessions.items():
-            check_graph_interface(role, [i.name for i in session.get_inputs()],
-                                  [o.name for o in session.get_outputs()], self.scales)
-        self._encoder, self._cells, self._decoder = (sessions["encoder"], sessions["cells"],
-                                                     sessions["decoder"])
+        self._networks = load_networks(graphs, names, threads, self.scales)
+        self.tile_network = "tile" if "tile" in self._networks else "object"
+        """The network tiles run: the tile context's graphs where the model has them."""
         self._encoder_outputs = contract.encoder_outputs(self.scales)
 
     @property
@@ -163,8 +150,9 @@ class Engine:
         return encoding
 
     def encode_model_points(self, model_points: np.ndarray, normalisation: Normalisation,
-                            left_out: int = 0) -> Encoding:
-        """Encode model-frame float32 points [P, 3] fitted by ``normalisation``.
+                            left_out: int = 0, network: str = "object") -> Encoding:
+        """Encode model-frame float32 points [P, 3] fitted by ``normalisation`` with the graphs
+        of ``network`` (``surfr.model.artifacts.NETWORKS``; the encoding decodes with them).
 
         The encoder graph runs on ``ENCODE_CHUNK`` points at a time; each chunk's per-point cell
         features are folded into the per-cell maxima (``CellMaxima``), and the cells graph then
@@ -173,10 +161,11 @@ class Engine:
         neighbours lie close together in memory.
         """
         timer = StageTimer()
+        sessions = self.sessions(network)
         with timer.stage("encode"):
             finest = max(self.scales)
             model_points = model_points[cell_order(cell_ids(model_points, finest), finest)]
-            widths = {o.name: o.shape[1] for o in self._encoder.get_outputs()}
+            widths = {o.name: o.shape[1] for o in sessions.encoder.get_outputs()}
             point_features = [np.empty((len(model_points), widths[contract.point_features(s)]),
                                        dtype=np.float32) for s in self.scales]
             maxima = [CellMaxima(s, widths[contract.cell_point_features(s)])
@@ -185,14 +174,14 @@ class Engine:
             def encode_chunk(begin: int) -> list[tuple[np.ndarray, np.ndarray]]:
                 chunk = np.ascontiguousarray(model_points[begin:begin + ENCODE_CHUNK])
                 # The graph writes the point features straight into the encoding's arrays.
-                binding = self._encoder.io_binding()
+                binding = sessions.encoder.io_binding()
                 binding.bind_cpu_input(contract.POINTS, chunk)
                 for i, s in enumerate(self.scales):
                     rows = point_features[i][begin:begin + len(chunk)]
                     binding.bind_output(contract.point_features(s), "cpu", 0, np.float32,
                                         list(rows.shape), rows.ctypes.data)
                     binding.bind_output(contract.cell_point_features(s), "cpu")
-                self._encoder.run_with_iobinding(binding)
+                sessions.encoder.run_with_iobinding(binding)
                 outputs = dict(zip(self._encoder_outputs, binding.get_outputs()))
                 return [CellMaxima.chunk_maxima(
                     cell_ids(chunk, s), outputs[contract.cell_point_features(s)].numpy(), s)
@@ -203,7 +192,7 @@ class Engine:
                 for scale_maxima, (cells, chunk_max) in zip(maxima, chunk_maxima):
                     scale_maxima.fold(cells, chunk_max)
             compact = [m.compact() for m in maxima]
-            projections = self._cells.run(
+            projections = sessions.cells.run(
                 contract.cells_outputs(self.scales),
                 {contract.cell_features(s): cells[1:] for s, (_, cells) in zip(self.scales,
                                                                                compact)})
@@ -213,7 +202,7 @@ class Engine:
                 cell_features=[cells for _, cells in compact],
                 cell_projections=[np.concatenate([np.zeros((1, p.shape[1]), np.float32), p])
                                   for p in projections],
-                model_version=self.model_version, outliers=left_out)
+                model_version=self.model_version, outliers=left_out, network=network)
         encoding.timings.update(timer.as_dict())
         log.debug("encoded %d points in %.3f s", len(model_points), encoding.timings["encode"])
         return encoding
@@ -336,6 +325,7 @@ class Engine:
         the wall seconds of kNN and decoding to ``timer``, split between the two stages in
         proportion to the time the workers spent on each."""
         feed = cloud_feed(encoding, self.scales)
+        decoder = self.sessions(encoding.network).decoder
         index = knn.get()
         sdf = np.empty(len(queries), dtype=np.float32)
         check = cancellation.current_check()  # raises between batches to stop the work
@@ -350,8 +340,7 @@ class Engine:
                 batch_feed[contract.knn_index(s)] = neighbours.index
                 batch_feed[contract.knn_weight(s)] = neighbours.weight
             searched = time.perf_counter()
-            sdf_output, sign_logit = self._decoder.run([contract.SDF, contract.SIGN_LOGIT],
-                                                       batch_feed)
+            sdf_output, sign_logit = decoder.run([contract.SDF, contract.SIGN_LOGIT], batch_feed)
             sdf[begin:begin + len(batch)] = contract.served_sdf(sdf_output, sign_logit)
             return searched - start, time.perf_counter() - searched
 
@@ -363,6 +352,12 @@ class Engine:
         timer.add("knn", wall * knn_share)
         timer.add("decode", wall * (1.0 - knn_share))
         return sdf
+
+    def sessions(self, network: str) -> NetworkSessions:
+        """The sessions of ``network``; the object network's for tiles of a model without a
+        tile context."""
+        return self._networks["object" if network == "tile" and network not in self._networks
+                              else network]
 
     def _map(self, work, items: range):
         """``work`` over ``items`` in order, side by side on the worker threads when there are

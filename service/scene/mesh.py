@@ -109,7 +109,9 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
     log.info("meshed %d tiles at %d (voxel %.4g): %d faces", refined, resolution,
              plan.voxel(resolution), len(faces))
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=fields.voxels,
-                decoder_queries=fields.decoded, tiles=plan.describe(resolution), colors=colours)
+                decoder_queries=fields.decoded,
+                tiles={**plan.describe(resolution), "network": engine.tile_network},
+                colors=colours)
 
 
 def tiles_meeting(plan: TilePlan, tiles, region: Region | None) -> list[TileIndex]:

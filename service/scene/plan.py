@@ -153,10 +153,11 @@ def plan_tiles(points: np.ndarray, options: TileOptions, workers: int = 1) -> Ti
     if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
             and not is_flat_and_dense(points, options)):
         return None
-    origin, tile_spacing = np.asarray(lo, np.float64), spacing
+    tile_spacing = spacing
     while True:
         core = tile_spacing * MODEL_EXTENT / options.target_model_spacing * (
             1.0 - 2.0 * options.margin_share)
+        origin = np.asarray(lo, np.float64) - np.asarray(options.grid_shift, np.float64) * core
         tiles = occupied_cells(points, origin, float(core))
         if len(tiles) <= options.max_tiles:
             break

@@ -145,7 +145,8 @@ class TiledEncoding:
             return held
         with timer.stage("encode"):
             encoding = engine.encode_model_points(self.tile_cloud(tile),
-                                                  self.plan.normalisation(tile))
+                                                  self.plan.normalisation(tile),
+                                                  network=engine.tile_network)
         held = (encoding, engine.lazy_knn(encoding, timer))
         self._encoded[tile] = held
         while (len(self._encoded) > 1 and sum(e.nbytes for e, _ in self._encoded.values())
