@@ -7,7 +7,8 @@ export.quantize`` records the int8 graphs on it (``record_graph``), and
 
 puts benchmark figures (the rows of every run given) on it without touching the graphs (their hashes stay valid);
 ``--fit-gap model_artifacts/training/fit_gap.json`` puts ``training.fit_gap``'s table there too:
-where training flattens and why, checkpoint by checkpoint.
+where training flattens and why, checkpoint by checkpoint; ``--scenes`` the rows of
+``bench.scenes`` runs (each with its tile grid's shift).
 """
 from __future__ import annotations
 
@@ -113,19 +114,41 @@ def benchmark_summary(*runs: dict) -> dict:
             "means": rows}
 
 
+SCENE_FIGURES = ("accuracy_cm", "completeness_cm", "f_score@2cm", "f_score@5cm", "seconds",
+                 "peak_mb")
+
+
+def scene_summary(*runs: dict) -> dict:
+    """The rows of one or more ``bench.scenes`` JSONs, each with its run's tile grid shift,
+    dated by the latest run."""
+    rows = [{"scene": row["scene"], "method": row["method"], "points": row["points"],
+             "voxel_cm": row.get("voxel_cm"),
+             "grid_shift": run["settings"].get("surfr_grid_shift", [0.0, 0.0, 0.0])}
+            | {key: round(row[key], 4) for key in SCENE_FIGURES if row.get(key) is not None}
+            for run in runs for row in run["rows"]]
+    latest = max(runs, key=lambda run: run["date"])
+    return {"date": latest["date"], "machine": latest["machine"],
+            "metrics": "accuracy and completeness in cm, F-scores at 2 and 5 cm against the "
+                       "true surfaces (training.scene_metrics)", "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--benchmark", type=Path, nargs="+",
                         help="bench.quality JSONs (their rows are kept side by side)")
     parser.add_argument("--fit-gap", type=Path, help="training.fit_gap's JSON")
+    parser.add_argument("--scenes", type=Path, nargs="+", help="bench.scenes JSONs")
     parser.add_argument("--card", type=Path, default=CARD)
     args = parser.parse_args(argv)
-    if not args.benchmark and not args.fit_gap:
-        parser.error("give --benchmark, --fit-gap or both")
+    if not (args.benchmark or args.fit_gap or args.scenes):
+        parser.error("give --benchmark, --fit-gap, --scenes or several")
     card = json.loads(args.card.read_text())
     if args.benchmark:
         card["benchmark"] = benchmark_summary(*(json.loads(path.read_text())
                                                 for path in args.benchmark))
+    if args.scenes:
+        card["scene_benchmark"] = scene_summary(*(json.loads(path.read_text())
+                                                  for path in args.scenes))
     if args.fit_gap:
         from training.fit_gap import card_summary  # torch: only where the card gets one
         card["fit_gap"] = card_summary(json.loads(args.fit_gap.read_text()))

@@ -24,8 +24,9 @@ from surfr.errors import InputError
 from surfr.model.lattice import ValueLattice
 from surfr.mesh.region import Region
 
-GRAPH_FILES = ("encoder.onnx", "cells.onnx", "decoder.onnx", "encoder.int8.onnx",
-               "decoder.int8.onnx")
+GRAPH_FILES = tuple(entry["file"] for entry in json.loads(
+    (REPO / "model_artifacts" / "model.json").read_text())["graphs"].values())
+"""Every graph on the shipped card (the tile context's too, where the model has one)."""
 
 QUALITY_RESOLUTION = 64
 
@@ -290,10 +291,10 @@ def test_tampered_graph_is_refused(artifacts_copy, graph):
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
-    precision = {"encoder.onnx": "fp32", "decoder.onnx": "fp32", "encoder.int8.onnx": "int8",
-                 "decoder.int8.onnx": "int8"}.get(graph)
+    precision = ("int8" if ".int8." in graph else DEFAULT_PRECISION if graph.endswith("cells.onnx")
+                 else "fp32")
     with pytest.raises(ModelIntegrityError, match="sha256"):   # the graphs the engine runs
-        Engine(artifacts=artifacts_copy, precision=precision or DEFAULT_PRECISION)
+        Engine(artifacts=artifacts_copy, precision=precision)
 
 
 def test_missing_graph_is_refused(artifacts_copy):

@@ -12,13 +12,14 @@ import onnxruntime as ort  # noqa: E402
 import trimesh  # noqa: E402
 
 from export.__main__ import (GRAPH_FILES, OPSET, decoder_feed, example_inputs,  # noqa: E402
-                             export_graphs, load_checkpoint)
+                             export_graphs, load_checkpoint, network_contexts)
 from export.card import sha256  # noqa: E402
 from export.wrappers import DecoderGraph, fold_batchnorm  # noqa: E402
 from surfr.core import contract  # noqa: E402
 from surfr.options import DEFAULT_MESH  # noqa: E402
 from surfr.model.encoding import CellMaxima  # noqa: E402
-from surfr.core.features import cell_ids  # noqa: E402
+from surfr.core.features import Normalisation, cell_ids  # noqa: E402
+from surfr.timing import StageTimer  # noqa: E402
 from surfr.model.engine import Engine  # noqa: E402
 from surfr.core.features import InCellKNN  # noqa: E402
 from training.model import cell_max  # noqa: E402
@@ -30,7 +31,8 @@ CHECKPOINT = ARTIFACTS / "training" / "checkpoint.pt"
 
 @pytest.fixture(scope="module")
 def model():
-    return load_checkpoint(CHECKPOINT)[0]
+    """The shipped checkpoint's object network (the object graphs are exported from it)."""
+    return network_contexts(load_checkpoint(CHECKPOINT)[0])["object"]
 
 
 def scanned_torus(num_points=5000, seed=0) -> tuple[np.ndarray, np.ndarray]:
@@ -75,6 +77,28 @@ def test_shipped_graphs_match_the_checkpoint(model, cloud, monkeypatch):
     ref_sdf = contract.served_sdf(ref_sdf, ref_logit)  # the field Engine.sdf answers
     assert np.abs(sdf - ref_sdf).max() <= 1e-4
     assert np.array_equal(sdf > 0, ref_sdf > 0)
+
+
+def test_shipped_tile_graphs_match_the_checkpoints_tile_context():
+    """The shipped tile graphs are the checkpoint's tile context (shared weights plus its
+    deltas, its norms), through the engine: max |Δsdf| ≤ 1e-4, no sign flips; and they are not
+    the object graphs."""
+    tile = network_contexts(load_checkpoint(CHECKPOINT)[0])["tile"]
+    engine = Engine(threads=2, precision="fp32")
+    assert engine.tile_network == "tile"
+    points, queries, _ = example_inputs(tile, 4000, 3000, seed=7)
+    frame = Normalisation(centre=np.zeros(3), scale=1.0)
+    answers = {}
+    for network in ("tile", "object"):
+        encoding = engine.encode_model_points(points, frame, network=network)
+        timer = StageTimer()
+        answers[network] = engine.model_sdf(encoding, queries, timer,
+                                            engine.lazy_knn(encoding, timer))
+        if network == "tile":  # the engine keeps the points in its own order
+            reference = contract.served_sdf(*torch_sdf(tile, encoding.points, queries))
+    assert np.abs(answers["tile"] - reference).max() <= 1e-4
+    assert np.array_equal(answers["tile"] > 0, reference > 0)
+    assert np.abs(answers["tile"] - answers["object"]).max() > 1e-2
 
 
 def test_decoder_algebra_is_exact_in_torch(model):
@@ -161,6 +185,30 @@ def test_card_benchmark_keeps_the_rows_of_every_run(tmp_path):
     assert [(row["set"], row["chamfer_x100"]) for row in written["benchmark"]["means"]] == [
         ("famous", 1.5), ("abc", 2.25)]
     assert written["benchmark"]["means"][0]["seconds"] == 1.2346
+
+
+def test_card_scene_benchmark_keeps_each_runs_rows_and_grid(tmp_path):
+    """``--scenes A B``: every row of both bench.scenes runs, each with its run's grid shift."""
+    from export.card import main as card_main
+
+    def run(date: str, shift: list[float], accuracy: float) -> dict:
+        return {"date": date, "machine": {"cpus": 2}, "settings": {"surfr_grid_shift": shift},
+                "rows": [{"scene": "yard", "method": "surfr", "points": 10, "voxel_cm": 3.0,
+                          "accuracy_cm": accuracy, "completeness_cm": 0.6,
+                          "f_score@2cm": 0.9, "f_score@5cm": 0.97, "seconds": 95.04321,
+                          "peak_mb": 1200.0}]}
+    card = tmp_path / "model.json"
+    card.write_text(json.dumps({"version": "x", "graphs": {"decoder": {"sha256": "abc"}}}))
+    paths = [tmp_path / "a.json", tmp_path / "b.json"]
+    paths[0].write_text(json.dumps(run("2026-12-25T11:50:00", [0.0, 0.0, 0.0], 0.73)))
+    paths[1].write_text(json.dumps(run("2026-12-25T11:53:00", [0.0, 0.0, 0.5], 0.78)))
+    card_main(["--scenes", *map(str, paths), "--card", str(card)])
+    written = json.loads(card.read_text())
+    assert written["graphs"] == {"decoder": {"sha256": "abc"}}
+    assert written["scene_benchmark"]["date"] == "2026-12-25T11:53:00"
+    assert [(row["grid_shift"][2], row["accuracy_cm"], row["seconds"])
+            for row in written["scene_benchmark"]["rows"]] == [(0.0, 0.73, 95.0432),
+                                                               (0.5, 0.78, 95.0432)]
 
 
 def test_card_fit_gap_keeps_each_checkpoints_figures(tmp_path):

@@ -26,8 +26,8 @@ def changed(value):
         return value + 1
     if isinstance(value, float):  # shares stay below 1
         return value * 0.5 + 0.01
-    if isinstance(value, tuple):
-        return (*value, 2.0)
+    if isinstance(value, tuple):  # the first entry changed: a length the field accepts
+        return (changed(value[0]), *value[1:])
     for names in (SURFACES, MEDIAN_FILTERS):
         if value in names:
             return names[(names.index(value) + 1) % len(names)]

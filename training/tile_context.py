@@ -25,16 +25,17 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from training.model import AlignedLinear, SurfR, _AlignedLinearFunction
+
 log = logging.getLogger("surfr.training.tile_context")
 
 
-class TileLinear(nn.Linear):
+class TileLinear(AlignedLinear):
     """A linear layer whose tile context adds ``tile_up @ tile_down`` and ``tile_bias``."""
 
     def __init__(self, base: nn.Linear, rank: int):
         super().__init__(base.in_features, base.out_features)
         self.load_state_dict(base.state_dict())
-        self.base_forward = base.forward.__func__  # AlignedLinear's kernels for the shared path
         self.tile_down = nn.Parameter(torch.randn(rank, base.in_features) / base.in_features ** 0.5)
         self.tile_up = nn.Parameter(torch.zeros(base.out_features, rank))
         self.tile_bias = nn.Parameter(torch.zeros(base.out_features))
@@ -45,8 +46,7 @@ class TileLinear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.tile_context:
-            return self.base_forward(self, x)
-        from training.model import _AlignedLinearFunction
+            return super().forward(x)
         weight, bias = self.tile_weight_and_bias()
         if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
             return F.linear(x, weight, bias)
@@ -136,7 +136,6 @@ def keep_shared_norms_frozen(model: nn.Module) -> None:
 def context_network(model: nn.Module, tile: bool) -> nn.Module:
     """A plain network (no tile context) computing ``model`` in one context: the shared weights,
     or the tile context's merged ones (the export writes each as its own graphs)."""
-    from training.model import SurfR
     plain = SurfR(replace(model.cfg, tile_rank=0))
     state = {}
     for name, module in model.named_modules():
@@ -157,7 +156,6 @@ def context_network(model: nn.Module, tile: bool) -> nn.Module:
 def with_tile_context(shared: nn.Module, rank: int) -> nn.Module:
     """``shared`` (a network without one) with a tile context of ``rank`` that starts as
     ``shared`` does: zero deltas, copies of its norms."""
-    from training.model import SurfR
     model = SurfR(replace(shared.cfg, tile_rank=rank))
     missing = model.load_state_dict(shared.state_dict(), strict=False).missing_keys
     if not all(is_tile_parameter(key) for key in missing):
