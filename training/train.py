@@ -366,9 +366,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="add the per-cell feature T-Net to the local encoders (new runs)")
     parser.add_argument("--no-scene-validation", action="store_true",
                         help="validate on the object shapes alone (no scene crops)")
-    parser.add_argument("--tile-only", action="store_true",
-                        help="train the tile context alone, the shared (object) weights frozen; "
-                             "scene data only (training.tile_context)")
+    parser.add_argument("--tile-only", action="store_true", help="train the tile context "
+                        "alone on scene data, the shared weights frozen (training.tile_context)")
     parser.add_argument("--upright-scenes", action="store_true",
                         help="scene crops keep +z up under augmentation (8 symmetries, not 48)")
     parser.add_argument("--freeze-norm", action="store_true",
