@@ -77,7 +77,7 @@ class SceneSetup:
 
 
 SCENES: dict[str, SceneSetup] = {
-    "yard": SceneSetup("yard", 0, None, 6, 0.03),
+    "yard": SceneSetup("yard", 0, None, 6, 0.06),  # at 3 cm: 3.7x Poisson's time (docs/results.md)
     "room": SceneSetup("room", 1, None, 3, 0.02),
 }
 QUICK_SIZES: dict[str, float] = {"yard": 12.0, "room": 4.5}
