@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +28,7 @@ from training.model import SurfR, SurfRConfig, surfr_loss  # noqa: E402
 from training.tile_context import (context_network, freeze_shared, from_two_networks,  # noqa: E402
                                    is_tile_parameter, tile_context, with_tile_context)
 
+REPO = Path(__file__).resolve().parents[1]
 SMALL = SurfRConfig(point_dim=16, cell_dim=32, ffn_dim=64, head_dims=(64, 32, 16, 8))
 
 
@@ -141,3 +143,15 @@ def test_each_context_exports_and_the_engine_runs_tiles_on_the_tile_graphs(tmp_p
     assert tile_encoding.network == "tile"
     assert tiled.encode(points[:800]).network == "object"
 
+
+
+def test_the_validation_yard_is_meshed_through_the_tiles_with_the_tile_context():
+    """The training validation's scene mesh: the shipped checkpoint's tile context meshes the
+    validation yard (tiled, decoded in torch) with F@5cm above 0.9 (measured 0.922)."""
+    from training.model import load_checkpoint
+    from training.scene_mesh_validation import build_scene_mesh_validation, validate_scene_mesh
+
+    model, _ = load_checkpoint(REPO / "model_artifacts" / "training" / "checkpoint.pt")
+    figures = validate_scene_mesh(model, build_scene_mesh_validation())
+    assert figures["val_scene_mesh_f5"] > 0.9
+    assert 0.0 < figures["val_scene_mesh_completeness_cm"] < 5.0

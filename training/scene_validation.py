@@ -1,4 +1,5 @@
-"""Validation on scene crops: the network's sign where scenes are cut into tiles, per scene kind.
+"""Validation on scene crops: the network's sign where scenes are cut into tiles, per scene kind
+(the command adds one scene mesh's figures, ``training.scene_mesh_validation``).
 
 The crops are cut exactly as training's and inference's (``training.scene_samples``), from
 scenes of the benchmark split at seeds the scene benchmark does not use
@@ -87,13 +88,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="write the table as JSON")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
-    crops = build_scene_validation()
+    from training.scene_mesh_validation import build_scene_checks, scene_figures
+    checks = build_scene_checks()
     rows = {}
     for path in args.checkpoints:
         model, _ = load_checkpoint(path)
-        rows[str(path)] = validate_scenes(model, crops)
+        rows[str(path)] = scene_figures(model, checks)
     keys = sorted({key for row in rows.values() for key in row})
-    labels = [k.removeprefix("val_scene_sign").strip("_") or "all" for k in keys]
+    labels = [k.removeprefix("val_scene_").removeprefix("sign").strip("_") or "all" for k in keys]
     print("checkpoint".ljust(48) + "".join(label[:9].rjust(10) for label in labels))
     for path, row in rows.items():
         print(path[-48:].ljust(48) + "".join(f"{row[k]:10.3f}" for k in keys))

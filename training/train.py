@@ -41,7 +41,7 @@ from training.dataset import Batch, ShardSet
 from training.distil import Teacher
 from training.model import LossWeights, SurfR, SurfRConfig, surfr_loss, unscanned_query_weight
 from training.samples import DEFAULT_VAL_MESHES
-from training.scene_validation import build_scene_validation, validate_scenes
+from training.scene_mesh_validation import build_scene_checks, scene_figures
 from training.tile_context import (freeze_shared, has_tile_context, keep_shared_norms_frozen,
                                    set_tile_context)
 from training.validation import build_validation, validate
@@ -72,7 +72,7 @@ class TrainConfig:
     ema_decay: float = 0.0            # per-step weight EMA, validated and shipped (0: off)
     distil_from: str = ""             # checkpoint whose answers object batches keep (training.distil)
     distil_weight: float = 1.0
-    scene_validation: bool = True     # sign accuracy on scene crops (training.scene_validation)
+    scene_validation: bool = True     # scene crops and a scene mesh (training.scene_mesh_validation)
     freeze_norm: bool = False         # BatchNorm keeps the checkpoint's statistics (freeze_batch_norm)
     tile_only: bool = False           # train the tile context alone on scene crops (training.tile_context)
     upright_scenes: bool = False      # scene crops keep +z up: 8 of the 48 symmetries (training.dataset)
@@ -243,7 +243,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
     if lead:
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
         val = build_validation(Path(cfg.val_meshes))
-        scene_val = build_scene_validation() if cfg.scene_validation else []
+        scene_val = build_scene_checks() if cfg.scene_validation else ()
         log.info("%d training samples (point counts %s), %d validation clouds, %d parameters, "
                  "%d process(es)", len(data), sorted(data.groups), len(val),
                  sum(p.numel() for p in model.parameters()), cfg.processes)
@@ -322,7 +322,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
                 set_tile_context(validated, False)  # the objects' figures: the shared context
                 figures = validate(validated, val)
                 if scene_val:
-                    figures.update(validate_scenes(validated, scene_val))
+                    figures.update(scene_figures(validated, scene_val))
                 log_file.write(json.dumps({"samples_seen": state["samples_seen"],
                                            "elapsed_s": round(state["elapsed_s"], 1),
                                            **figures}) + "\n")
