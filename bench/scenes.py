@@ -278,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.child:
         return child_main(args.child, args.cloud, args.mesh_out, args.resolution,
                           args.voxel_cm / 100, surfr_options)
+    from surfr.options import DEFAULT_TILES
     from training import scene_metrics
 
     names = [s for s in args.scenes.split(",") if s]
@@ -333,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
               "settings": {"quick": args.quick, "target_points": points,
                            "surfr_resolution": args.resolution,
                            "surfr_grid_shift": (parse_shift(args.grid_shift)
-                                                if args.grid_shift else [0.0, 0.0, 0.0]),
+                                                if args.grid_shift else
+                                                list(DEFAULT_TILES.grid_shift)),
                            "surfr_voxel_cm": ({n: 100 * SCENES[n].voxel for n in names}
                                               if args.voxel_cm is None else args.voxel_cm),
                            "poisson": {"depth": POISSON_DEPTH,

@@ -23,7 +23,7 @@ from export.card import write_model_card
 from export.quantize import quantize_graphs
 from export.wrappers import CellGraph, DecoderGraph, EncoderGraph, fold_batchnorm
 from surfr.core import contract
-from surfr.model.artifacts import TILE_PREFIX, network_graph
+from surfr.model.artifacts import network_graph
 from surfr.core.features import cell_ids
 from surfr.core.features import InCellKNN
 from training.model import SurfR, load_checkpoint
@@ -88,8 +88,7 @@ def export_graphs(model: SurfR, out: Path, network: str = "object") -> dict[str,
     points, queries, neighbours = example_inputs(model)
     feed = decoder_feed(model, folded, points, queries, neighbours)
     out.mkdir(parents=True, exist_ok=True)
-    prefix = "" if network == "object" else TILE_PREFIX
-    paths = {role: out / (prefix + name) for role, name in GRAPH_FILES.items()}
+    paths = {role: out / network_graph(name, network) for role, name in GRAPH_FILES.items()}
     per_point = {name: {0: "P"} for name in contract.encoder_outputs(scales)}
     torch.onnx.export(EncoderGraph(folded), (torch.from_numpy(points),), paths["encoder"],
                       input_names=contract.encoder_inputs(scales),

@@ -191,8 +191,8 @@ def run_reconstruct(args: argparse.Namespace, out_format: str, progress: Progres
             args.resolution = resolution_for_voxel(encoding, args.voxel, args.region)
             log.info("voxel %g: resolution %d", args.voxel, args.resolution)
         if isinstance(encoding, TiledEncoding):
-            log.info("tiles: %s", json.dumps({**encoding.plan.describe(args.resolution),
-                                              "network": engine.tile_network}))
+            log.info("tiles: %s", json.dumps(encoding.plan.describe(args.resolution,
+                                                                    engine.tile_network)))
             points = None  # the encoding holds the points its tiles and colours need
         else:
             log.info("tiles: none (one cube)")

@@ -13,7 +13,7 @@ from surfr.errors import NoSurfaceError
 from surfr.model.encoding import Encoding
 from surfr.model.engine import Engine
 from surfr.options import DEFAULT_TILES
-from surfr.scene.plan import TilePlan
+from surfr.scene.tiles import TiledEncoding
 from surfr.timing import StageTimer
 from training.model import SurfR
 from training.scene_metrics import SceneTruth, score_scene
@@ -56,13 +56,18 @@ class TorchDecodingEngine(Engine):
 
     def __init__(self, network: SurfR, **options):
         super().__init__(**options)
-        self.network = network
+        self.network, self.tiled = network, has_tile_context(network)
+        self._fields: dict[int, tuple[Encoding, TorchSDF]] = {}  # the encoding held: ids stay
 
     def model_sdf(self, encoding: Encoding, queries: np.ndarray, timer: StageTimer,
                   knn) -> np.ndarray:
-        tile = encoding.network == "tile" and has_tile_context(self.network)
-        with timer.stage("decode"), tile_context(self.network, tile):
-            return TorchSDF(self.network, encoding.points)(queries)
+        with timer.stage("decode"), tile_context(self.network,
+                                                 self.tiled and encoding.network == "tile"):
+            held = self._fields.get(id(encoding))
+            if held is None:  # the torch encoding of a tile, once for all its rounds
+                held = self._fields[id(encoding)] = (encoding,
+                                                     TorchSDF(self.network, encoding.points))
+            return held[1](queries)
 
 
 def validate_scene_mesh(model: SurfR, case: SceneMeshCase) -> dict[str, float]:
@@ -72,7 +77,7 @@ def validate_scene_mesh(model: SurfR, case: SceneMeshCase) -> dict[str, float]:
     model.eval()
     engine = TorchDecodingEngine(model, threads=1, precision="fp32", tiles=MESH_TILES)
     encoding = engine.encode(case.points)
-    if not isinstance(getattr(encoding, "plan", None), TilePlan):
+    if not isinstance(encoding, TiledEncoding):
         raise ValueError("the validation yard was not tiled: check MESH_TILES")
     try:
         mesh = engine.mesh(encoding, encoding.plan.resolution_for_voxel(MESH_VOXEL))

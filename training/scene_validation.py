@@ -69,9 +69,9 @@ def validate_scenes(model: SurfR, crops: list[SceneCrop]) -> dict[str, float]:
     was_training = model.training
     model.eval()
     hits: dict[str, list[np.ndarray]] = {}
-    for crop in crops:
-        with tile_context(model, has_tile_context(model)):
-            predicted = TorchSDF(model, crop.points)(crop.queries)
+    with tile_context(model, has_tile_context(model)):
+        predicted_signs = [TorchSDF(model, crop.points)(crop.queries) for crop in crops]
+    for crop, predicted in zip(crops, predicted_signs):
         judged = np.abs(crop.sdf) >= MIN_DISTANCE
         correct = ((predicted > 0) == (crop.sdf > 0))[judged]
         hits.setdefault(f"val_scene_sign_{crop.kind}", []).append(correct)

@@ -268,8 +268,7 @@ def train_process(rank: int, cfg: TrainConfig) -> None:
             lr = learning_rate(cfg, state["elapsed_s"], state["steps"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            if has_tile_context(model):
-                set_tile_context(model, b.scene)
+            set_tile_context(model, b.scene)  # nothing to set without a tile context
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
                 _, sign_logit, magnitude = forward(b.points, b.queries, b.knn_index, b.knn_weight)
             query_weight = (unscanned_query_weight(b.points, b.queries,

@@ -110,7 +110,7 @@ def mesh_tiled(engine: Engine, tiled: TiledEncoding, resolution: int, region: Re
              plan.voxel(resolution), len(faces))
     return Mesh(vertices=vertices, faces=faces, timings=timings, num_queries=fields.voxels,
                 decoder_queries=fields.decoded,
-                tiles={**plan.describe(resolution), "network": engine.tile_network},
+                tiles=plan.describe(resolution, engine.tile_network),
                 colors=colours)
 
 

@@ -100,8 +100,9 @@ class TilePlan:
         lo = self.origin + np.asarray(tile) * self.core_side - margin
         return np.all((points >= lo) & (points < lo + self.span_side), axis=1)
 
-    def describe(self, resolution: int | None = None) -> dict:
-        """The decision, as the upload's answer and the CLI report it."""
+    def describe(self, resolution: int | None = None, network: str | None = None) -> dict:
+        """The decision, as the upload's answer and the CLI report it (``network``: the one
+        that runs the tiles, ``Engine.tile_network``)."""
         extent = np.ptp(np.array(self.tiles), axis=0) + 1
         about = {"tiles": len(self.tiles), "grid": [int(n) for n in extent],
                  "core_side": round(self.core_side, 6), "span_side": round(self.span_side, 6),
@@ -112,6 +113,8 @@ class TilePlan:
             about["slivers"] = len(self.slivers)
         if resolution is not None:
             about["voxel"] = round(self.voxel(resolution), 6)
+        if network is not None:
+            about["network"] = network
         return about
 
 
