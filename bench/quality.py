@@ -45,7 +45,8 @@ SURFR_LABELS: dict[str, str] = {"surfr": "SurfR", "surfr-int8": "SurfR int8"}
 FIGURES: tuple[str, ...] = ("chamfer_x100", "normal_consistency", "f_score", "seconds")
 MESH_OPTIONS: tuple[str, ...] = ("default", "raw", "ensemble2", "ensemble4", "zero-level",
                                   "no-projection", "no-median", "median-cross1", "median-cross2",
-                                  "median-cross3", "median-cross4", "median-box1")
+                                  "median-cross3", "median-cross4", "median-box1",
+                                  "no-open-space")
 """SurfR mesh options measured side by side (``--mesh-options``): the defaults, the raw
 marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation ensemble (rows ``surfr-ensemble2``,
 ``surfr-ensemble4``), the zero set of the decoder's SDF instead of the cloud's surface level
@@ -53,7 +54,8 @@ marching-cubes mesh (rows ``surfr-raw``), a 2- or 4-rotation ensemble (rows ``su
 they came (rows ``surfr-no-projection``; ``PrepareOptions.project_dense_clouds`` off), and the
 finest lattice extracted without its median filter, or with the cross's (1 to 4 passes) or the
 3³ box's (rows ``surfr-no-median``, ``surfr-median-cross<passes>``, ``surfr-median-box1``;
-``MeshOptions.median_filter``, ``median_passes``)."""
+``MeshOptions.median_filter``, ``median_passes``), and without carving the decoded solid that
+hangs in open space (rows ``surfr-no-open-space``; ``MeshOptions.open_space_spacings`` 0)."""
 
 
 def option_settings(option: str):
@@ -64,6 +66,8 @@ def option_settings(option: str):
     meshing = DEFAULT_MESH.replace(mesh_surface_level=option != "zero-level")
     if option == "no-median":
         meshing = meshing.replace(median_filter="none")
+    elif option == "no-open-space":
+        meshing = meshing.replace(open_space_spacings=0.0)
     elif option.startswith("median-"):  # median-<footprint><passes>
         meshing = meshing.replace(median_filter=option[7:-1], median_passes=int(option[-1]))
     kwargs: dict = {"meshing": meshing}

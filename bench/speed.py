@@ -45,7 +45,7 @@ from bench.testsets import DEFAULT_DATA, RESULTS, cloud_path, load_cloud, shape_
 
 log = logging.getLogger("surfr.bench.speed")
 
-STAGES: tuple[str, ...] = ("knn", "decode", "sign_propagation", "marching_cubes")
+STAGES: tuple[str, ...] = ("knn", "decode", "sign_propagation", "open_space", "marching_cubes")
 """The engine's stage timings shown in their own columns; any other stage is summed as "other"."""
 
 TARGETS: dict[str, float] = {"remesh / cold": 0.15, "after half / cold": 0.6,

@@ -16,7 +16,9 @@ by the shipped graphs (``Engine``) and meshed at every setting
 ``min_open_directions/max_far_cut/fill_hidden_cavities[/mesh_surface_level[/project_dense_clouds]]``
 (``MeshOptions`` and ``PrepareOptions`` fields)
 (a threshold above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule,
-a fourth field 0 the surface level, a fifth 0 the projection; both are on when left out); the
+a fourth field 0 the surface level, a fifth 0 the projection; both are on when left out), or at
+each ``--overrides`` setting: ``;``-separated sets of ``field=value,...`` of other
+``MeshOptions`` fields, each on the default setting (e.g. ``open_space_spacings=0;open_space_spacings=3``); the
 cloud is encoded once per projection setting, and the decoder's values are reused between the
 other settings through the cloud's value cache, which those rules do not touch. Prints mean CD×100 /
 NC per group and scan, writes ``bench/results/visibility.json``.
@@ -56,8 +58,23 @@ def parse_setting(text: str) -> tuple[int, float, bool, bool, bool]:
     return int(fields[0]), float(fields[1]), bool(int(fields[2])), *switches
 
 
-def label(setting: tuple[int, float, bool, bool, bool]) -> str:
-    return "%d/%g/%d/%d/%d" % setting
+def label(setting: tuple) -> str:
+    return "%d/%g/%d/%d/%d" % setting[:5] + "".join(f" {k}={v}" for k, v in setting[5:])
+
+
+def parse_overrides(text: str) -> list[tuple]:
+    """``--overrides``: settings of the default thresholds with ``MeshOptions`` fields set."""
+    settings = []
+    for item in filter(None, text.split(";")):
+        fields = []
+        for pair in item.split(","):
+            name, _, value = pair.partition("=")
+            default = getattr(DEFAULT_MESH, name.strip())
+            fields.append((name.strip(), bool(int(value)) if isinstance(default, bool)
+                           else type(default)(value)))
+        settings.append((DEFAULT_MESH.min_open_directions, DEFAULT_MESH.max_far_cut,
+                         DEFAULT_MESH.fill_hidden_cavities, True, True, *fields))
+    return settings
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -65,13 +82,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--settings",
                         default="27/1/0,4/1/0,6/1/0,9/1/0,4/0.2/0,6/0.2/0,9/0.2/0,6/0.2/1",
                         help="min_open_directions/max_far_cut/fill_hidden_cavities[/level[/projection]]")
+    parser.add_argument("--overrides", default="",
+                        help="';'-separated field=value,... sets of MeshOptions (replace --settings)")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--groups", default="abc,procedural")
     parser.add_argument("--scans", default="clean,noisy,sparse", help=f"of {', '.join(SCANS)}")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "visibility.json")
     args = parser.parse_args(argv)
-    settings = [parse_setting(text) for text in args.settings.split(",")]
+    settings = (parse_overrides(args.overrides) if args.overrides else
+                [parse_setting(text) for text in args.settings.split(",")])
     scans = {name: SCANS[name] for name in args.scans.split(",")}
     groups = args.groups.split(",")
     engines = {projection: Engine(threads=args.threads,
@@ -93,7 +113,8 @@ def main(argv: list[str] | None = None) -> None:
             for setting in settings:
                 meshing = DEFAULT_MESH.replace(
                     min_open_directions=setting[0], max_far_cut=setting[1],
-                    fill_hidden_cavities=setting[2], mesh_surface_level=setting[3])
+                    fill_hidden_cavities=setting[2], mesh_surface_level=setting[3],
+                    **dict(setting[5:]))
                 encoding = encodings[setting[4]]
                 try:
                     result = engines[setting[4]].mesh(encoding, args.resolution, meshing=meshing)

@@ -92,7 +92,14 @@ class MeshOptions(_Identified):
     resolution is ≥ ``interpolated_from``, and partly (decoded within ``decoded_near_surface``
     voxels of the surface) from ``partly_interpolated_from``. Surface level: the median SDF at
     ``surface_level_points`` of the cloud's points, within ±``max_surface_level`` model units
-    (``mesh_surface_level`` False: the zero level). Extraction: the finest level's voxels whose
+    (``mesh_surface_level`` False: the zero level). Open space (a whole cloud): space farther
+    than ``open_space_spacings`` point spacings (at least ``open_space_min_reach`` voxels) from
+    every point and connected to the border is open; the inside voxels in it or within
+    ``open_space_approach`` voxels of the points' side of it are carved, piece by piece, where
+    a piece touches outside voxels on at least 1 / ``open_space_contact_ratio`` as many faces
+    as the solid and lies no deeper than ``open_space_max_depth`` (a share of the grid's largest
+    side) below the decoded surface, judged on a grid of at most ``open_space_max_side`` voxels
+    a side (0 spacings: off). Extraction: the finest level's voxels whose
     3³ box holds both signs take the median of their ``median_filter`` neighbourhood ("cross":
     the voxel and its six face neighbours, "box": the 3³ box, "none"), ``median_passes`` times
     (a one-voxel-thin part next to the points keeps its inside),
@@ -129,6 +136,12 @@ class MeshOptions(_Identified):
     surface_level_points: int = 4000
     max_surface_level: float = 0.03
     marching_block: int = 64
+    open_space_spacings: float = 2.0
+    open_space_min_reach: float = 2.5
+    open_space_approach: float = 1.0
+    open_space_contact_ratio: float = 1.0
+    open_space_max_depth: float = 0.0625
+    open_space_max_side: int = 136
     median_filter: str = "cross"
     median_passes: int = 3
     coverage_levels: tuple[float, ...] = (0.5, 1.0)
@@ -149,6 +162,15 @@ class MeshOptions(_Identified):
         if self.min_open_directions < 1:  # above 26 (of 26 directions) the rule never fires
             raise ValueError(f"min_open_directions must be positive, got "
                              f"{self.min_open_directions}")
+        if self.open_space_spacings < 0 or self.open_space_contact_ratio < 0:
+            raise ValueError("open_space_spacings and open_space_contact_ratio must be 0 or more")
+        if not 0 <= self.open_space_approach < self.open_space_min_reach:
+            raise ValueError(f"open_space_approach must be at least 0 and below "
+                             f"open_space_min_reach ({self.open_space_min_reach}), got "
+                             f"{self.open_space_approach}")
+        if self.open_space_max_depth <= 0 or self.open_space_max_side < 32:
+            raise ValueError("open_space_max_depth must be positive and open_space_max_side at "
+                             "least 32")
         if self.median_passes < 0:
             raise ValueError(f"median_passes must be 0 or more, got {self.median_passes}")
         if self.median_filter not in MEDIAN_FILTERS:

@@ -1,5 +1,5 @@
 """A reconstruction, step by step: prepare → encode → levels → decode → sign and sight → refine
-→ extract → clean up → colour → write.
+→ open space → extract → clean up → colour → write.
 
 ``reconstruct`` is the whole of it for one cloud; ``mesh_encoding`` is every step after the
 encoder, which a cached encoding repeats for each mesh. Each step lives in its own module:
@@ -26,6 +26,7 @@ from surfr.mesh.extract import extract_surface
 from surfr.mesh.grid import (MAX_RESOLUTION, MIN_RESOLUTION, Evaluate, Grid, check_resolution,
                              lattice_resolution, mesh_levels)
 from surfr.mesh.level_store import BuiltLevels
+from surfr.mesh.open_space import carve_open_space
 from surfr.mesh.refine import coarse_to_fine_grid
 from surfr.mesh.region import Region
 from surfr.mesh.surface_level import relative_to_level, surface_level_of
@@ -98,7 +99,7 @@ def mesh_encoding(engine: Engine, encoding: Encoding, resolution: int,
     store = (BuiltLevels(encoding.values, (field.field_id, level, meshing.identity()))
              if use_cache and whole else None)
     vertices, faces = mesh_field(levels, encoding.points, field, level, whole, timer, meshing,
-                                 store)                 # sign and sight → refine → extract
+                                 store)    # sign and sight → refine → open space → extract
     field.commit()
     if len(faces) == 0:
         raise NoSurfaceError(
@@ -157,13 +158,29 @@ def colour_mesh(mesh: Mesh, points: np.ndarray, colours: np.ndarray,
 def mesh_field(levels: list[Grid], points: np.ndarray, evaluate: Evaluate, level: float,
                whole: bool, timer: StageTimer, meshing: MeshOptions,
                store: BuiltLevels | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Sign and sight → refine → extract on any field ``evaluate`` (model frame; e.g. a torch
-    model in validation, an exact SDF in tests): model-frame vertices and faces of its
+    """Sign and sight → refine → open space (a whole cloud) → extract on any field ``evaluate``
+    (model frame; e.g. a torch model in validation, an exact SDF in tests): model-frame
+    vertices and faces of its
     ``level`` set on ``levels`` (finest first), before clean-up."""
     values, _ = coarse_to_fine_grid(levels, points, relative_to_level(evaluate, level), whole,
                                     timer, meshing, store)
+    if whole:
+        with timer.stage("open_space"):
+            values = carved_level(levels[0], values, points, meshing, store)
     with timer.stage("marching_cubes"):
         return extract_surface(levels[0], values, points, whole, meshing)
+
+
+def carved_level(grid: Grid, values: np.ndarray, points: np.ndarray, meshing: MeshOptions,
+                 store: BuiltLevels | None) -> np.ndarray:
+    """The whole cloud's finest level without the decoded solid that hangs in open space
+    (``surfr.mesh.open_space``), from ``store`` when a mesh of the cloud made it before."""
+    carved = store.recall_carved(grid) if store is not None else None
+    if carved is None:
+        carved = carve_open_space(grid, values, points, meshing)
+        if store is not None:
+            store.remember_carved(grid, carved)
+    return carved
 
 
 def resolution_for_voxel(encoding: Encoding, voxel: float,

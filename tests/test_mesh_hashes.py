@@ -23,19 +23,19 @@ REGION = (-0.5, -0.5, -0.5, 0.1, 0.1, 0.1)
 
 PINNED = {
     ("sphere", "int8", 64, "default"): "276ee8241fd106fb",
-    ("sphere", "int8", 128, "default"): "aa7b7222742c392f",
-    ("torus", "int8", 128, "default"): "69e8415e3f53350c",
-    ("holed_box", "int8", 128, "default"): "b555dc6e9f8e7bf9",
-    ("holed_box", "fp32", 64, "default"): "b6a2d781ac4b7a2a",
-    ("example", "int8", 128, "default"): "6c5a660fca2118d7",
-    ("example", "fp32", 128, "default"): "1403ec48d2daf09b",
-    ("example", "int8", 128, "raw"): "80f81989f10b9647",
+    ("sphere", "int8", 128, "default"): "f82d5602a19257f6",
+    ("torus", "int8", 128, "default"): "825541d07957e9eb",
+    ("holed_box", "int8", 128, "default"): "5634401049687bd2",
+    ("holed_box", "fp32", 64, "default"): "2d1d31f63097e7cc",
+    ("example", "int8", 128, "default"): "ec5d5a9c6a4cddfc",
+    ("example", "fp32", 128, "default"): "ad307a7fb079df15",
+    ("example", "int8", 128, "raw"): "d52e0bb9fc92352b",
     ("example", "int8", 128, "region"): "712a8f75078403c9",
-    ("example", "int8", 64, "ensemble2"): "680cfa78df8c2848",
-    ("example", "int8", 256, "default"): "016136f108cf5cde",
+    ("example", "int8", 64, "ensemble2"): "eb792380f6b3ff21",
+    ("example", "int8", 256, "default"): "008d41ab161c703b",
 }
-PINNED_FILES = {"glb": "083b5c35bbaa9a9e", "ply": "4eac24b16c61749f",
-                "obj": "eee6919b441a11ce", "stl": "485b4856075963f3"}
+PINNED_FILES = {"glb": "161055bf64c47502", "ply": "404b951f3fc39f29",
+                "obj": "dc6239acf99ff1d7", "stl": "a2b03168f5894330"}
 """The example's mesh at 128 (int8) as each format's bytes."""
 
 

@@ -44,3 +44,16 @@ class BuiltLevels:
         values.flags.writeable = False  # shared by every later mesh of the cloud
         self.store.remember_level(self._key(grid), (values, evaluated),
                                   values.nbytes + evaluated.bits.nbytes)
+
+    def recall_carved(self, grid: Grid) -> np.ndarray | None:
+        """The finest level's values after the open-space carve, as ``remember_carved`` kept
+        them (the carve is a pure function of the level, the points and the options)."""
+        if grid.family is None:
+            return None
+        return self.store.recall_level((*self._key(grid), "open space"))
+
+    def remember_carved(self, grid: Grid, values: np.ndarray) -> None:
+        if grid.family is None or grid.size > LEVEL_STORE_VOXELS:
+            return
+        values.flags.writeable = False
+        self.store.remember_level((*self._key(grid), "open space"), values, values.nbytes)
