@@ -40,6 +40,16 @@ def holed_box_mesh() -> trimesh.Trimesh:
     return unit_frame(trimesh.boolean.difference([box, drill], engine="manifold"))
 
 
+def two_holed_box_mesh() -> trimesh.Trimesh:
+    """A 1 × 0.5 × 0.3 box with two cylindrical through holes of diameter 0.24 along z:
+    genus 2."""
+    box = trimesh.creation.box(extents=(1.0, 0.5, 0.3))
+    drills = [trimesh.creation.cylinder(radius=0.12, height=1.0, sections=64) for _ in range(2)]
+    drills[0].apply_translation((-0.25, 0.0, 0.0))
+    drills[1].apply_translation((0.25, 0.0, 0.0))
+    return unit_frame(trimesh.boolean.difference([box, *drills], engine="manifold"))
+
+
 def torus_on_box_parts() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
     """The bundled example's shape (a 0.8 × 0.5 × 0.25 box with an upright torus of radii
     0.3 / 0.09 rising from its top, one piece of genus 1) and its box alone, both in the shape's

@@ -130,6 +130,17 @@ def test_turned_holed_box_keeps_its_hole(fp32_engine, holed_box):
     assert largest_component(mesh).euler_number == 2 - 2 * holed_box.genus
 
 
+@pytest.mark.xfail(strict=True, reason="the decoder leaves tunnels in the wall around holes "
+                   "0.24 across (docs/results.md, Topology): Euler -30 ... -110 against -2")
+def test_two_holed_box_keeps_its_two_handles(fp32_engine):
+    """A box 0.3 thick with two through holes 0.24 across: genus 2. The holes stay open, but
+    the material around them comes back with tunnels at mid-depth."""
+    from bench.shapes import two_holed_box_mesh
+    points = sample_cloud(two_holed_box_mesh(), seed=4)
+    mesh = fp32_engine.mesh(fp32_engine.encode(points), QUALITY_RESOLUTION).to_trimesh()
+    assert largest_component(mesh).euler_number == -2
+
+
 def test_scaled_and_shifted_cloud_gives_the_scaled_and_shifted_mesh(engine, sphere,
                                                                     sphere_mesh_32):
     scale, shift = 2.5, np.array([10.0, -3.0, 7.0])

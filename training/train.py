@@ -9,8 +9,9 @@ resumes from ``out/checkpoint.pt`` when it exists: the network is rebuilt from t
 own config (as nanoGPT does), whatever the command line says. ``--init-from`` warm-starts the
 weights of a new run from another checkpoint (its network config is forced too), with a fresh
 optimizer and schedule; its samples seen carry over into the total. Every ``val_every_s``
-seconds ``training.validation`` runs (sign accuracy at fixed offsets, mesh CD at 64), the latest
-state goes to ``checkpoint.pt``, the one with the best validation mesh CD to ``best.pt``, and
+seconds ``training.validation`` runs (sign accuracy at fixed offsets, mesh CD at 64, handles
+on shapes of known genus), the latest state goes to ``checkpoint.pt``, the best one
+(``training.validation.is_better``) to ``best.pt``, and
 the curves are redrawn. With ``ema_decay`` > 0 an exponential moving average of the weights
 (``torch.optim.swa_utils.AveragedModel``, buffers averaged too) is what validation scores and what
 a checkpoint's ``model`` holds; the raw weights the optimizer steps go to ``train_weights`` for
@@ -44,7 +45,7 @@ from training.samples import DEFAULT_VAL_MESHES
 from training.scene_mesh_validation import build_scene_checks, scene_figures
 from training.tile_context import (freeze_shared, has_tile_context, keep_shared_norms_frozen,
                                    set_tile_context)
-from training.validation import build_validation, validate
+from training.validation import build_validation, is_better, validate
 
 log = logging.getLogger("surfr.train")
 
@@ -139,15 +140,6 @@ class Prefetcher:
     def refresh(self) -> int:
         with self.lock:
             return self.data.refresh()
-
-
-def is_better(figures: dict, best: dict | None, tile_only: bool = False) -> bool:
-    if best is None:
-        return True
-    if tile_only:  # the objects' figures cannot move: the scene crops' sign decides
-        return figures["val_scene_sign"] > best["val_scene_sign"]
-    return (figures["val_mesh_failures"], figures["val_mesh_cd"]) < (
-        best["val_mesh_failures"], best["val_mesh_cd"])
 
 
 def build_model(cfg: TrainConfig, ckpt_path: Path):

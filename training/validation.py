@@ -31,6 +31,7 @@ from training.model import SurfR
 from training.organic import FAMILIES
 from training.scanner import scan
 from training.shapes import list_mesh_files, load_mesh, rotate_and_normalise
+from training.topology_validation import model_topology_figures
 
 OFFSETS: tuple[float, ...] = (0.005, 0.01, 0.02)
 """Offsets d along the true normal, unit frame (largest side 1)."""
@@ -147,7 +148,8 @@ def mesh_cloud(sdf: TorchSDF, points: np.ndarray, resolution: int) -> tuple[np.n
 
 
 def validate(model: SurfR, clouds: list[ValCloud]) -> dict[str, float]:
-    """Sign accuracy per group, noise and offset; mean CD×100 / NC of the scored meshes."""
+    """Sign accuracy per group, noise and offset; mean CD×100 / NC of the scored meshes; the
+    handles wrong on shapes of known genus (``training.topology_validation``)."""
     was_training = model.training
     model.eval()
     figures: dict[str, float] = {}
@@ -179,5 +181,21 @@ def validate(model: SurfR, clouds: list[ValCloud]) -> dict[str, float]:
     figures["val_mesh_nc"] = (float(np.mean(normal_consistency)) if normal_consistency
                               else float("nan"))
     figures["val_mesh_failures"] = failures
+    figures.update(model_topology_figures(model))
     model.train(was_training)
     return figures
+
+
+def is_better(figures: dict, best: dict | None, tile_only: bool = False) -> bool:
+    """Whether a validation's ``figures`` make a better checkpoint than the ``best`` so far:
+    fewer failed meshes, else no more handles wrong on the known genera and a lower mesh CD
+    (a tile-context run: a higher scene-crop sign)."""
+    if best is None:
+        return True
+    if tile_only:  # the objects' figures cannot move: the scene crops' sign decides
+        return figures["val_scene_sign"] > best["val_scene_sign"]
+    if figures["val_mesh_failures"] != best["val_mesh_failures"]:
+        return figures["val_mesh_failures"] < best["val_mesh_failures"]
+    # never a best that gets more known genera wrong than the one before (a best without them: 0)
+    return (figures.get("val_topology_errors", 0) <= best.get("val_topology_errors", 0)
+            and figures["val_mesh_cd"] < best["val_mesh_cd"])
