@@ -25,7 +25,7 @@ import trimesh
 from bench import poisson
 from bench.error_kinds import FAR_VOXELS, Truth, unoriented_angle
 from bench.quality import MESH_OPTIONS, option_settings
-from bench.shapes import holed_box_mesh, sample_cloud, torus_on_box_parts
+from training.known_shapes import holed_box_mesh, sample_cloud, torus_on_box_parts
 from bench.testsets import RESULTS, parse_list
 from training.metrics import SurfaceSamples
 

@@ -2,7 +2,7 @@
 
     python -m examples.make_example
 
-The shape is ``bench.shapes.torus_on_box_parts`` (trimesh primitives, a manifold3d union),
+The shape is ``training.known_shapes.torus_on_box_parts`` (trimesh primitives, a manifold3d union),
 scanned from 8 random views by the project's time-of-flight scanner (``training.scanner``, the benchmark protocol) with
 noise σ = 0.2% of the largest side along each ray, and thinned to 8000 points: a binary PLY of
 float32 x, y, z, in units of the shape (largest side 1). Deterministic (fixed seed).
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from bench.shapes import torus_on_box_parts
+from training.known_shapes import torus_on_box_parts
 from training.scanner import scan
 
 NUM_POINTS = 8000

@@ -1,6 +1,6 @@
 """Shared fixtures: synthetic shapes with their clouds, one engine per session, Chamfer distance.
 
-Every shape is made by ``bench.shapes`` (trimesh primitives, manifold3d booleans) in a unit frame
+Every shape is made by ``training.known_shapes`` (trimesh primitives, manifold3d booleans) in a unit frame
 (largest side 1, centred at the origin, like the benchmark test sets), so tests never read the
 benchmark data.
 """
@@ -14,7 +14,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from bench.shapes import (holed_box_mesh, sample_cloud, sphere_mesh,  # noqa: F401 (for the tests)
+from training.known_shapes import (holed_box_mesh, sample_cloud, sphere_mesh,  # noqa: F401 (for the tests)
                           torus_mesh, unit_frame)
 from surfr.model.engine import Engine
 

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from bench.shapes import holed_box_mesh, sample_cloud, sphere_mesh, torus_mesh, two_holed_box_mesh
 from surfr.core.features import Normalisation
+from training.known_shapes import (holed_box_mesh, sample_cloud, sphere_mesh, torus_mesh,
+                                   two_holed_box_mesh)
 
 TOPOLOGY_RESOLUTION = 64
 EMPTY_MESH_ERRORS = 4

@@ -1,6 +1,6 @@
 """Synthetic shapes of known topology in a unit frame (largest side 1, centred at the origin,
-like the benchmark test sets), and clouds sampled on them: what the tests and
-``bench.topology`` mesh without the benchmark data."""
+like the benchmark test sets), and clouds sampled on them: what the tests, training's
+topology validation and ``bench.topology`` mesh without the benchmark data."""
 from __future__ import annotations
 
 import numpy as np
