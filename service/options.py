@@ -238,12 +238,13 @@ class CleanupOptions(_Identified):
     ``taubin_mu``) runs ``taubin_iterations`` at ``taubin_resolution`` and
     ``(resolution / taubin_resolution)²`` times as many on finer grids, at most
     ``max_taubin_factor`` times (the decoder's noise has a size in the model frame, not in
-    voxels). ``CleanupOptions.none()`` keeps the raw mesh."""
+    voxels; the defaults give 40 at every resolution). ``CleanupOptions.none()`` keeps the raw
+    mesh."""
 
     min_component_share: float = 0.01
-    taubin_iterations: int = 10
+    taubin_iterations: int = 40
     taubin_resolution: int = 128
-    max_taubin_factor: float = 4.0
+    max_taubin_factor: float = 1.0
     taubin_lambda: float = 0.5
     taubin_mu: float = -0.53
 

@@ -22,20 +22,20 @@ REPO = Path(__file__).resolve().parents[1]
 REGION = (-0.5, -0.5, -0.5, 0.1, 0.1, 0.1)
 
 PINNED = {
-    ("sphere", "int8", 64, "default"): "276ee8241fd106fb",
-    ("sphere", "int8", 128, "default"): "f82d5602a19257f6",
-    ("torus", "int8", 128, "default"): "825541d07957e9eb",
-    ("holed_box", "int8", 128, "default"): "5634401049687bd2",
-    ("holed_box", "fp32", 64, "default"): "2d1d31f63097e7cc",
-    ("example", "int8", 128, "default"): "ec5d5a9c6a4cddfc",
-    ("example", "fp32", 128, "default"): "ad307a7fb079df15",
+    ("sphere", "int8", 64, "default"): "308c2535d845d790",
+    ("sphere", "int8", 128, "default"): "291fedcc60e35fec",
+    ("torus", "int8", 128, "default"): "81153fff6d2c4da3",
+    ("holed_box", "int8", 128, "default"): "d456305007b7d4f0",
+    ("holed_box", "fp32", 64, "default"): "d4d09cb7305b3a96",
+    ("example", "int8", 128, "default"): "2f26bf23676cb979",
+    ("example", "fp32", 128, "default"): "dba3db1affa89c7c",
     ("example", "int8", 128, "raw"): "d52e0bb9fc92352b",
     ("example", "int8", 128, "region"): "712a8f75078403c9",
-    ("example", "int8", 64, "ensemble2"): "eb792380f6b3ff21",
+    ("example", "int8", 64, "ensemble2"): "a7e19f8f909a6bf1",
     ("example", "int8", 256, "default"): "008d41ab161c703b",
 }
-PINNED_FILES = {"glb": "161055bf64c47502", "ply": "404b951f3fc39f29",
-                "obj": "dc6239acf99ff1d7", "stl": "a2b03168f5894330"}
+PINNED_FILES = {"glb": "329cdb45ed85f01e", "ply": "4fa13bfaea7ecc9c",
+                "obj": "8dc78578d064244f", "stl": "be823ea787c8c73c"}
 """The example's mesh at 128 (int8) as each format's bytes."""
 
 
