@@ -35,7 +35,8 @@ def test_tiny_components_are_dropped_and_the_shape_kept():
 def test_smoothing_operator_is_trimesh_equal_weight_laplacian():
     """On a closed mesh our lean operator smooths exactly as trimesh's own."""
     vertices, faces, big_faces = noisy_sphere_with_bubble()
-    ours, _ = clean_up(vertices, faces, 128, CleanupOptions(min_component_share=0.0))
+    ours, _ = clean_up(vertices, faces, 128, CleanupOptions(min_component_share=0.0,
+                                                           taubin_iterations=10))
     theirs = trimesh.Trimesh(vertices, faces, process=False)
     trimesh.smoothing.filter_taubin(theirs, lamb=0.5, nu=0.53, iterations=10)
     np.testing.assert_allclose(ours, theirs.vertices, atol=1e-9)
@@ -53,9 +54,11 @@ def test_taubin_smoothing_removes_noise_without_shrinking():
 
 
 def test_finer_grids_are_smoothed_over_the_same_distance_up_to_a_cap():
-    """Iterations grow with the square of the resolution above 128 (the smoothed distance with
-    their square root), at most 4×; coarser grids keep the configured count."""
-    post = CleanupOptions()
+    """Iterations grow with the square of the resolution above ``taubin_resolution`` (the
+    smoothed distance with their square root), at most ``max_taubin_factor`` times; coarser
+    grids keep the configured count. The defaults run 40 at every resolution."""
+    assert [CleanupOptions().taubin_steps(r) for r in (32, 64, 128, 256, 512)] == [40] * 5
+    post = CleanupOptions(taubin_iterations=10, max_taubin_factor=4.0)
     assert [post.taubin_steps(r) for r in (32, 64, 128, 256, 512)] == [10, 10, 10, 40, 40]
     assert CleanupOptions.none().taubin_steps(512) == 0
     vertices, faces, _ = noisy_sphere_with_bubble()
