@@ -51,8 +51,8 @@ def carve_open_space(grid: Grid, values: np.ndarray, points: np.ndarray,
     if step > 1:
         for axis in range(3):
             carved = np.repeat(carved, step, axis=axis)
-        # voxel i·step + j takes judged voxel i; the nearest judged voxel is the better match,
-        # but this keeps the carve at or beyond the judged approach from the points
+        # voxel i·step + j takes judged voxel i (up to step − 1 fine voxels off it); only what
+        # the fine level calls inside is carved
         carved = carved[:values.shape[0], :values.shape[1], :values.shape[2]] & inside
     log.debug("open space: %d inside voxels carved", int(carved.sum()))
     out = values.copy()
