@@ -18,7 +18,8 @@ by the shipped graphs (``Engine``) and meshed at every setting
 (a threshold above 26 turns the web rule off, a far-cut share of 1 its guard, 0 the cavity rule,
 a fourth field 0 the surface level, a fifth 0 the projection; both are on when left out), or at
 each ``--overrides`` setting: ``;``-separated sets of ``field=value,...`` of other
-``MeshOptions`` fields, each on the default setting (e.g. ``open_space_spacings=0;open_space_spacings=3``); the
+``MeshOptions`` fields, each on the default setting (e.g.
+``open_space_spacings=0;open_space_spacings=3``); the
 cloud is encoded once per projection setting, and the decoder's values are reused between the
 other settings through the cloud's value cache, which those rules do not touch. Prints mean CD×100 /
 NC per group and scan, writes ``bench/results/visibility.json``.

@@ -15,7 +15,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from training.known_shapes import (holed_box_mesh, sample_cloud, sphere_mesh,  # noqa: F401 (for the tests)
-                          torus_mesh, unit_frame)
+                                   torus_mesh, two_holed_box_mesh, unit_frame)
 from surfr.model.engine import Engine
 
 REPO = Path(__file__).resolve().parents[1]

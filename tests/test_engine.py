@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from conftest import REPO, chamfer_distance, largest_component, sample_cloud
+from conftest import REPO, chamfer_distance, largest_component, sample_cloud, two_holed_box_mesh
 
 from surfr.model import engine as engine_module
 from surfr.mesh.sight import hidden_cavities
@@ -135,7 +135,6 @@ def test_turned_holed_box_keeps_its_hole(fp32_engine, holed_box):
 def test_two_holed_box_keeps_its_two_handles(fp32_engine):
     """A box 0.3 thick with two through holes 0.24 across: genus 2. The holes stay open, but
     the material around them comes back with tunnels at mid-depth."""
-    from training.known_shapes import two_holed_box_mesh
     points = sample_cloud(two_holed_box_mesh(), seed=4)
     mesh = fp32_engine.mesh(fp32_engine.encode(points), QUALITY_RESOLUTION).to_trimesh()
     assert largest_component(mesh).euler_number == -2

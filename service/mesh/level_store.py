@@ -15,6 +15,9 @@ LEVEL_STORE_VOXELS = 2 ** 22
 the 32, 64 and 128 levels (a whole cloud's 128 level has ~2.4M, ~2.7 MB kept) that every finer
 mesh builds first, not a 256 level's ~20 MB."""
 
+CARVED = "open space"
+"""What a finest level's key adds for its values after the open-space carve."""
+
 
 @dataclass(frozen=True)
 class BuiltLevels:
@@ -50,10 +53,10 @@ class BuiltLevels:
         them (the carve is a pure function of the level, the points and the options)."""
         if grid.family is None:
             return None
-        return self.store.recall_level((*self._key(grid), "open space"))
+        return self.store.recall_level((*self._key(grid), CARVED))
 
     def remember_carved(self, grid: Grid, values: np.ndarray) -> None:
         if grid.family is None or grid.size > LEVEL_STORE_VOXELS:
             return
         values.flags.writeable = False
-        self.store.remember_level((*self._key(grid), "open space"), values, values.nbytes)
+        self.store.remember_level((*self._key(grid), CARVED), values, values.nbytes)

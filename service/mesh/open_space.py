@@ -16,9 +16,8 @@ import logging
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
-from surfr.core.sampling import hashed_sample
+from surfr.core.sampling import neighbour_spacing
 from surfr.mesh.codes import is_below, one_voxel_code
 from surfr.mesh.grid import Grid, nearest_voxel
 from surfr.options import MeshOptions
@@ -44,8 +43,9 @@ def carve_open_space(grid: Grid, values: np.ndarray, points: np.ndarray,
         return values
     inside = is_below(values, 0.0, grid.voxel, options.quantised_range)
     step = -(-max(values.shape) // options.open_space_max_side)
-    coarse = Grid(grid.origin, grid.voxel * step, inside[::step, ::step, ::step].shape)
-    carved = open_space_pieces(coarse, inside[::step, ::step, ::step], points, options)
+    judged = inside[::step, ::step, ::step]
+    carved = open_space_pieces(Grid(grid.origin, grid.voxel * step, judged.shape), judged,
+                               points, options)
     if not carved.any():
         return values
     if step > 1:
@@ -79,9 +79,7 @@ def open_space_pieces(grid: Grid, inside: np.ndarray, points: np.ndarray,
 def open_space_reach(grid: Grid, points: np.ndarray, options: MeshOptions) -> float:
     """Voxels from the nearest point beyond which space is open: ``open_space_spacings`` times
     the cloud's point spacing, at least ``open_space_min_reach``."""
-    sample = points[hashed_sample(points, SPACING_SAMPLE)]
-    distance, _ = cKDTree(points).query(sample, SPACING_NEIGHBOUR + 1)
-    spacing = float(np.median(distance[:, -1])) / grid.voxel
+    spacing = neighbour_spacing(points, SPACING_NEIGHBOUR, SPACING_SAMPLE)[0] / grid.voxel
     return max(options.open_space_min_reach, options.open_space_spacings * spacing)
 
 
@@ -146,10 +144,12 @@ def hanging_pieces(candidates: np.ndarray, inside: np.ndarray,
             to_outside += np.bincount(piece[(piece > 0) & ~inside[there]], minlength=count + 1)
             to_solid += np.bincount(piece[(piece > 0) & solid[there]], minlength=count + 1)
     hanging = to_solid <= options.open_space_contact_ratio * to_outside
+    hanging[0] = False
+    if not hanging.any():  # the depth transforms are the costly part; most clouds stop here
+        return np.zeros_like(candidates)
     max_depth = options.open_space_max_depth * max(inside.shape)
     # the mean of the taxicab and chessboard distances: within 15 % of Euclid's, and fast
     depth = 0.5 * (ndimage.distance_transform_cdt(inside, metric="taxicab")
                    + ndimage.distance_transform_cdt(inside, metric="chessboard"))
     hanging[np.unique(labels[(labels > 0) & (depth > max_depth)])] = False
-    hanging[0] = False
     return hanging[labels]

@@ -15,10 +15,9 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from surfr.core.features import MODEL_EXTENT, Normalisation, bounds
-from surfr.core.sampling import hashed_sample
+from surfr.core.sampling import hashed_sample, neighbour_spacing
 from surfr.prepare.checks import principal_spread
 from surfr.options import TileOptions
 
@@ -124,20 +123,6 @@ def tile_resolution(resolution: int) -> int:
     return max(32, int(round(resolution / 8)) * 8)
 
 
-def cloud_spacing(points: np.ndarray, options: TileOptions, workers: int = 1,
-                  quantiles: tuple[float, ...] = (0.5,)) -> list[float]:
-    """The distances (input units) to the ``spacing_neighbour``-th nearest point at
-    ``quantiles`` (the median by default), measured on an order-independent sample of the
-    cloud against the whole cloud (``workers`` threads)."""
-    sample = points[hashed_sample(points, options.spacing_sample)]
-    # unbalanced and with big leaves: built in half the time, a third of the memory on a
-    # survey, the same distances
-    tree = cKDTree(points, leafsize=64, balanced_tree=False)
-    distance, _ = tree.query(sample, options.spacing_neighbour + 1, workers=workers)
-    return [float(np.median(distance[:, -1]) if q == 0.5 else np.quantile(distance[:, -1], q))
-            for q in quantiles]
-
-
 def is_flat_and_dense(points: np.ndarray, options: TileOptions) -> bool:
     """A ground or a façade rather than an object: more than ``flat_above_points`` points whose
     least principal spread is below ``max_flatness`` of the largest."""
@@ -151,7 +136,9 @@ def plan_tiles(points: np.ndarray, options: TileOptions, workers: int = 1) -> Ti
     """The tile plan of an input-frame cloud [P, 3], or None when one cube fits it (it is then
     reconstructed exactly as an object); ``workers``: threads of the spacing's search."""
     lo, hi = bounds(points)
-    median, spacing = cloud_spacing(points, options, workers, (0.5, options.spacing_quantile))
+    median, spacing = neighbour_spacing(points, options.spacing_neighbour,
+                                        options.spacing_sample, workers,
+                                        (0.5, options.spacing_quantile))
     model_spacing = median * MODEL_EXTENT / float((hi - lo).max())
     if (len(points) <= options.tile_above_points and model_spacing >= options.min_model_spacing
             and not is_flat_and_dense(points, options)):
